@@ -1,0 +1,50 @@
+# calq: two commands on a fresh machine -- `make dataset` and `make test`.
+# Every target depends on the install stamp, so nothing needs typing first.
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.calq-installed
+SEQ ?= synthetic
+DATA_ROOT ?=
+OUT ?= data/shards/$(SEQ)
+WORKERS ?= 2
+RUN ?= runs/$(SEQ)
+SLOW ?= 0
+
+DATA_ROOT_OPT := $(if $(DATA_ROOT),--data-root $(DATA_ROOT),)
+WORKERS_OPT := $(if $(WORKERS),--workers $(WORKERS),)
+PYTEST_MARK := $(if $(filter 1,$(SLOW)),,-m "not slow")
+
+.PHONY: install test lint dataset train bench clean
+
+install: $(STAMP)
+
+# Extras: dev (tests, lint), dask, onnx, blosc (hdf5plugin), slam (ORB-SLAM3 wheel, Linux x86-64
+# only; the marker in pyproject skips it elsewhere). constraints.txt pins torch.
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,dask,onnx,blosc,slam]'
+	touch $@
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q $(PYTEST_MARK) $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check calq_datagen calq_train tests bench
+	$(BIN)/ruff format --check calq_datagen calq_train tests bench
+
+dataset: $(STAMP)
+	$(BIN)/calq-datagen generate pipelines/$(SEQ).yaml $(DATA_ROOT_OPT) --out $(OUT) $(WORKERS_OPT)
+	$(BIN)/calq-datagen stats $(OUT) --plot $(OUT)/stats.png
+
+train: $(STAMP)
+	$(BIN)/calq-train fit --shards $(OUT) --config pipelines/train_small.yaml --out $(RUN)
+	$(BIN)/calq-train eval --checkpoint $(RUN)/best.pt --shards $(OUT) --split test --out $(RUN)/eval
+
+bench: $(STAMP)
+	$(BIN)/python -m bench.run --out BENCHMARKS.md
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info build

@@ -1,0 +1,3 @@
+"""calq-datagen verbs (geometry)."""
+
+from calq_datagen.cli import cli  # noqa: F401

@@ -1,0 +1,54 @@
+"""Reading and writing images, with errors that name the file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calq_datagen.errors import ImageError
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an 8-bit image as ``(H, W, 3)`` RGB or ``(H, W)`` grayscale uint8.
+
+    Raises :class:`ImageError` naming the file when it is missing or not a decodable image.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ImageError(f"{p}: image not found")
+    data = np.fromfile(p, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise ImageError(f"{p}: not a readable image (corrupt or unsupported format)")
+    if img.dtype != np.uint8:
+        raise ImageError(f"{p}: expected an 8-bit image, got {img.dtype}")
+    if img.ndim == 3:
+        if img.shape[2] == 4:
+            img = img[:, :, :3]
+        img = np.ascontiguousarray(img[:, :, ::-1]) if img.shape[2] == 3 else img[:, :, 0]
+    return img
+
+
+def write_image(path: str | Path, img: np.ndarray) -> None:
+    """Write ``img`` (RGB ``(H, W, 3)`` or grayscale ``(H, W)`` / ``(H, W, 1)``) as PNG or JPEG."""
+    p = Path(path)
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim == 3:
+        a = a[:, :, ::-1]
+    ok, buf = cv2.imencode(p.suffix or ".png", np.ascontiguousarray(a))
+    if not ok:
+        raise ImageError(f"{p}: could not encode image")
+    buf.tofile(p)
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """``(H, W)`` uint8 grayscale of an RGB or grayscale image."""
+    if img.ndim == 2:
+        return img
+    if img.shape[2] == 1:
+        return img[:, :, 0]
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)

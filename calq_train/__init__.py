@@ -1,0 +1,1 @@
+"""calq_train: train, evaluate, export and run CalQNet on prebuilt calq shards."""
