@@ -253,14 +253,18 @@ class StereoCalibration:
         for key in required:
             if key not in d:
                 raise CalibrationError("missing key", source, key)
+        arrays = {}
+        for key in required[:-1]:
+            try:
+                arrays[key] = np.asarray(d[key], dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise CalibrationError(f"expected numbers, got {d[key]!r}", source, key) from exc
+        size = d["image_size"]
+        if not isinstance(size, list | tuple):
+            raise CalibrationError(f"expected [width, height], got {size!r}", source, "image_size")
         return cls(
-            K_left=np.asarray(d["K_left"], dtype=np.float64),
-            D_left=np.asarray(d["D_left"], dtype=np.float64),
-            K_right=np.asarray(d["K_right"], dtype=np.float64),
-            D_right=np.asarray(d["D_right"], dtype=np.float64),
-            R_right_left=np.asarray(d["R_right_left"], dtype=np.float64),
-            T_right_left=np.asarray(d["T_right_left"], dtype=np.float64),
-            image_size=tuple(d["image_size"]),
+            **arrays,
+            image_size=tuple(size),
             distortion_model=d.get("distortion_model", "radtan"),
             source=d.get("source", source or ""),
         )

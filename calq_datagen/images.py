@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from calq_datagen.errors import ImageError
+
+
+@contextlib.contextmanager
+def quiet_opencv() -> Iterator[None]:
+    """Silence OpenCV's own stderr logging (e.g. on a corrupt PNG): calq reports errors itself."""
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        log.setLogLevel(level)
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -19,7 +33,8 @@ def read_image(path: str | Path) -> np.ndarray:
     if not p.is_file():
         raise ImageError(f"{p}: image not found")
     data = np.fromfile(p, dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    with quiet_opencv():
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise ImageError(f"{p}: not a readable image (corrupt or unsupported format)")
     if img.dtype != np.uint8:

@@ -82,3 +82,16 @@ def test_with_extrinsics_returns_a_new_object():
     assert d is not c
     assert d.baseline_m == pytest.approx(0.5)
     assert c.baseline_m == pytest.approx(np.linalg.norm([-0.54, 0.001, 0.002]))
+
+
+@pytest.mark.parametrize(
+    ("patch", "key"),
+    [
+        ({"K_left": [["a", 0, 0], [0, 1, 0], [0, 0, 1]]}, "K_left"),
+        ({"image_size": 5}, "image_size"),
+    ],
+)
+def test_from_dict_rejects_malformed_values_with_a_calibration_error(patch, key):
+    d = {**_calib().to_dict(), **patch}
+    with pytest.raises(CalibrationError, match=key):
+        StereoCalibration.from_dict(d, source="x.json")

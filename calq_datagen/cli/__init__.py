@@ -20,7 +20,14 @@ def cli() -> None:
 
 def _register() -> None:
     # Imported for their side effect: each module adds its commands to ``cli``.
-    from calq_datagen.cli import analysis, calib, dataset, geometry, sequence  # noqa: F401
+    from calq_datagen.cli import (  # noqa: F401
+        analysis,
+        calib,
+        dataset,
+        geometry,
+        odometry,
+        sequence,
+    )
 
 
 def main(args: list[str] | None = None) -> None:

@@ -1,3 +1,203 @@
-"""calq-datagen verbs (analysis)."""
+"""calq-datagen verbs (analysis): ``sweep`` and ``correlate``.
 
-from calq_datagen.cli import cli  # noqa: F401
+Thin layers over :func:`calq_datagen.sweep.sweep` / :func:`calq_datagen.sweep.save_sweep` and
+:func:`calq_datagen.sweep.correlate`: load, call, save, print.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from calq_datagen.cli import cli
+from calq_datagen.cli.options import CAMERAS, SIZE
+from calq_datagen.formats import FORMATS, load_calibration
+from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+from calq_datagen.images import read_image
+from calq_datagen.sweep import (
+    CSV_COLUMNS,
+    DEFAULT_RANGE,
+    DEFAULT_STEPS,
+    DOF_NAMES,
+    correlate,
+    save_sweep,
+    sweep,
+    sweep_grid,
+)
+
+
+def _short(path: Path, parts: int = 3) -> str:
+    """The last ``parts`` components of ``path`` (enough to tell the cameras apart)."""
+    return "/".join(path.parts[-parts:])
+
+
+def _default_workers() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+@cli.command(name="sweep")
+@click.option(
+    "--calib",
+    "calib_path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="The rig's true calibration (file or folder, any supported format).",
+)
+@click.option(
+    "--left", "left_path", required=True, type=click.Path(path_type=Path), help="Raw left image."
+)
+@click.option(
+    "--right",
+    "right_path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Raw right image.",
+)
+@click.option(
+    "--d-thr",
+    "d_thr",
+    required=True,
+    type=click.FloatRange(min=0.0, min_open=True),
+    help="Threshold d_thr, metres for translations and radians for rotations (e.g. 0.05).",
+)
+@click.option(
+    "--steps",
+    type=int,
+    default=DEFAULT_STEPS,
+    show_default=True,
+    help="Grid points per degree of freedom (odd, so that d = 0 is included).",
+)
+@click.option(
+    "--range",
+    "range_factor",
+    type=float,
+    default=DEFAULT_RANGE,
+    show_default=True,
+    help="Sweep d_i over [-RANGE d_thr, +RANGE d_thr].",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=Path("sweep"),
+    show_default=True,
+    help="Output folder for sweep.csv, wode.png, e_epi.png, matches.png.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Worker processes (default: all CPU cores).",
+)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["auto", *FORMATS]),
+    default="auto",
+    show_default=True,
+    help="Calibration format; auto detects it.",
+)
+@click.option("--cameras", type=CAMERAS, default=None, help="KITTI camera pair (default 02,03).")
+@click.option("--rectified", is_flag=True, help="KITTI: the calibration of rectified images.")
+@click.option(
+    "--image-size",
+    type=SIZE,
+    default=None,
+    help="Image size WxH for calibration files that do not record it (OpenCV).",
+)
+@click.option(
+    "--output-size",
+    type=SIZE,
+    default=None,
+    help="Size WxH of the rectified images SIFT runs on (default: the raw size); "
+    "e_epi is in pixels of this size. A smaller size is faster.",
+)
+def sweep_cmd(
+    calib_path: Path,
+    left_path: Path,
+    right_path: Path,
+    d_thr: float,
+    steps: int,
+    range_factor: float,
+    out_dir: Path,
+    workers: int | None,
+    fmt: str,
+    cameras: tuple[str, str] | None,
+    rectified: bool,
+    image_size: tuple[int, int] | None,
+    output_size: tuple[int, int] | None,
+) -> None:
+    """Sweep each degree of freedom alone and record WODE, e_epi and the SIFT match count.
+
+    Each of x, y, z (metres) and alpha, beta, gamma (radians) is disturbed alone over
+    [-RANGE d_thr, +RANGE d_thr]; the raw pair is re-rectified with the disturbed calibration
+    as the generator does. Writes OUT/sweep.csv (dof, d, wode, e_epi, matches) and the figures
+    OUT/wode.png, OUT/e_epi.png, OUT/matches.png.
+    """
+    total = 1 + len(DOF_NAMES) * (len(sweep_grid(steps, range_factor)) - 1)  # checks first
+    calib = load_calibration(
+        calib_path,
+        format=fmt,
+        cameras=cameras or DEFAULT_CAMERAS,
+        rectified=rectified,
+        image_size=image_size,
+    )
+    left = read_image(left_path)
+    right = read_image(right_path)
+    n_workers = workers or _default_workers()
+    stderr = sys.stderr
+    with contextlib.ExitStack() as stack:
+        progress = None
+        if stderr.isatty():  # a bar for people; nothing for logs, so errors stay one line
+            bar = stack.enter_context(click.progressbar(length=total, label="sweep", file=stderr))
+            progress = lambda _done, _total: bar.update(1)  # noqa: E731
+        result = sweep(
+            left,
+            right,
+            calib,
+            d_thr,
+            steps=steps,
+            range_factor=range_factor,
+            output_size=output_size,
+            workers=n_workers,
+            progress=progress,
+        )
+    title = f"left {_short(left_path)}, right {_short(right_path)}; {calib.source or calib_path}"
+    paths = save_sweep(result, out_dir, title=title)
+    failed = sum(1 for v in result.e_epi if math.isnan(v))
+    w, h = result.output_size
+    click.echo(
+        f"sweep: {len(result)} rows ({len(DOF_NAMES)} DoFs x {result.steps} steps, "
+        f"d_thr {d_thr:g}, range {range_factor:g}) at {w}x{h} px in {result.seconds:.1f} s "
+        f"(CPU {result.cpu_seconds:.1f} s) with {n_workers} worker(s); "
+        f"e_epi NaN in {failed} row(s)"
+    )
+    for key in ("csv", "wode", "e_epi", "matches"):
+        click.echo(f"wrote {paths[key]}")
+
+
+@cli.command(name="correlate")
+@click.argument("csv_path", type=click.Path(path_type=Path), metavar="CSV")
+@click.option("--x", "x", required=True, help=f"Column name, e.g. {CSV_COLUMNS[2]}.")
+@click.option("--y", "y", required=True, help=f"Column name, e.g. {CSV_COLUMNS[3]}.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
+def correlate_cmd(csv_path: Path, x: str, y: str, as_json: bool) -> None:
+    """Spearman rank correlation of columns X and Y of a CSV, with its p-value.
+
+    Rows where either value is empty or NaN (e.g. e_epi when matching failed) are ignored and
+    counted.
+    """
+    result = correlate(csv_path, x, y)
+    if as_json:
+        click.echo(json.dumps(result.to_dict(), sort_keys=True))
+        return
+    click.echo(
+        f"spearman rho({x}, {y}) = {result.rho:.4f}, p = {result.p_value:.3g}, "
+        f"n = {result.n} ({result.dropped} row(s) with NaN ignored)"
+    )

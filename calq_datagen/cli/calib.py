@@ -1,3 +1,87 @@
-"""calq-datagen verbs (calib)."""
+"""calq-datagen verbs (calib): ``calib show``."""
 
-from calq_datagen.cli import cli  # noqa: F401
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from calq_datagen.calibration import StereoCalibration
+from calq_datagen.cli import cli
+from calq_datagen.cli.options import CAMERAS, SIZE
+from calq_datagen.formats import FORMATS, load_calibration
+from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+
+
+@cli.group(name="calib")
+def calib() -> None:
+    """Stereo calibrations: read KITTI, EuRoC, Kalibr, OpenCV and calq JSON files."""
+
+
+def describe(calib: StereoCalibration) -> list[str]:
+    """Human-readable summary lines of ``calib``: size, model, focal lengths, baseline, angle."""
+    T = calib.T_right_left
+    return [
+        f"source:           {calib.source}",
+        f"image size:       {calib.width}x{calib.height} px",
+        f"distortion model: {calib.distortion_model} "
+        f"({calib.D_left.size} + {calib.D_right.size} coefficients)",
+        f"focal lengths:    left fx={calib.K_left[0, 0]:.3f} fy={calib.K_left[1, 1]:.3f}, "
+        f"right fx={calib.K_right[0, 0]:.3f} fy={calib.K_right[1, 1]:.3f} px",
+        f"baseline:         {calib.baseline_m:.4f} m",
+        f"T_right_left:     [{T[0]:.4f}, {T[1]:.4f}, {T[2]:.4f}] m",
+        f"rotation angle:   {calib.rotation_angle_deg:.4f} deg",
+    ]
+
+
+@calib.command(name="show")
+@click.argument(
+    "paths", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="PATH [PATH2]"
+)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["auto", *FORMATS]),
+    default="auto",
+    show_default=True,
+    help="Calibration format; auto detects it from the folder, file name or content.",
+)
+@click.option(
+    "--cameras",
+    type=CAMERAS,
+    default=None,
+    help="KITTI camera pair left,right (default 02,03).",
+)
+@click.option("--rectified", is_flag=True, help="KITTI: the calibration of rectified images.")
+@click.option(
+    "--image-size",
+    type=SIZE,
+    default=None,
+    help="Image size WxH for files that do not record it (OpenCV).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the whole calibration as JSON.")
+def show(
+    paths: tuple[Path, ...],
+    fmt: str,
+    cameras: tuple[str, str] | None,
+    rectified: bool,
+    image_size: tuple[int, int] | None,
+    as_json: bool,
+) -> None:
+    """Print a stereo calibration: PATH is a file or folder; two PATHs are an OpenCV pair
+    (intrinsics.yml extrinsics.yml)."""
+    if len(paths) > 2:
+        raise click.UsageError(f"expected one PATH or two (an OpenCV pair), got {len(paths)}")
+    path = paths[0] if len(paths) == 1 else paths
+    calibration = load_calibration(
+        path,
+        format=fmt,
+        cameras=cameras or DEFAULT_CAMERAS,
+        rectified=rectified,
+        image_size=image_size,
+    )
+    if as_json:
+        click.echo(calibration.to_json(indent=2))
+        return
+    for line in describe(calibration):
+        click.echo(line)

@@ -1,3 +1,148 @@
-"""calq-datagen verbs (dataset)."""
+"""calq-datagen verbs (dataset): ``generate``, ``stats``, ``verify``, ``inspect``."""
 
-from calq_datagen.cli import cli  # noqa: F401
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from calq_datagen.cli import cli
+from calq_datagen.cli.options import SIZE
+from calq_datagen.config import load_config
+from calq_datagen.shards import SPLITS
+from calq_datagen.stats import (
+    dataset_stats,
+    format_stats,
+    inspect_sample,
+    plot_stats,
+    verify_dataset,
+)
+
+BACKENDS = ("loky", "dask")  # calq_datagen.generate.BACKENDS, without importing it at start-up
+
+
+@cli.command(name="generate")
+@click.argument("pipeline", metavar="PIPELINE")
+@click.option(
+    "--data-root",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Substituted for ${DATA_ROOT} in the pipeline's paths (default: $DATA_ROOT).",
+)
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
+@click.option(
+    "--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Processes."
+)
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Disturbance seed.")
+@click.option("--backend", type=click.Choice(BACKENDS), default="loky", show_default=True)
+@click.option("--scheduler", default=None, help="Dask scheduler address (--backend dask).")
+@click.option(
+    "--max-frames", type=click.IntRange(min=1), default=None, help="Use the first N frames."
+)
+@click.option(
+    "--samples-per-frame", type=click.IntRange(min=1), default=None, help="Train/test samples."
+)
+@click.option(
+    "--samples-per-shard", type=click.IntRange(min=1), default=None, help="Shard capacity."
+)
+@click.option("--output-size", type=SIZE, default=None, help="Output image size WxH.")
+@click.option("--overwrite", is_flag=True, help="Replace a dataset (of any config) in --out.")
+@click.option("--skip-bad", is_flag=True, help="Skip and count frames with unreadable images.")
+@click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def generate_cmd(
+    pipeline: str,
+    data_root: Path | None,
+    out: Path,
+    workers: int,
+    seed: int | None,
+    backend: str,
+    scheduler: str | None,
+    max_frames: int | None,
+    samples_per_frame: int | None,
+    samples_per_shard: int | None,
+    output_size: tuple[int, int] | None,
+    overwrite: bool,
+    skip_bad: bool,
+    as_json: bool,
+    no_progress: bool,
+) -> None:
+    """Generate the shards of PIPELINE (a YAML file or a name in pipelines/) into --out.
+
+    Re-running the same command resumes an interrupted run. The options override the
+    pipeline's values and so enter its config hash.
+    """
+    if scheduler and backend != "dask":
+        raise click.UsageError("--scheduler needs --backend dask")
+    overrides = {
+        "seed": seed,
+        "max_frames": max_frames,
+        "samples_per_frame": samples_per_frame,
+        "samples_per_shard": samples_per_shard,
+        "output_size": list(output_size) if output_size else None,
+    }
+    from calq_datagen.generate import generate, result_dict
+
+    config = load_config(pipeline, data_root=data_root, overrides=overrides)
+    result = generate(
+        config,
+        out,
+        workers=workers,
+        backend=backend,
+        scheduler=scheduler,
+        overwrite=overwrite,
+        skip_bad=skip_bad,
+        progress=not no_progress,
+    )
+    if as_json:
+        click.echo(json.dumps(result_dict(result), indent=2, sort_keys=True))
+    else:
+        click.echo(result.summary())
+
+
+@cli.command(name="stats")
+@click.argument("path", type=click.Path(path_type=Path, exists=True))
+@click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write a PNG.")
+def stats_cmd(path: Path, as_json: bool, plot: Path | None) -> None:
+    """Samples per split, image shape, WODE statistics and histograms of a dataset or shard."""
+    stats = dataset_stats(path)
+    if as_json:
+        click.echo(json.dumps(stats.to_dict(), indent=2, sort_keys=True))
+    else:
+        click.echo(format_stats(stats))
+    if plot is not None:
+        written = plot_stats(stats, plot)
+        if not as_json:
+            click.echo(f"plot: {written}")
+
+
+@cli.command(name="verify")
+@click.argument("path", type=click.Path(path_type=Path, exists=True))
+def verify_cmd(path: Path) -> None:
+    """Check the schema and checksums of every shard; exit 1 listing the bad ones."""
+    result = verify_dataset(path)
+    if result.ok:
+        what = "schema and checksums" if result.checksums else "schema (no manifest)"
+        click.echo(f"ok: {result.checked} shard(s), {what}")
+        return
+    click.echo(f"{len(result.bad)} bad shard(s) of {result.checked}:")
+    for shard, problems in result.bad.items():
+        click.echo(f"  {shard}: {'; '.join(problems)}")
+    sys.exit(1)
+
+
+@cli.command(name="inspect")
+@click.argument("path", type=click.Path(path_type=Path, exists=True))
+@click.option("--index", type=click.IntRange(min=0), required=True, help="Sample number K.")
+@click.option("--split", type=click.Choice(SPLITS), default=None, help="Count within a split.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="PNG to write.")
+def inspect_cmd(path: Path, index: int, split: str | None, out: Path) -> None:
+    """Write sample K as a PNG: the pair side by side with row guides, WODE and disturbance."""
+    info = inspect_sample(path, index, out, split=split)
+    d = ", ".join(f"{v:+.5f}" for v in info["disturbance"])
+    click.echo(
+        f"{out}: {info['frame']} sample {info['sample_index']} wode {info['wode']:.4f} d [{d}]"
+    )

@@ -1,0 +1,482 @@
+"""``make bench``: measure calq and rewrite BENCHMARKS.md.
+
+Every comparison is a ratio of two numbers measured in the same run on the same frames, since
+this machine's absolute speed drifts. Sections:
+
+1. generation: the naive reference loop against calq's generator end to end (HDF5 included),
+   1 and 2 workers, on the real KITTI drive 0048 raw frames and the synthetic sequence, at full,
+   half and quarter output size;
+2. reading: calq's Dataset/DataLoader (0, 1, 2 workers) against a raw h5py read of the same
+   arrays, per compression;
+3. memory: peak RSS per worker at 1x and 4x the number of samples;
+4. training step throughput on CPU (and CUDA when present);
+5. smaller figures the issues name: crop search, synthetic rendering, the 31-step sweep.
+
+Long documented runs (training to convergence, the ORB-SLAM3 trials) are written by
+``bench/long.py`` into ``bench/long_results.json``; this script copies them into the report.
+
+Usage: ``python -m bench.run [--out BENCHMARKS.md] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = (REPO / ".." / "shared" / "data").resolve()
+KITTI_ROOT = SHARED / "kitti"
+LONG_RESULTS = REPO / "bench" / "long_results.json"
+FULL = (1392, 512)
+SIZES = {"full": FULL, "half": (696, 256), "quarter": (348, 128)}
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+
+def machine() -> dict[str, str]:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import h5py
+    import torch
+
+    return {
+        "cpu": cpu,
+        "cores": str(os.cpu_count()),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "h5py": h5py.__version__,
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none",
+    }
+
+
+def best_of(fn: Callable[[], float], repeats: int = 3) -> float:
+    """The fastest of ``repeats`` timings of ``fn`` (seconds); the least disturbed run."""
+    return min(fn() for _ in range(repeats))
+
+
+def _config(name: str, data_root: Path | None, **overrides: Any):
+    from calq_datagen.config import load_config
+
+    return load_config(name, data_root=data_root, overrides=overrides)
+
+
+# -- 1. generation ----------------------------------------------------------------------------
+
+
+def naive_reference(frames: list, calib, config, n: int) -> float:
+    """Samples per second of the plain loop: full-resolution maps + remap of both images, crop,
+    resize, WODE; frames decoded beforehand (no I/O)."""
+    from calq_datagen.generate import disturbance_for
+    from calq_datagen.sample import make_sample
+
+    images = [f.load() for f in frames]
+    d_thr = np.asarray(config.d_thr_vector)
+    cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    for k in range(n):
+        left, right = images[k % len(images)]
+        d = disturbance_for(config.seed, k, d_thr, config.range_factor)
+        make_sample(left, right, calib, d, d_thr, config.output_size, config.alpha, "reference")
+    return n / (time.perf_counter() - t0)
+
+
+def generator_rate(config, frames: list, workers: int, tmp: Path) -> tuple[float, Any]:
+    from calq_datagen.generate import generate
+
+    out = tmp / f"gen-{workers}"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    result = generate(config, out, workers=workers, progress=False, frames=frames)
+    seconds = time.perf_counter() - t0
+    shutil.rmtree(out, ignore_errors=True)
+    return result.totals["all"] / seconds, result
+
+
+def _rate(run: tuple[float, Any]) -> float:
+    return run[0]
+
+
+def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
+    from calq_datagen.generate import open_frames
+
+    rows = []
+    sequences = []
+    if KITTI_ROOT.is_dir():
+        sequences.append(("KITTI 0048 raw", "kitti_0926", KITTI_ROOT))
+    sequences.append(("synthetic", "synthetic", None))
+    # The method's use: many disturbed samples from each of a few real frames. One shard per
+    # frame and split (train, test, and seen = train frames with fresh disturbances): 8 shards
+    # of 5 frames, so that 2 workers get equal work and each frame's PNGs are decoded once per
+    # shard, as in a pipeline whose shard size is a multiple of its samples per frame.
+    n_frames = 5
+    per_frame = 16 if quick else 48
+    for label, pipeline, root in sequences:
+        base = _config(
+            pipeline, root, samples_per_frame=per_frame, seen_samples_per_frame=per_frame,
+            samples_per_shard=per_frame, split={"ratio": 0.6, "seed": 0},
+        )
+        frames = list(open_frames(base).frames)[:n_frames]
+        calib = frames[0].calibration
+        for size_name, size in SIZES.items():
+            cfg = base.replace(output_size=list(size))
+            n_ref = per_frame
+            ref = max(naive_reference(frames, calib, cfg, n_ref) for _ in range(2))
+            # One untimed run first: loky keeps its workers between calls, so the timed runs
+            # measure generation, not process start-up.
+            generator_rate(cfg, frames, 2, tmp)
+            g1, r1 = max((generator_rate(cfg, frames, 1, tmp) for _ in range(2)), key=_rate)
+            g2, _ = max((generator_rate(cfg, frames, 2, tmp) for _ in range(2)), key=_rate)
+            rows.append(
+                {
+                    "sequence": label,
+                    "size": f"{size_name} {size[0]}x{size[1]}",
+                    "samples": r1.totals["all"],
+                    "naive_samples": n_ref,
+                    "naive_sps": ref,
+                    "gen1_sps": g1,
+                    "gen2_sps": g2,
+                    "gen1_vs_naive": g1 / ref,
+                    "gen2_vs_gen1": g2 / g1,
+                }
+            )
+            print(f"  generation {label} {size_name}: {rows[-1]}", file=sys.stderr)
+    return {"rows": rows}
+
+
+# -- 2. reading -------------------------------------------------------------------------------
+
+
+def _raw_h5py_rate(paths: list[Path]) -> float:
+    import h5py
+
+    n = 0
+    t0 = time.perf_counter()
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            left, right = f["left"], f["right"]
+            for i in range(len(left)):
+                left[i]
+                right[i]
+                n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def _loader_rate(root: Path, workers: int, batch_size: int) -> float:
+    from calq_train.data import make_loader
+
+    loader = make_loader(root, "train", batch_size=batch_size, workers=workers, shuffle=True)
+    it = iter(loader)
+    next(it)  # workers started and warm
+    n = 0
+    t0 = time.perf_counter()
+    for batch in it:
+        n += len(batch["wode"])
+    return n / (time.perf_counter() - t0)
+
+
+def bench_reading(quick: bool, tmp: Path) -> dict[str, Any]:
+    from calq_datagen.generate import generate, open_frames
+    from calq_datagen.shards import available_compressions, shard_paths
+
+    rows = []
+    n_frames = 10
+    per_frame = 40 if quick else 100
+    base = _config(
+        "synthetic", None, samples_per_frame=per_frame, seen_samples_per_frame=0,
+        output_size=list(SIZES["half"]), samples_per_shard=250, split={"ratio": 1.0, "seed": 0},
+    )
+    frames = list(open_frames(base).frames)[:n_frames]
+    made = None
+    for comp in available_compressions():
+        out = tmp / f"read-{comp}"
+        cfg = base.replace(compression=comp)
+        if made is None:
+            generate(cfg, out, workers=2, progress=False, frames=frames)
+            made = out
+        else:
+            _recompress(made, out, comp)
+        paths = shard_paths(out, "train")
+        n = sum(1 for _ in paths)
+        raw = max(_raw_h5py_rate(paths) for _ in range(2))
+        row = {"compression": comp, "samples": per_frame * n_frames, "shards": n, "raw_sps": raw}
+        for w in (0, 1, 2):
+            row[f"loader{w}_sps"] = max(_loader_rate(out, w, 32) for _ in range(2))
+        row["loader2_vs_raw"] = row["loader2_sps"] / raw
+        rows.append(row)
+        print(f"  reading {comp}: {row}", file=sys.stderr)
+    return {"rows": rows, "size": "696x256"}
+
+
+def _recompress(src: Path, dst: Path, compression: str) -> None:
+    """The same samples under another compression (copy through the shard module)."""
+    from calq_datagen.shards import recompress_dataset
+
+    recompress_dataset(src, dst, compression)
+
+
+# -- 3. memory --------------------------------------------------------------------------------
+
+
+def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
+    from calq_datagen.generate import open_frames
+
+    base = _config("synthetic", None, seen_samples_per_frame=0, samples_per_shard=32)
+    frames = list(open_frames(base).frames)[:4]
+    rows = []
+    for factor in (1, 4):
+        cfg = base.replace(samples_per_frame=(8 if quick else 16) * factor)
+        _, result = generator_rate(cfg, frames, 2, tmp)
+        rows.append(
+            {"factor": factor, "samples": result.totals["all"], "peak_rss_mb": result.peak_rss_mb}
+        )
+        print(f"  memory {factor}x: {rows[-1]}", file=sys.stderr)
+    rows[1]["growth"] = rows[1]["peak_rss_mb"] / rows[0]["peak_rss_mb"] - 1.0
+    return {"rows": rows}
+
+
+# -- 4. training ------------------------------------------------------------------------------
+
+
+def bench_training(quick: bool) -> dict[str, Any]:
+    import torch
+
+    from calq_train.model import DEFAULT_INPUT_SIZE
+    from calq_train.train import benchmark_steps
+
+    rows = []
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        bs = 8 if device == "cpu" else 64
+        steps = (3 if quick else 8) if device == "cpu" else 50
+        sps = benchmark_steps(DEFAULT_INPUT_SIZE, bs, steps, device)
+        rows.append(
+            {"device": device, "input_size": "x".join(map(str, DEFAULT_INPUT_SIZE)),
+             "batch_size": bs, "samples_per_s": sps}
+        )
+        print(f"  training {device}: {rows[-1]}", file=sys.stderr)
+    return {"rows": rows}
+
+
+# -- 5. smaller figures -----------------------------------------------------------------------
+
+
+def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
+    from calq_datagen.crop import largest_common_rect
+    from calq_datagen.disturbance import apply_disturbance
+    from calq_datagen.rectify import rectification_maps, stereo_rectify, valid_mask
+    from calq_datagen.sources.synthetic import default_calibration, render_pair, SyntheticScene
+
+    calib = default_calibration()
+    d = np.array([0.02, -0.03, 0.04, 0.05, -0.04, 0.03])
+    dc = apply_disturbance(calib, d)
+    rect = stereo_rectify(dc)
+    (ml, mr) = rectification_maps(dc, rect)
+    masks = (valid_mask(*ml, calib.image_size), valid_mask(*mr, calib.image_size))
+    reps = 20
+
+    def crop_once() -> float:
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            largest_common_rect(masks[0], masks[1], calib.image_size)
+        return (time.perf_counter() - t0) / reps
+
+    crop_ms = best_of(crop_once) * 1e3
+    scene = SyntheticScene(seed=0)
+
+    def render_once() -> float:
+        t0 = time.perf_counter()
+        render_pair(scene, calib, 3)
+        return time.perf_counter() - t0
+
+    render_s = best_of(render_once, 2)
+    out: dict[str, Any] = {"crop_ms": crop_ms, "render_pair_s": render_s}
+    if KITTI_ROOT.is_dir() and not quick:
+        from calq_datagen.formats import load_calibration
+        from calq_datagen.images import read_image
+        from calq_datagen.sweep import sweep
+
+        date = KITTI_ROOT / "2011_09_26"
+        drive = date / "2011_09_26_drive_0048_extract"
+        kc = load_calibration(date / "calib_cam_to_cam.txt")
+        left = read_image(drive / "image_02" / "data" / "0000000005.png")
+        right = read_image(drive / "image_03" / "data" / "0000000005.png")
+        result = sweep(left, right, kc, 0.05, steps=31, range_factor=1.5, workers=2)
+        out["sweep31_kitti_s"] = result.seconds
+        out["sweep31_kitti_cpu_s"] = result.cpu_seconds
+    print(f"  misc: {out}", file=sys.stderr)
+    return out
+
+
+# -- report -----------------------------------------------------------------------------------
+
+
+def _table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]]) -> str:
+    head = "| " + " | ".join(c[1] for c in cols) + " |"
+    sep = "|" + "|".join("---" for _ in cols) + "|"
+    lines = [head, sep]
+    for r in rows:
+        cells = []
+        for key, _, fmt in cols:
+            v = r.get(key, "")
+            cells.append(format(v, fmt) if isinstance(v, int | float) and fmt else str(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def render(results: dict[str, Any], command: str) -> str:
+    m = results["machine"]
+    g, rd, mem, tr, misc = (results[k] for k in ("generation", "reading", "memory", "training",
+                                                   "misc"))
+    parts = [
+        "# calq benchmarks",
+        "",
+        f"Written by `{command}` on {results['date']} (this file is rewritten by `make bench`).",
+        "",
+        f"Machine: {m['cpu']}, {m['cores']} cores; Python {m['python']}, numpy {m['numpy']}, "
+        f"OpenCV {m['opencv']}, h5py {m['h5py']}, torch {m['torch']}, CUDA device: {m['cuda']}.",
+        "",
+        "Ratios compare numbers measured in the same run on the same frames; absolute speeds on "
+        "this shared machine drift between runs. Each figure is the best of two or three runs.",
+        "",
+        "## 1. Generation (samples per second)",
+        "",
+        "`naive`: plain loop of full-resolution `initUndistortRectifyMap` + `remap` of both "
+        "images, validity crop, `resize`, WODE; frames decoded beforehand, no I/O. `calq N`: "
+        "`calq_datagen.generate.generate` end to end with N worker processes, reading the PNGs "
+        "and writing the HDF5 shards and manifest (fast path). Targets: calq 1 >= 1.0x naive at "
+        "full size, >= 3x at half size; calq 2 >= 1.8x calq 1.",
+        "",
+        _table(
+            g["rows"],
+            [
+                ("sequence", "sequence", ""),
+                ("size", "output size", ""),
+                ("samples", "samples", "d"),
+                ("naive_sps", "naive", ".2f"),
+                ("gen1_sps", "calq 1", ".2f"),
+                ("gen2_sps", "calq 2", ".2f"),
+                ("gen1_vs_naive", "calq 1 / naive", ".2f"),
+                ("gen2_vs_gen1", "calq 2 / calq 1", ".2f"),
+            ],
+        ),
+        "",
+        f"## 2. Reading ({rd['size']}, samples per second)",
+        "",
+        "`raw h5py`: `left[i]`, `right[i]` for every sample, one process. `loader N`: the calq "
+        "`DataLoader` (batch 32, shuffled, uint8 tensors) with N workers. Targets: loader 2 >= "
+        "1500 samples/s and >= 80 % of raw h5py.",
+        "",
+        _table(
+            rd["rows"],
+            [
+                ("compression", "compression", ""),
+                ("samples", "samples", "d"),
+                ("raw_sps", "raw h5py", ".0f"),
+                ("loader0_sps", "loader 0", ".0f"),
+                ("loader1_sps", "loader 1", ".0f"),
+                ("loader2_sps", "loader 2", ".0f"),
+                ("loader2_vs_raw", "loader 2 / raw", ".2f"),
+            ],
+        ),
+        "",
+        "## 3. Memory (peak RSS per generator worker)",
+        "",
+        "Target: flat within 10 % from 1x to 4x the samples.",
+        "",
+        _table(
+            mem["rows"],
+            [
+                ("factor", "samples factor", "d"),
+                ("samples", "samples", "d"),
+                ("peak_rss_mb", "peak RSS per worker (MB)", ".1f"),
+                ("growth", "growth", "+.1%"),
+            ],
+        ),
+        "",
+        "## 4. Training step throughput",
+        "",
+        _table(
+            tr["rows"],
+            [
+                ("device", "device", ""),
+                ("input_size", "input size", ""),
+                ("batch_size", "batch", "d"),
+                ("samples_per_s", "samples/s (forward+backward+step)", ".1f"),
+            ],
+        ),
+        "",
+        "## 5. Other figures",
+        "",
+        f"- Validity crop search at 1392x512 (both masks): {misc['crop_ms']:.2f} ms.",
+        f"- Synthetic rendering, one 1392x512 pair (one process): {misc['render_pair_s']:.2f} s.",
+    ]
+    if "sweep31_kitti_s" in misc:
+        parts.append(
+            f"- `calq-datagen sweep` with 31 steps on a KITTI raw pair, 2 workers: "
+            f"{misc['sweep31_kitti_s']:.1f} s wall, {misc['sweep31_kitti_cpu_s']:.1f} s CPU "
+            "(target: under 180 s)."
+        )
+    parts.append("")
+    if LONG_RESULTS.is_file():
+        long = json.loads(LONG_RESULTS.read_text())
+        parts += ["## 6. Long documented runs (`python -m bench.long`)", ""]
+        parts += long.get("markdown", [])
+    return "\n".join(parts) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
+    ap.add_argument("--quick", action="store_true", help="fewer samples (a smoke run)")
+    args = ap.parse_args(argv)
+    command = "make bench" if not args.quick else "python -m bench.run --quick"
+    results: dict[str, Any] = {
+        "machine": machine(),
+        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+    }
+    with tempfile.TemporaryDirectory(prefix="calq-bench-") as tmpdir:
+        tmp = Path(tmpdir)
+        print("generation ...", file=sys.stderr)
+        results["generation"] = bench_generation(args.quick, tmp)
+        print("reading ...", file=sys.stderr)
+        results["reading"] = bench_reading(args.quick, tmp)
+        print("memory ...", file=sys.stderr)
+        results["memory"] = bench_memory(args.quick, tmp)
+        print("training ...", file=sys.stderr)
+        results["training"] = bench_training(args.quick)
+        print("misc ...", file=sys.stderr)
+        results["misc"] = bench_misc(args.quick, tmp)
+    text = render(results, command)
+    out = Path(args.out)
+    tmp_out = out.with_name(out.name + ".tmp")
+    tmp_out.write_text(text)
+    os.replace(tmp_out, out)
+    (REPO / "bench" / "last_results.json").write_text(json.dumps(results, indent=1, default=str))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""Helpers shared by the calibration readers and writers: text loading, checks, atomic writes.
+
+Everything here raises :class:`~calq_datagen.errors.CalibrationError` with a one-line message
+that names the file and, where there is one, the key.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from calq_datagen.atomic import atomic_path
+from calq_datagen.calibration import StereoCalibration
+from calq_datagen.errors import CalibrationError
+
+_ORTHO_LIMIT = 1e-3  # the repair limit of StereoCalibration: larger errors are not rounding
+
+
+def read_text(path: Path, what: str, first_key: str | None = None) -> str:
+    """The UTF-8 text of ``path``; CalibrationError for a missing, empty or binary file.
+
+    Args:
+        path: the file to read.
+        what: what the file should be, for messages (e.g. ``"KITTI calib_cam_to_cam.txt"``).
+        first_key: the first key a reader looks for, named in the message of an empty or binary
+            file so that every message names a key.
+    """
+    if not path.exists():
+        raise CalibrationError(f"file does not exist, expected {what}", path, first_key)
+    if not path.is_file():
+        raise CalibrationError(f"not a regular file, expected {what}", path, first_key)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CalibrationError(f"cannot read ({exc.strerror}), expected {what}", path) from exc
+    if not data.strip():
+        raise CalibrationError(f"empty file, expected {what}", path, first_key)
+    if b"\x00" in data:
+        raise CalibrationError(f"binary data, expected {what} as text", path, first_key)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(
+            f"not UTF-8 text (byte {exc.start}), expected {what} as text", path, first_key
+        ) from exc
+
+
+def _flatten(value: Any) -> list[Any]:
+    if isinstance(value, list | tuple | np.ndarray):
+        out: list[Any] = []
+        for v in value:
+            out.extend(_flatten(v))
+        return out
+    return [value]
+
+
+def as_float_array(value: Any, path: Path, key: str, n: int | None = None) -> np.ndarray:
+    """``value`` (a number or a possibly nested, possibly ragged list) as flat float64 (m,).
+
+    Raises CalibrationError naming ``key`` for non-numeric entries, NaN/inf, or when ``n`` is
+    given and the count differs.
+    """
+    if value is None or isinstance(value, str | bytes | Mapping):
+        raise CalibrationError(f"expected a list of numbers, got {value!r}", path, key)
+    flat = _flatten(value)
+    for v in flat:
+        if isinstance(v, bool) or not isinstance(v, int | float | np.number):
+            raise CalibrationError(f"expected numbers, got {v!r}", path, key)
+    try:
+        arr = np.asarray(flat, dtype=np.float64)
+    except OverflowError as exc:
+        raise CalibrationError("expected finite numbers, found one too large", path, key) from exc
+    if n is not None and arr.size != n:
+        raise CalibrationError(f"expected {n} numbers, got {arr.size}", path, key)
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError("expected finite numbers, found NaN or inf", path, key)
+    return arr
+
+
+def parse_numbers(text: str, path: Path, key: str, n: int | None = None) -> np.ndarray:
+    """Whitespace-separated numbers in ``text`` as float64 (n,); errors name ``key``."""
+    parts = text.split()
+    values = []
+    for p in parts:
+        try:
+            values.append(float(p))
+        except ValueError as exc:
+            raise CalibrationError(f"expected numbers, got {p!r}", path, key) from exc
+    return as_float_array(values, path, key, n)
+
+
+def check_rotation(R: np.ndarray, path: Path, key: str) -> np.ndarray:
+    """Check that ``R`` (3, 3) is a rotation within the repair limit of StereoCalibration."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise CalibrationError(f"expected a 3x3 rotation, got shape {R.shape}", path, key)
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if err > _ORTHO_LIMIT or det <= 0:
+        raise CalibrationError(
+            f"expected an orthonormal rotation with det +1, got |R^T R - I| = {err:.3g}, "
+            f"det = {det:.6g}",
+            path,
+            key,
+        )
+    return R
+
+
+def check_transform(M: np.ndarray, path: Path, key: str) -> np.ndarray:
+    """Check a homogeneous (4, 4) rigid transform: rotation block and last row [0 0 0 1]."""
+    M = np.asarray(M, dtype=np.float64)
+    if M.shape != (4, 4):
+        raise CalibrationError(f"expected a 4x4 transform, got shape {M.shape}", path, key)
+    if not np.allclose(M[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise CalibrationError(f"expected last row [0, 0, 0, 1], got {M[3].tolist()}", path, key)
+    check_rotation(M[:3, :3], path, key)
+    return M
+
+
+def build_calibration(
+    fields: Mapping[str, Any],
+    path: Path,
+    source: str,
+    keys: Mapping[str, str | tuple[Path, str]],
+) -> StereoCalibration:
+    """``StereoCalibration(**fields, source=source)``, re-raising its errors with file keys.
+
+    ``keys`` maps a StereoCalibration field (``K_left``) to the file key it came from (``K_02``),
+    or to ``(file, key)`` when it came from another file than ``path``, so that a validation
+    error names the file and the key the user must fix.
+    """
+    try:
+        return StereoCalibration(**fields, source=source)
+    except CalibrationError as exc:
+        prefix = str(CalibrationError("", exc.path, exc.key))
+        text = str(exc)
+        message = text[len(prefix) :] if text.startswith(prefix) else text
+        where = keys.get(exc.key or "", exc.key)
+        file_path, key = where if isinstance(where, tuple) else (path, where)
+        raise CalibrationError(message, file_path, key) from exc
+
+
+def intrinsic_matrix(fu: float, fv: float, cu: float, cv: float) -> np.ndarray:
+    """Pinhole ``K`` (3, 3), pixels, from focal lengths and principal point (zero skew)."""
+    return np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def format_float(v: float) -> str:
+    """``v`` in KITTI's ``%e`` look, with as many digits (>= 6) as reading back exactly needs."""
+    v = float(v)
+    for digits in range(6, 18):
+        text = f"{v:.{digits}e}"
+        if float(text) == v:
+            return text
+    return repr(v)
+
+
+def atomic_write(path: Path, write: Callable[[Any], None], what: str) -> Path:
+    """Write ``path`` through ``write(file)`` under a temporary name, fsync, then rename.
+
+    On any error the temporary file is removed and nothing appears under the final name.
+    """
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as f:
+            write(f)
+    except OSError as exc:
+        raise CalibrationError(f"cannot write {what} ({exc.strerror or exc})", path) from exc
+    return path
+
+
+_TOP_KEY = re.compile(r"^([A-Za-z_][\w\-]*)\s*:")
+
+
+def _key_at_line(text: str, line: int) -> str | None:
+    """The last top-level ``key:`` at or above ``line`` (0-based) of a YAML text."""
+    lines = text.splitlines()
+    for i in range(min(line, len(lines) - 1), -1, -1):
+        m = _TOP_KEY.match(lines[i])
+        if m:
+            return m.group(1)
+    return None
+
+
+def load_yaml(
+    path: Path,
+    what: str,
+    first_key: str | None = None,
+    loader: type[yaml.SafeLoader] = yaml.SafeLoader,
+) -> dict[str, Any]:
+    """Parse a YAML mapping from ``path``; CalibrationError naming the file and the nearest key.
+
+    A leading OpenCV-style ``%YAML:1.0`` directive (not valid YAML 1.1) is blanked out first,
+    keeping line numbers.
+    """
+    text = read_text(path, what, first_key)
+    lines = text.splitlines(keepends=True)
+    if lines and lines[0].lstrip().startswith("%YAML"):
+        lines[0] = "\n"
+    body = "".join(lines)
+    try:
+        data = yaml.load(body, Loader=loader)  # a SafeLoader subclass: no arbitrary objects
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        line = mark.line if mark is not None else 0
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        raise CalibrationError(
+            f"YAML syntax error at line {line + 1} ({problem}), expected {what}",
+            path,
+            _key_at_line(body, line) or first_key,
+        ) from exc
+    if not isinstance(data, dict):
+        raise CalibrationError(
+            f"expected {what} (a YAML mapping of keys), got a YAML {type(data).__name__}",
+            path,
+            first_key,
+        )
+    return data
+
+
+def require(mapping: Mapping[str, Any], key: str, path: Path, name: str | None = None) -> Any:
+    """``mapping[key]``; CalibrationError naming ``name`` (default ``key``) when missing."""
+    if not isinstance(mapping, Mapping):
+        raise CalibrationError(f"expected a mapping, got {mapping!r}", path, name or key)
+    if key not in mapping or mapping[key] is None:
+        raise CalibrationError("missing key", path, name or key)
+    return mapping[key]
+
+
+def image_size_from(value: Any, path: Path, key: str) -> tuple[int, int]:
+    """``[width, height]`` as two positive integers."""
+    wh = as_float_array(value, path, key, 2)
+    if np.any(wh != np.round(wh)) or np.any(wh <= 0):
+        raise CalibrationError(
+            f"expected [width, height] as two positive integers, got {wh.tolist()}", path, key
+        )
+    return int(wh[0]), int(wh[1])

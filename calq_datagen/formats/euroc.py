@@ -1,0 +1,151 @@
+"""EuRoC / ASL ``mav0/camX/sensor.yaml``: the stereo pair cam0 (left) / cam1 (right).
+
+Layout::
+
+    <sequence>/            e.g. V1_01_easy (optional level)
+      mav0/
+        cam0/sensor.yaml   left camera
+        cam1/sensor.yaml   right camera
+
+Each ``sensor.yaml`` holds ``T_BS`` (rows: 4, cols: 4, data: 16 numbers; camera -> body),
+``resolution: [w, h]``, ``camera_model: pinhole``, ``intrinsics: [fu, fv, cu, cv]``,
+``distortion_model`` (``radial-tangential`` or ``equidistant``) and
+``distortion_coefficients``. The extrinsics left -> right are
+``T_right_left = inv(T_BS_cam1) @ T_BS_cam0`` (``../shared/docs/method.md``, section 2).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calq_datagen.calibration import StereoCalibration
+from calq_datagen.errors import CalibrationError
+from calq_datagen.formats._common import (
+    as_float_array,
+    build_calibration,
+    check_transform,
+    image_size_from,
+    intrinsic_matrix,
+    load_yaml,
+    require,
+)
+
+_WHAT = "a EuRoC camera sensor.yaml"
+_MODELS = {
+    "radial-tangential": "radtan",
+    "radtan": "radtan",
+    "plumb_bob": "radtan",
+    "equidistant": "equidistant",
+    "fisheye": "equidistant",
+}
+
+
+def find_mav0(path: str | Path) -> Path:
+    """The ``mav0`` folder for a sequence folder, a ``mav0`` folder, or a ``camX/sensor.yaml``."""
+    path = Path(path)
+    if path.is_file() or path.name == "sensor.yaml":
+        candidate = path.parent.parent
+    elif (path / "mav0").is_dir():
+        candidate = path / "mav0"
+    else:
+        candidate = path
+    return candidate
+
+
+def _rigid_inverse(M: np.ndarray) -> np.ndarray:
+    R, t = M[:3, :3], M[:3, 3]
+    inv = np.eye(4)
+    inv[:3, :3] = R.T
+    inv[:3, 3] = -R.T @ t
+    return inv
+
+
+def read_sensor_yaml(path: Path) -> dict[str, Any]:
+    """One camera's ``sensor.yaml`` as ``{K (3,3), D (n,), model, size (w,h), T_BS (4,4)}``."""
+    data = load_yaml(path, _WHAT, "T_BS")
+    sensor_type = data.get("sensor_type", "camera")
+    if sensor_type != "camera":
+        raise CalibrationError(f"expected 'camera', got {sensor_type!r}", path, "sensor_type")
+    camera_model = data.get("camera_model", "pinhole")
+    if camera_model != "pinhole":
+        raise CalibrationError(f"expected 'pinhole', got {camera_model!r}", path, "camera_model")
+    T_BS = require(data, "T_BS", path)
+    if isinstance(T_BS, dict):
+        rows = require(T_BS, "rows", path, "T_BS.rows")
+        cols = require(T_BS, "cols", path, "T_BS.cols")
+        if (rows, cols) != (4, 4):
+            raise CalibrationError(f"expected rows 4, cols 4, got {rows}x{cols}", path, "T_BS")
+        T_BS = require(T_BS, "data", path, "T_BS.data")
+    M = check_transform(as_float_array(T_BS, path, "T_BS", 16).reshape(4, 4), path, "T_BS")
+    model_name = require(data, "distortion_model", path)
+    if not isinstance(model_name, str) or model_name not in _MODELS:
+        raise CalibrationError(
+            f"unknown distortion model {model_name!r}, expected one of {', '.join(_MODELS)}",
+            path,
+            "distortion_model",
+        )
+    fu, fv, cu, cv = as_float_array(require(data, "intrinsics", path), path, "intrinsics", 4)
+    D = as_float_array(
+        require(data, "distortion_coefficients", path), path, "distortion_coefficients"
+    )
+    return {
+        "K": intrinsic_matrix(fu, fv, cu, cv),
+        "D": D,
+        "model": _MODELS[model_name],
+        "size": image_size_from(require(data, "resolution", path), path, "resolution"),
+        "T_BS": M,
+    }
+
+
+def read_euroc(path: str | Path) -> StereoCalibration:
+    """Read the cam0/cam1 stereo calibration of a EuRoC sequence.
+
+    Args:
+        path: a sequence folder containing ``mav0``, the ``mav0`` folder itself, or one of its
+            ``camX/sensor.yaml`` files.
+    """
+    mav0 = find_mav0(path)
+    left_path, right_path = mav0 / "cam0" / "sensor.yaml", mav0 / "cam1" / "sensor.yaml"
+    for p in (left_path, right_path):
+        if not p.is_file():
+            raise CalibrationError(
+                f"file does not exist, expected {_WHAT} in the EuRoC folder {Path(path)}",
+                p,
+                "T_BS",
+            )
+    left, right = read_sensor_yaml(left_path), read_sensor_yaml(right_path)
+    if right["model"] != left["model"]:
+        raise CalibrationError(
+            f"expected the distortion model of cam0 ({left['model']}), got {right['model']}",
+            right_path,
+            "distortion_model",
+        )
+    if right["size"] != left["size"]:
+        raise CalibrationError(
+            f"expected the resolution of cam0 {list(left['size'])}, got {list(right['size'])}",
+            right_path,
+            "resolution",
+        )
+    T_right_left = _rigid_inverse(right["T_BS"]) @ left["T_BS"]
+    fields = {
+        "K_left": left["K"],
+        "D_left": left["D"],
+        "K_right": right["K"],
+        "D_right": right["D"],
+        "R_right_left": T_right_left[:3, :3],
+        "T_right_left": T_right_left[:3, 3],
+        "image_size": left["size"],
+        "distortion_model": left["model"],
+    }
+    keys: dict[str, str | tuple[Path, str]] = {
+        "K_left": (left_path, "intrinsics"),
+        "D_left": (left_path, "distortion_coefficients"),
+        "K_right": "intrinsics",
+        "D_right": "distortion_coefficients",
+        "R_right_left": "T_BS",
+        "T_right_left": "T_BS",
+    }
+    return build_calibration(fields, right_path, f"{mav0} (EuRoC cam0,cam1)", keys)

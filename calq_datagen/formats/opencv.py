@@ -1,0 +1,275 @@
+"""OpenCV FileStorage YAML stereo calibration (``%YAML:1.0``, ``!!opencv-matrix``).
+
+Either one file with ``M1 D1 M2 D2 R T``, or the split that OpenCV's ``stereo_calib`` sample
+writes::
+
+    <folder>/
+      intrinsics.yml   M1 D1 M2 D2           (3x3, 1xn, 3x3, 1xn)
+      extrinsics.yml   R T [R1 R2 P1 P2 Q ...] (3x3 or a 3x1 Rodrigues vector, 3x1)
+
+``R, T`` are already ``x_right = R @ x_left + T`` (``stereoCalibrate``). ``T`` is in the unit
+of the calibration target's square size, which the file does not record; calq takes it as
+metres. ``D`` may have 4, 5, 8, 12 or 14 coefficients (rational / thin-prism / tilted models).
+An optional ``distortion_model`` string key (``radtan``/``plumb_bob`` or
+``equidistant``/``fisheye``) selects the model, default radial-tangential. The image size comes
+from ``image_width`` + ``image_height``, or ``imageSize``/``image_size``/``size`` (``[w, h]``),
+else from the ``image_size`` argument; without either it is an error, not a guess. The files are
+parsed as YAML (PyYAML) so that every error names the file, the key and the line.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+
+from calq_datagen.calibration import StereoCalibration
+from calq_datagen.errors import CalibrationError
+from calq_datagen.formats._common import (
+    as_float_array,
+    build_calibration,
+    check_rotation,
+    image_size_from,
+    load_yaml,
+)
+
+_WHAT = "an OpenCV FileStorage YAML stereo calibration"
+_INTRINSICS = ("intrinsics.yml", "intrinsics.yaml")
+_EXTRINSICS = ("extrinsics.yml", "extrinsics.yaml")
+_MODELS = {
+    "radtan": "radtan",
+    "radial-tangential": "radtan",
+    "plumb_bob": "radtan",
+    "equidistant": "equidistant",
+    "fisheye": "equidistant",
+}
+_SPECIAL = re.compile(r"^[-+]?\.(nan|inf)$", re.IGNORECASE)
+
+
+class _OpenCVMatrix(dict):
+    """The mapping of a ``!!opencv-matrix`` node (rows, cols, dt, data)."""
+
+
+class _OpenCVLoader(yaml.SafeLoader):
+    """SafeLoader that understands OpenCV's ``!!opencv-matrix`` tag."""
+
+
+def _construct_matrix(loader: yaml.SafeLoader, node: yaml.MappingNode) -> _OpenCVMatrix:
+    return _OpenCVMatrix(loader.construct_mapping(node, deep=True))
+
+
+_OpenCVLoader.add_constructor("tag:yaml.org,2002:opencv-matrix", _construct_matrix)
+
+
+def _special_floats(values: list[Any]) -> list[Any]:
+    # OpenCV writes NaN/inf as ``.Nan`` / ``.Inf``, which YAML 1.1 reads as strings.
+    return [
+        float(v.replace(".", "", 1)) if isinstance(v, str) and _SPECIAL.match(v) else v
+        for v in values
+    ]
+
+
+def _matrix(value: Any, path: Path, key: str) -> np.ndarray:
+    """A ``!!opencv-matrix`` (or a plain list, as a row) as a float64 (rows, cols) array."""
+    if isinstance(value, _OpenCVMatrix):
+        for field in ("rows", "cols", "data"):
+            if field not in value:
+                raise CalibrationError(f"opencv-matrix without '{field}'", path, key)
+        rows, cols = value["rows"], value["cols"]
+        if not (isinstance(rows, int) and isinstance(cols, int) and rows > 0 and cols > 0):
+            raise CalibrationError(
+                f"expected positive integer rows and cols, got {rows!r}, {cols!r}", path, key
+            )
+        dt = str(value.get("dt", "d"))
+        if dt not in ("d", "f", "i", "u", "s", "w", "c"):
+            raise CalibrationError(f"expected a one-channel dt such as 'd', got {dt!r}", path, key)
+        data = value["data"]
+        if not isinstance(data, list):
+            raise CalibrationError(f"expected data as a list of numbers, got {data!r}", path, key)
+        arr = as_float_array(_special_floats(data), path, key)
+        if arr.size != rows * cols:
+            raise CalibrationError(
+                f"expected rows*cols = {rows * cols} numbers in data, got {arr.size}", path, key
+            )
+        return arr.reshape(rows, cols)
+    if isinstance(value, list):
+        return as_float_array(_special_floats(value), path, key).reshape(1, -1)
+    raise CalibrationError(f"expected an opencv-matrix or a list, got {value!r}", path, key)
+
+
+def _shaped(M: np.ndarray, shapes: Sequence[tuple[int, int]], path: Path, key: str) -> np.ndarray:
+    if M.shape not in shapes:
+        wanted = " or ".join(f"{r}x{c}" for r, c in shapes)
+        raise CalibrationError(
+            f"expected a {wanted} matrix, got {M.shape[0]}x{M.shape[1]}", path, key
+        )
+    return M
+
+
+def _vector(M: np.ndarray, path: Path, key: str) -> np.ndarray:
+    if min(M.shape) != 1:
+        raise CalibrationError(
+            f"expected a 1xn or nx1 vector, got {M.shape[0]}x{M.shape[1]}", path, key
+        )
+    return M.reshape(-1)
+
+
+def opencv_files(path: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The files of an OpenCV stereo calibration: one file, a folder, or two paths.
+
+    A folder must hold ``intrinsics.yml`` + ``extrinsics.yml`` (or ``.yaml``) or exactly one
+    ``.yml``/``.yaml`` file. A lone ``intrinsics.yml`` brings its ``extrinsics.yml`` sibling.
+    """
+    if isinstance(path, list | tuple):
+        if len(path) != 2:
+            raise CalibrationError(
+                f"expected two paths (intrinsics, extrinsics), got {len(path)}", None, "path"
+            )
+        return [Path(p) for p in path]
+    path = Path(path)
+    if path.is_dir():
+        intr = [path / n for n in _INTRINSICS if (path / n).is_file()]
+        extr = [path / n for n in _EXTRINSICS if (path / n).is_file()]
+        if intr or extr:
+            if not (intr and extr):
+                missing = "extrinsics.yml" if intr else "intrinsics.yml"
+                raise CalibrationError(
+                    f"file does not exist, expected {missing} next to {(intr or extr)[0].name}",
+                    path / missing,
+                    "R" if missing.startswith("extr") else "M1",
+                )
+            return [intr[0], extr[0]]
+        ymls = sorted(p for p in path.iterdir() if p.suffix in (".yml", ".yaml") and p.is_file())
+        if len(ymls) != 1:
+            raise CalibrationError(
+                f"expected intrinsics.yml + extrinsics.yml or one .yml file, found {len(ymls)}",
+                path,
+            )
+        return ymls
+    if path.name in _INTRINSICS:
+        sibling = [path.with_name(n) for n in _EXTRINSICS if path.with_name(n).is_file()]
+        if sibling:
+            return [path, sibling[0]]
+    if path.name in _EXTRINSICS:
+        sibling = [path.with_name(n) for n in _INTRINSICS if path.with_name(n).is_file()]
+        if sibling:
+            return [sibling[0], path]
+    return [path]
+
+
+def read_opencv(
+    path: str | Path | Sequence[str | Path],
+    image_size: tuple[int, int] | None = None,
+) -> StereoCalibration:
+    """Read an OpenCV FileStorage stereo calibration.
+
+    Args:
+        path: one YAML file, a folder, or ``(intrinsics.yml, extrinsics.yml)``.
+        image_size: ``(width, height)`` in pixels when the files do not record it; when they
+            do, it must agree.
+    """
+    files = opencv_files(path)
+    docs = [
+        (p, load_yaml(p, _WHAT, "R" if p.name in _EXTRINSICS else "M1", loader=_OpenCVLoader))
+        for p in files
+    ]
+    home = {k: files[0] for k in ("M1", "D1", "M2", "D2")}
+    home.update({k: files[-1] for k in ("R", "T")})
+
+    def find(*names: str) -> tuple[Path, str, Any] | None:
+        for name in names:
+            for p, doc in docs:
+                if name in doc and doc[name] is not None:
+                    return p, name, doc[name]
+        return None
+
+    def get(name: str, alias: str | None = None) -> tuple[Path, str, np.ndarray]:
+        hit = find(name, *(alias,) if alias else ())
+        if hit is None:
+            raise CalibrationError("missing key", home[name], name)
+        p, key, value = hit
+        return p, key, _matrix(value, p, key)
+
+    where: dict[str, tuple[Path, str]] = {}
+    values: dict[str, np.ndarray] = {}
+    for field, name, alias in (
+        ("K_left", "M1", "K1"),
+        ("K_right", "M2", "K2"),
+        ("D_left", "D1", None),
+        ("D_right", "D2", None),
+        ("R_right_left", "R", None),
+        ("T_right_left", "T", None),
+    ):
+        p, key, M = get(name, alias)
+        where[field] = (p, key)
+        if field.startswith("K"):
+            M = _shaped(M, [(3, 3)], p, key)
+        elif field.startswith("D"):
+            M = _vector(M, p, key)
+        elif field == "R_right_left":
+            M = _shaped(M, [(3, 3), (3, 1), (1, 3)], p, key)
+            M = cv2.Rodrigues(M.reshape(3, 1))[0] if M.size == 3 else M
+            M = check_rotation(M, p, key)
+        else:
+            M = _vector(_shaped(M, [(3, 1), (1, 3)], p, key), p, key)
+        values[field] = M
+
+    model = "radtan"
+    hit = find("distortion_model")
+    if hit is not None:
+        p, key, name = hit
+        if not isinstance(name, str) or name not in _MODELS:
+            raise CalibrationError(
+                f"unknown distortion model {name!r}, expected one of {', '.join(_MODELS)}",
+                p,
+                key,
+            )
+        model = _MODELS[name]
+
+    size = _file_image_size(find)
+    if size is not None and image_size is not None and tuple(image_size) != size[1]:
+        raise CalibrationError(
+            f"the file records image size {size[1][0]}x{size[1][1]}, but "
+            f"{image_size[0]}x{image_size[1]} was given",
+            size[0],
+            size[2],
+        )
+    if size is None and image_size is None:
+        raise CalibrationError(
+            "missing image size: the file has no image_width/image_height or imageSize; "
+            "pass image_size (CLI: --image-size WxH)",
+            files[0],
+            "image_size",
+        )
+    final_size = size[1] if size is not None else (int(image_size[0]), int(image_size[1]))
+    label = ", ".join(str(p) for p in files)
+    fields = {**values, "image_size": final_size, "distortion_model": model}
+    return build_calibration(fields, files[0], f"{label} (OpenCV FileStorage)", where)
+
+
+_Finder = Callable[..., "tuple[Path, str, Any] | None"]
+
+
+def _file_image_size(find: _Finder) -> tuple[Path, tuple[int, int], str] | None:
+    """``(file, (w, h), key)`` of an image size recorded in the files, or None."""
+    width, height = find("image_width"), find("image_height")
+    if width is not None or height is not None:
+        if width is None or height is None:
+            p, key, _ = width or height
+            other = "image_height" if key == "image_width" else "image_width"
+            raise CalibrationError(f"expected {other} next to {key}", p, other)
+        p, _, w = width
+        _, _, h = height
+        return p, image_size_from([w, h], p, "image_width"), "image_width"
+    hit = find("imageSize", "image_size", "size")
+    if hit is None:
+        return None
+    p, key, value = hit
+    if isinstance(value, _OpenCVMatrix):
+        value = _matrix(value, p, key).reshape(-1).tolist()
+    return p, image_size_from(value, p, key), key

@@ -1,0 +1,218 @@
+"""``calq-train``: fit, eval, check and export CalQNet. Each verb loads, calls one library
+function and reports; user errors are one line on stderr and exit code 2 (``run_cli``)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import click
+
+from calq_datagen.errors import ConfigError, run_cli
+from calq_train import __doc__ as _pkg_doc
+
+
+class _Size(click.ParamType):
+    """``WxH`` in pixels -> ``(w, h)``."""
+
+    name = "WxH"
+
+    def convert(self, value, param, ctx):  # type: ignore[override]
+        from calq_train.train import parse_size
+
+        if isinstance(value, tuple):
+            return value
+        try:
+            return parse_size(value, "--input-size")
+        except ConfigError as exc:
+            self.fail(str(exc).split(": ", 1)[-1], param, ctx)
+
+
+_PATH = click.Path(path_type=Path)
+_DEVICE = click.Choice(["auto", "cpu", "cuda"])
+
+
+@click.group(name="calq-train", help=_pkg_doc)
+@click.version_option(package_name="calq", prog_name="calq-train")
+def cli() -> None:
+    pass
+
+
+@cli.command()
+@click.option("--shards", required=True, type=_PATH, help="Dataset folder (manifest.json).")
+@click.option("--config", "config_path", type=_PATH, help="Training config YAML.")
+@click.option("--epochs", type=int, help="Epochs to train (default 60).")
+@click.option("--batch-size", type=int, help="Samples per step and process (default 16).")
+@click.option("--lr", type=float, help="Adam learning rate (default 1e-4).")
+@click.option("--input-size", type=_Size(), help="Network input WxH (default: the shards').")
+@click.option("--workers", type=int, help="DataLoader worker processes (default 2).")
+@click.option("--device", type=_DEVICE, help="auto (CUDA when available), cpu or cuda.")
+@click.option("--out", type=_PATH, help="Run folder (default runs/<shards folder name>).")
+@click.option("--resume", is_flag=True, help="Continue from RUN_DIR/last.pt.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def fit(
+    shards,
+    config_path,
+    epochs,
+    batch_size,
+    lr,
+    input_size,
+    workers,
+    device,
+    out,
+    resume,
+    no_progress,
+) -> None:
+    """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
+    from calq_train.train import fit as fit_run
+    from calq_train.train import load_config, resume_config
+
+    out = out or Path("runs") / Path(shards).resolve().name
+    overrides = {
+        "epochs": epochs,
+        "batch_size": batch_size,
+        "lr": lr,
+        "input_size": input_size,
+        "workers": workers,
+        "device": device,
+    }
+    if resume and (Path(out) / "last.pt").is_file():
+        base = resume_config(out)
+        if config_path is not None:
+            base = load_config(config_path)
+        config = base.replace(**overrides)
+    else:
+        config = load_config(config_path, overrides)
+    result = fit_run(shards, out, config, resume=resume, progress=not no_progress, log=click.echo)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    click.echo(
+        f"best epoch {result.best_epoch}: test loss {result.best_test_loss:.4f}, "
+        f"sigma {result.best_sigma:.4f} -> {Path(out) / 'best.pt'}"
+    )
+
+
+@cli.command(name="eval")
+@click.option("--checkpoint", required=True, type=_PATH, help="A checkpoint of fit.")
+@click.option("--shards", required=True, type=_PATH, help="Dataset folder (manifest.json).")
+@click.option(
+    "--split",
+    type=click.Choice(["test", "seen", "train"]),
+    default="test",
+    show_default=True,
+    help="test: new scenes; seen: training frames, new disturbances.",
+)
+@click.option("--out", required=True, type=_PATH, help="Folder for metrics.json and scatter.png.")
+@click.option(
+    "--works-below",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Ground truth 'still works': true WODE at most this.",
+)
+@click.option("--batch-size", type=int, default=64, show_default=True)
+@click.option("--workers", type=int, default=2, show_default=True)
+@click.option("--device", type=_DEVICE, default="auto", show_default=True)
+def eval_cmd(checkpoint, shards, split, out, works_below, batch_size, workers, device) -> None:
+    """Evaluate a checkpoint on a split; a test evaluation stores sigma in the checkpoint."""
+    from calq_train.evaluate import evaluate
+
+    if batch_size < 1 or workers < 0:
+        raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
+    r = evaluate(
+        checkpoint,
+        shards,
+        out,
+        split,
+        works_below=works_below,
+        batch_size=batch_size,
+        workers=workers,
+        device=device,
+    )
+    m, d = r.metrics, r.metrics["decision"]
+    click.echo(
+        f"{split} ({m['scene']} scenes): n {m['n']}, sigma {m['sigma']:.4f}, "
+        f"mae {m['mae']:.4f}, mse {m['mse']:.4f}, spearman {m['spearman']:.3f}; "
+        f"2-sigma rule: accuracy {d['accuracy']:.3f}, precision {d['precision']:.3f}, "
+        f"recall {d['recall']:.3f} -> {r.metrics_path}"
+    )
+
+
+def _format_check(result, as_json: bool) -> str:
+    if as_json:
+        return json.dumps(result.to_dict(), indent=2)
+    lines = []
+    if len(result.frames) > 1:
+        width = max(len(n) for n, _ in result.frames)
+        lines += [f"{n:<{width}}  wode {w:.4f}" for n, w in result.frames]
+        head = f"median wode {result.median:.4f} over {len(result.frames)} pairs"
+    else:
+        head = f"wode {result.median:.4f}"
+    lines.append(
+        f"{head} (sigma {result.sigma:.4f}, threshold 2 sigma = {result.threshold:.4f}): "
+        f"{result.verdict}"
+    )
+    return "\n".join(lines)
+
+
+@cli.command()
+@click.option("--checkpoint", required=True, type=_PATH, help="A checkpoint with sigma.")
+@click.option(
+    "--calib",
+    type=_PATH,
+    help="The rig's stored calibration (any calq format; default: the trained rig's).",
+)
+@click.option("--left", type=_PATH, help="Raw left image.")
+@click.option("--right", type=_PATH, help="Raw right image.")
+@click.option("--pairs", type=_PATH, help="Folder with left/ and right/ (or a source root).")
+@click.option(
+    "--source",
+    type=click.Choice(["kitti", "euroc", "folder", "synthetic"]),
+    help="Read --pairs as a sequence source of this kind.",
+)
+@click.option("--limit", type=int, help="Use the first N pairs of --pairs only.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+@click.option("--device", type=_DEVICE, default="cpu", show_default=True)
+def check(checkpoint, calib, left, right, pairs, source, limit, as_json, device) -> None:
+    """Verdict (valid / recalibrate) on a raw pair, or on the median over many pairs."""
+    from calq_train.check import check_pair, check_pairs
+
+    single = left is not None or right is not None
+    if single == (pairs is not None) or (single and (left is None or right is None)):
+        raise ConfigError("check: give either --left and --right, or --pairs")
+    if source is not None and pairs is None:
+        raise ConfigError("check: --source needs --pairs")
+    if limit is not None and limit < 1:
+        raise ConfigError(f"--limit: expected a positive integer, got {limit}")
+    cal = None
+    if calib is not None:
+        from calq_datagen.formats import load_calibration
+
+        cal = load_calibration(calib)
+    if single:
+        result = check_pair(checkpoint, left, right, cal, device)
+    else:
+        result = check_pairs(checkpoint, pairs, cal, source, device, limit)
+    click.echo(_format_check(result, as_json))
+
+
+@cli.command()
+@click.option("--checkpoint", required=True, type=_PATH)
+@click.option("--format", "fmt", required=True, type=click.Choice(["torchscript", "onnx"]))
+@click.option("--out", required=True, type=_PATH, help="Output file.")
+def export(checkpoint, fmt, out) -> None:
+    """Export the model (normalisation included) and check it against PyTorch (1e-4)."""
+    from calq_train.export import export_model
+
+    r = export_model(checkpoint, fmt, out)
+    click.echo(f"{r.format} -> {r.path} (max |diff| vs PyTorch {r.max_abs_diff:.2e})")
+
+
+def main(args: list[str] | None = None) -> None:
+    """The ``calq-train`` console script."""
+    run_cli(cli, args)
+
+
+if __name__ == "__main__":
+    main()

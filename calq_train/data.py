@@ -1,0 +1,435 @@
+"""Training data: a torch ``Dataset`` over one split of a calq shard folder, and its loader.
+
+Shards are read through :class:`calq_datagen.shards.ShardReader` only (the one owner of the
+HDF5 schema). The design keeps a GPU fed from two CPU cores:
+
+- The parent never opens a shard while workers exist: the split's index (shard paths and
+  counts) comes from ``manifest.json``; readers open lazily inside each worker (a reader
+  inherited across ``fork`` is dropped and reopened by ``ShardReader`` itself).
+- The dataset is batch-aware (``__getitems__``): a worker fills one whole batch, reading both
+  images of a sample in one call (:meth:`ShardReader.pair`, a direct chunk read when the shard
+  is uncompressed) straight into a shared-memory ``uint8`` tensor, so a batch crosses the
+  process boundary without another copy and without collation.
+- Images stay ``uint8`` (B, H, W, C) through the loader (4x fewer bytes than float); the
+  conversion to float, the (B, C, H, W) view, augmentation and normalisation happen on the
+  device, in the training step (:func:`to_device`), normalisation inside the network.
+
+Per-channel normalisation statistics come from a bounded, evenly spaced sample of the train
+split (:func:`compute_normalisation`) and are stored in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_worker_info
+
+from calq_datagen.errors import ImageError, ShardError
+from calq_datagen.shards import SPLITS, ShardReader, read_manifest
+
+_MAX_OPEN_READERS = 32
+
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One shard of a split: its file, sample count, and first position within the split."""
+
+    path: Path
+    count: int
+    offset: int
+
+
+@dataclass(frozen=True)
+class SplitIndex:
+    """The shards of one split of a dataset folder, from its manifest (no file is opened).
+
+    ``manifest_sha256`` identifies the data exactly (the manifest lists every shard's sha256).
+    """
+
+    root: Path
+    split: str
+    shards: tuple[ShardEntry, ...]
+    manifest_sha256: str
+    config_hash: str
+
+    def __len__(self) -> int:
+        return self.shards[-1].offset + self.shards[-1].count if self.shards else 0
+
+    def locate(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Split positions (n,) int -> (shard number (n,), index within that shard (n,))."""
+        offsets = np.array([s.offset for s in self.shards], dtype=np.int64)
+        k = np.searchsorted(offsets, positions, side="right") - 1
+        return k, positions - offsets[k]
+
+
+def split_index(root: str | Path, split: str) -> SplitIndex:
+    """The :class:`SplitIndex` of ``split`` in the dataset folder ``root``.
+
+    Raises :class:`ShardError` when the folder has no valid manifest (of this schema version),
+    when ``split`` is unknown or empty, or when a listed shard file is missing.
+    """
+    root = Path(root)
+    if split not in SPLITS:
+        raise ShardError(f"unknown split {split!r}, expected one of {', '.join(SPLITS)}")
+    manifest = read_manifest(root)
+    entries: list[ShardEntry] = []
+    offset = 0
+    for e in manifest["shards"]:
+        if e["split"] != split or int(e["count"]) == 0:
+            continue
+        path = root / e["path"]
+        if not path.is_file():
+            raise ShardError(f"{path}: shard listed in {root / 'manifest.json'} not found")
+        entries.append(ShardEntry(path=path, count=int(e["count"]), offset=offset))
+        offset += int(e["count"])
+    if not entries:
+        raise ShardError(f"{root}: split {split!r} has no samples")
+    digest = hashlib.sha256((root / "manifest.json").read_bytes()).hexdigest()
+    return SplitIndex(root, split, tuple(entries), digest, str(manifest["config_hash"]))
+
+
+def read_attrs(index: SplitIndex) -> dict[str, Any]:
+    """Root attributes of the split's first shard (opened and closed here, in the caller)."""
+    with ShardReader(index.shards[0].path) as reader:
+        attrs = dict(reader.attrs)
+        attrs["image_shape"] = list(reader.image_shape)
+    return attrs
+
+
+def to_network_input(img: np.ndarray, input_size: tuple[int, int], channels: int) -> np.ndarray:
+    """One image (H, W, C) or (H, W) uint8 -> (h, w, channels) uint8 for the network.
+
+    ``input_size`` is ``(w, h)``. RGB becomes grayscale when ``channels`` is 1 (OpenCV's
+    ITU-R 601 weights); the resize is area interpolation (an average of the covered pixels,
+    no aliasing when shrinking) and skipped when the size already matches. This is the one
+    transform of training, evaluation and ``check``.
+    """
+    a = img if img.ndim == 3 else img[:, :, None]
+    if a.shape[2] == 3 and channels == 1:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)[:, :, None]
+    elif a.shape[2] != channels:
+        raise ImageError(f"image has {a.shape[2]} channel(s), the network expects {channels}")
+    w, h = input_size
+    if (a.shape[1], a.shape[0]) != (w, h):
+        a = cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
+        if a.ndim == 2:
+            a = a[:, :, None]
+    return a
+
+
+def _uint8_buffer(shape: tuple[int, ...]) -> torch.Tensor:
+    """An uninitialised uint8 tensor; in shared memory when built inside a loader worker."""
+    if get_worker_info() is None:
+        return torch.empty(shape, dtype=torch.uint8)
+    storage = torch.UntypedStorage._new_shared(math.prod(shape))
+    return torch.empty(0, dtype=torch.uint8).set_(storage).view(shape)
+
+
+class ShardDataset(Dataset):
+    """Samples of one split of a shard folder, as uint8 network input.
+
+    Args:
+        root: dataset folder (``manifest.json``, ``<split>/shard-NNNNN.h5``).
+        split: ``"train"``, ``"test"`` or ``"seen"``.
+        input_size: network input ``(w, h)``; ``None`` keeps the shards' output size.
+        channels: 1 (grayscale; RGB shards are converted) or 3; ``None`` keeps the shards'.
+        positions: which samples of the split (positions 0..N-1) form the dataset, in order;
+            ``None``: all of them.
+        max_samples: keep at most this many of them, evenly spaced (``None``: all).
+
+    An item is a dict: ``left``, ``right`` uint8 (h, w, C); ``wode`` float32 (); ``position``
+    int64 () (the sample's position in the split). :meth:`__getitems__` returns the same keys
+    batched, ``left``/``right`` (B, h, w, C); use :func:`collate_batch` as ``collate_fn``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        input_size: tuple[int, int] | None = None,
+        channels: int | None = None,
+        positions: Sequence[int] | np.ndarray | None = None,
+        max_samples: int | None = None,
+    ):
+        self.index = split_index(root, split)
+        self.attrs = read_attrs(self.index)
+        H, W, C = (int(v) for v in self.attrs["image_shape"])
+        self.shard_image_shape = (H, W, C)
+        self.input_size = (W, H) if input_size is None else tuple(int(v) for v in input_size)
+        self.channels = C if channels is None else int(channels)
+        if self.channels not in (1, 3) or (self.channels == 3 and C == 1):
+            raise ShardError(
+                f"{self.index.root}: cannot give {channels} channel(s) from {C}-channel shards"
+            )
+        n = len(self.index)
+        if positions is None:
+            self.positions = np.arange(n, dtype=np.int64)
+        else:
+            self.positions = np.asarray(positions, dtype=np.int64).reshape(-1)
+            if self.positions.size and (self.positions.min() < 0 or self.positions.max() >= n):
+                raise ShardError(f"{self.index.root}: sample positions outside 0..{n - 1}")
+        if max_samples is not None:
+            self.positions = self.positions[spaced_positions(self.positions.size, max_samples)]
+        self._shard_of, self._local = self.index.locate(self.positions)
+        self._readers: OrderedDict[int, tuple[ShardReader, np.ndarray]] = OrderedDict()
+
+    # -- worker-local state ---------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_readers"] = OrderedDict()  # never ship an open handle to a worker
+        return state
+
+    def close(self) -> None:
+        """Close every reader this process opened."""
+        for reader, _ in self._readers.values():
+            reader.close()
+        self._readers.clear()
+
+    def _reader(self, k: int) -> tuple[ShardReader, np.ndarray]:
+        got = self._readers.get(k)
+        if got is not None:
+            self._readers.move_to_end(k)
+            return got
+        reader = ShardReader(self.index.shards[k].path)
+        wode = np.asarray(reader.labels()["wode"], dtype=np.float32)
+        if len(wode) != self.index.shards[k].count:
+            raise ShardError(
+                f"{reader.path}: holds {len(wode)} samples, the manifest says "
+                f"{self.index.shards[k].count}"
+            )
+        self._readers[k] = (reader, wode)
+        while len(self._readers) > _MAX_OPEN_READERS:
+            _, (old, _) = self._readers.popitem(last=False)
+            old.close()
+        return reader, wode
+
+    # -- access ---------------------------------------------------------------------------
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(h, w, C) of the images the dataset yields."""
+        return (self.input_size[1], self.input_size[0], self.channels)
+
+    def needs_transform(self) -> bool:
+        H, W, C = self.shard_image_shape
+        return self.input_size != (W, H) or self.channels != C
+
+    def __len__(self) -> int:
+        return int(self.positions.size)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        batch = self.__getitems__([i])
+        return {k: v[0] for k, v in batch.items()}
+
+    def __getitems__(self, items: Sequence[int]) -> dict[str, torch.Tensor]:
+        """A batch of dataset items: left/right (B, h, w, C) uint8, wode (B,), position (B,)."""
+        items = np.asarray(items, dtype=np.int64).reshape(-1)
+        if items.size and (items.min() < -len(self) or items.max() >= len(self)):
+            raise IndexError(f"dataset index out of range 0..{len(self) - 1}")
+        b = int(items.size)
+        shape = (b, *self.image_shape)
+        left, right = _uint8_buffer(shape), _uint8_buffer(shape)
+        left_np, right_np = left.numpy(), right.numpy()
+        wode = np.empty(b, dtype=np.float32)
+        transform = self.needs_transform()
+        for p, i in enumerate(items):
+            k, j = int(self._shard_of[i]), int(self._local[i])
+            reader, labels = self._reader(k)
+            img_left, img_right = reader.pair(j)
+            if transform:
+                img_left = to_network_input(img_left, self.input_size, self.channels)
+                img_right = to_network_input(img_right, self.input_size, self.channels)
+            left_np[p] = img_left
+            right_np[p] = img_right
+            wode[p] = labels[j]
+        return {
+            "left": left,
+            "right": right,
+            "wode": torch.from_numpy(wode),
+            "position": torch.from_numpy(self.positions[items]),
+        }
+
+    def labels(self) -> np.ndarray:
+        """WODE of every item, (len,) float32 (opens the shards in this process)."""
+        out = np.empty(len(self), dtype=np.float32)
+        for k in np.unique(self._shard_of):
+            sel = self._shard_of == k
+            out[sel] = self._reader(int(k))[1][self._local[sel]]
+        return out
+
+
+def collate_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``collate_fn`` for :class:`ShardDataset`: its ``__getitems__`` already built the batch."""
+    return batch
+
+
+def spaced_positions(n: int, limit: int | None) -> np.ndarray:
+    """``min(n, limit)`` positions spread evenly over ``0..n-1`` (all when ``limit`` is None)."""
+    if limit is None or limit >= n:
+        return np.arange(n, dtype=np.int64)
+    if limit <= 0:
+        raise ShardError(f"sample limit must be positive, got {limit}")
+    return np.unique(np.linspace(0, n - 1, int(limit)).round().astype(np.int64))
+
+
+# -- normalisation --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Per-channel statistics in pixel units (0..255): ``mean`` (C,), ``std`` (C,)."""
+
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": list(self.mean), "std": list(self.std)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Normalisation:
+        return cls(tuple(float(v) for v in d["mean"]), tuple(float(v) for v in d["std"]))
+
+
+def compute_normalisation(
+    dataset: ShardDataset, max_samples: int = 256, batch_size: int = 32
+) -> Normalisation:
+    """Per-channel mean and standard deviation over both images of up to ``max_samples``
+    evenly spaced items of ``dataset`` (read here, in the calling process, then closed)."""
+    picks = spaced_positions(len(dataset), max_samples)
+    c = dataset.channels
+    total = np.zeros(c)
+    total_sq = np.zeros(c)
+    count = 0
+    try:
+        for s in range(0, picks.size, batch_size):
+            batch = dataset.__getitems__(picks[s : s + batch_size].tolist())
+            for key in ("left", "right"):
+                x = batch[key].numpy().reshape(-1, c).astype(np.float64)
+                total += x.sum(axis=0)
+                total_sq += np.square(x).sum(axis=0)
+                count += x.shape[0]
+    finally:
+        dataset.close()
+    mean = total / count
+    std = np.sqrt(np.maximum(total_sq / count - np.square(mean), 0.0))
+    std = np.maximum(std, 1.0)  # a flat channel must not blow up the input
+    return Normalisation(tuple(mean.tolist()), tuple(std.tolist()))
+
+
+# -- loading --------------------------------------------------------------------------------
+
+
+class EpochShuffleSampler(Sampler[int]):
+    """Item order for one process of ``world_size``, reshuffled per epoch from ``seed``.
+
+    With ``shuffle`` the order is ``torch.randperm(n)`` seeded with ``seed + epoch``; process
+    ``rank`` takes every ``world_size``-th item starting at ``rank``. With ``pad`` the order is
+    padded (by wrapping) to a multiple of ``world_size`` so that every process runs the same
+    number of steps, as DDP needs; without it the items are split exactly (evaluation).
+    The order depends on nothing but (seed, epoch, rank, world size), so a resumed run sees
+    the same batches as an uninterrupted one.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        *,
+        shuffle: bool,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        pad: bool = True,
+    ):
+        self.n, self.shuffle, self.seed = int(n), bool(shuffle), int(seed)
+        self.rank, self.world_size, self.pad = int(rank), int(world_size), bool(pad)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def _order(self) -> list[int]:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = list(range(self.n))
+        if self.pad and self.world_size > 1 and self.n % self.world_size:
+            extra = self.world_size - self.n % self.world_size
+            order += (order * (extra // max(self.n, 1) + 1))[:extra]
+        return order[self.rank :: self.world_size]
+
+    def __iter__(self):
+        return iter(self._order())
+
+    def __len__(self) -> int:
+        if self.pad and self.world_size > 1:
+            return math.ceil(self.n / self.world_size)
+        return len(range(self.rank, self.n, self.world_size))
+
+
+def make_loader(
+    source: ShardDataset | str | Path,
+    split: str | None = None,
+    *,
+    batch_size: int,
+    workers: int = 2,
+    shuffle: bool = False,
+    seed: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+    pad: bool = True,
+    pin_memory: bool = False,
+    drop_last: bool = False,
+    prefetch_factor: int = 2,
+) -> DataLoader:
+    """A ``DataLoader`` of whole batches (dicts of tensors, see :class:`ShardDataset`).
+
+    ``source`` is a :class:`ShardDataset`, or a dataset folder whose ``split`` is read at the
+    shards' own size and channels. Workers are persistent; the loader's own generator seeds
+    them, so iterating it never consumes the global torch RNG. Call
+    ``loader.batch_sampler.sampler.set_epoch(e)`` before each epoch to reshuffle.
+    """
+    if isinstance(source, ShardDataset):
+        dataset = source
+    else:
+        if split is None:
+            raise ShardError(f"{source}: make_loader needs a split for a dataset folder")
+        dataset = ShardDataset(source, split)
+    sampler = EpochShuffleSampler(
+        len(dataset), shuffle=shuffle, seed=seed, rank=rank, world_size=world_size, pad=pad
+    )
+    kwargs: dict[str, Any] = {}
+    if workers > 0:
+        kwargs = {"persistent_workers": True, "prefetch_factor": prefetch_factor}
+    return DataLoader(
+        dataset,
+        batch_sampler=BatchSampler(sampler, batch_size=batch_size, drop_last=drop_last),
+        num_workers=workers,
+        collate_fn=collate_batch,
+        pin_memory=pin_memory,
+        generator=torch.Generator().manual_seed(seed),
+        **kwargs,
+    )
+
+
+def to_device(
+    batch: dict[str, torch.Tensor], device: torch.device, channels_last: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A loader batch on ``device``: left, right float32 (B, C, h, w) in pixel units 0..255
+    (channels-last memory, as stored, unless ``channels_last`` is False), wode (B,) float32."""
+    out = []
+    for key in ("left", "right"):
+        x = batch[key].to(device, non_blocking=True).permute(0, 3, 1, 2).float()
+        out.append(x if channels_last else x.contiguous())
+    y = batch["wode"].to(device, non_blocking=True).float()
+    return out[0], out[1], y

@@ -1,0 +1,24 @@
+# `make train`: a short CPU run of CalQNet on data/shards/$(SEQ) (the synthetic default: 384
+# train / 96 test pairs at 696x256), shrunk to a quarter of KITTI's raw size so that fitting
+# and evaluation finish within 10 minutes on two CPU cores. For the real thing use the shards'
+# size (input_size: null), more epochs and a GPU (see the README).
+epochs: 8
+batch_size: 16
+lr: 3.0e-4                  # 3x the method's 1e-4: few epochs to get somewhere
+lr_step_epochs: 20          # halved every 20 epochs (the method)
+lr_gamma: 0.5
+dropout: 0.5
+input_size: [348, 128]      # (w, h); area-downscaled from the shards in the loader
+grayscale: false
+seed: 0
+workers: 2
+device: auto
+norm_samples: 256
+max_train_samples: null     # e.g. 2000 to cap an epoch on a large dataset
+max_test_samples: 512
+eval_batch_size: 32
+augment:
+  enabled: true
+  brightness: 20.0          # grey levels, uniform +-
+  contrast: 0.2             # factor 1 +- 0.2 about the image mean
+  noise_std: 2.0            # grey levels

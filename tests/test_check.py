@@ -1,0 +1,96 @@
+"""``check``: live KITTI raw pairs prepared exactly like the generator's samples, verdicts."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT
+from test_train_support import kitti_run
+
+from calq_datagen.errors import CheckpointError, ImageError, SourceError
+from calq_datagen.formats import load_calibration
+from calq_datagen.images import read_image
+from calq_datagen.sample import make_sample
+from calq_train.check import Predictor, check_pair, check_pairs, folder_pairs
+from calq_train.evaluate import verdict
+from calq_train.train import update_checkpoint
+
+FRAMES = [f"00000000{n:02d}.png" for n in range(5, 10)]
+
+
+def _raw(name: str) -> tuple:
+    return (
+        KITTI_EXTRACT / "image_02" / "data" / name,
+        KITTI_EXTRACT / "image_03" / "data" / name,
+    )
+
+
+@pytest.fixture(scope="module")
+def run(shared_data, tmp_path_factory):
+    return kitti_run(tmp_path_factory)
+
+
+def test_predictor_takes_the_settings_of_the_shards(run):
+    p = Predictor.load(run / "best.pt")
+    assert p.output_size == (348, 128) and p.alpha == 0.0 and p.method == "fast"
+    assert p.calibration == load_calibration(KITTI_CALIB)
+    assert p.shard_channels == 3 and p.model.spec.input_size == (348, 128)
+    assert p.sigma > 0 and p.threshold == pytest.approx(2 * p.sigma)
+
+
+def test_live_pair_is_prepared_like_a_zero_disturbance_sample(run):
+    p = Predictor.load(run / "best.pt")
+    calib = load_calibration(KITTI_CALIB)
+    left, right = (read_image(f) for f in _raw(FRAMES[0]))
+    x_l, x_r = p.prepare(left, right, calib)
+    sample = make_sample(left, right, calib, np.zeros(6), 0.05, output_size=(348, 128))
+    np.testing.assert_array_equal(x_l, sample.left)
+    np.testing.assert_array_equal(x_r, sample.right)
+
+
+def test_check_one_pair(run):
+    result = check_pair(run / "best.pt", *_raw(FRAMES[0]), load_calibration(KITTI_CALIB))
+    assert len(result.frames) == 1
+    (name, wode), sigma = result.frames[0], result.sigma
+    assert name == FRAMES[0] and np.isfinite(wode)
+    assert (
+        result.verdict == verdict(wode, sigma) == ("valid" if wode < 2 * sigma else "recalibrate")
+    )
+    default = check_pair(run / "best.pt", *_raw(FRAMES[0]))  # the trained rig's calibration
+    assert default.median == pytest.approx(wode, abs=1e-6)
+
+
+def test_check_a_folder_and_a_source(run, tmp_path):
+    for side, cam in (("left", "image_02"), ("right", "image_03")):
+        (tmp_path / side).mkdir()
+        for name in FRAMES:
+            shutil.copy(KITTI_EXTRACT / cam / "data" / name, tmp_path / side / name)
+    folder = check_pairs(run / "best.pt", tmp_path)
+    values = np.array([w for _, w in folder.frames])
+    assert len(values) == 5 and folder.median == pytest.approx(float(np.median(values)))
+    assert folder.verdict == verdict(folder.median, folder.sigma)
+    single = check_pair(run / "best.pt", *_raw(FRAMES[2]))
+    assert values[2] == pytest.approx(single.median, abs=1e-6)
+    source = check_pairs(run / "best.pt", KITTI_ROOT, source="kitti", limit=3)
+    assert [n.split("/")[-1] for n, _ in source.frames] == [f[:-4] for f in FRAMES[:3]]
+    np.testing.assert_allclose([w for _, w in source.frames], values[:3], atol=1e-6)
+    assert source.to_dict()["frames"][0]["verdict"] in ("valid", "recalibrate")
+
+
+def test_errors(run, tmp_path):
+    euroc = EUROC_V101 / "mav0" / "cam0" / "data" / "1403715274312143104.png"
+    left, _ = _raw(FRAMES[0])
+    with pytest.raises(ImageError, match=r"1403715274312143104.png: image is 752x480, .* 1392x512"):
+        check_pair(run / "best.pt", left, euroc)
+    with pytest.raises(CheckpointError, match="trained for a rig with 1392x512"):
+        check_pair(run / "best.pt", left, left, load_calibration(EUROC_V101))
+    (tmp_path / "left").mkdir()
+    with pytest.raises(SourceError, match="right/ missing"):
+        folder_pairs(tmp_path)
+    no_sigma = tmp_path / "no_sigma.pt"
+    shutil.copy(run / "best.pt", no_sigma)
+    update_checkpoint(no_sigma, sigma=None)
+    with pytest.raises(CheckpointError, match="no decision sigma"):
+        Predictor.load(no_sigma)

@@ -1,0 +1,202 @@
+"""``calq-datagen wode`` and ``calq-datagen rectify``: outputs and one-line errors (exit 2)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
+
+import calq_datagen.cli.geometry  # noqa: F401  (registers the verbs on cli)
+from calq_datagen.cli import cli
+from calq_datagen.disturbance import apply_disturbance
+from calq_datagen.errors import run_cli
+from calq_datagen.formats import load_calibration
+from calq_datagen.images import read_image
+from calq_datagen.rectify import rectify_pair
+from calq_datagen.wode import wode_label
+
+pytestmark = pytest.mark.usefixtures("shared_data")
+
+LEFT = KITTI_EXTRACT / "image_02" / "data" / "0000000006.png"
+RIGHT = KITTI_EXTRACT / "image_03" / "data" / "0000000006.png"
+D = "0.01,-0.02,0.03,-0.01,0.02,-0.03"
+
+
+def _run(args: list[str], capsys) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        run_cli(cli, args)
+    out, err = capsys.readouterr()
+    return int(exc.value.code or 0), out, err
+
+
+def _assert_one_line_error(code: int, err: str, *needles: str) -> None:
+    assert code == 2, err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert "error:" in lines[0] and "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, err)
+
+
+# -- wode -------------------------------------------------------------------------------------
+
+
+def test_wode_json_threshold_only(capsys):
+    code, out, err = _run(
+        ["wode", "--calib", str(KITTI_CALIB), "--d-thr", "0.05", "--json"], capsys
+    )
+    assert code == 0 and err == ""
+    obj = json.loads(out)
+    assert set(obj) == {"delta_thr", "weights_thr"}
+    label = wode_label(load_calibration(KITTI_CALIB), np.zeros(6), 0.05)
+    assert obj["delta_thr"] == label.delta_thr
+    assert obj["weights_thr"] == label.weights_thr.tolist()
+    assert obj["delta_thr"] == pytest.approx(0.026480370873567118, rel=1e-9)
+
+
+def test_wode_json_with_a_disturbance(capsys):
+    args = ["wode", "--calib", str(KITTI_CALIB), "--d-thr", "0.05", "--disturbance", D, "--json"]
+    code, out, _ = _run(args, capsys)
+    assert code == 0
+    obj = json.loads(out)
+    assert set(obj) == {"delta_thr", "weights_thr", "delta", "wode", "weights"}
+    d = np.array([float(v) for v in D.split(",")])
+    label = wode_label(load_calibration(KITTI_CALIB), d, 0.05)
+    assert obj["wode"] == label.wode and obj["delta"] == label.delta
+    assert obj["weights"] == label.weights.tolist()
+    assert obj["wode"] == pytest.approx(0.23788535668280303, rel=1e-9)
+
+
+def test_wode_text_and_format_options(capsys):
+    args = ["wode", "--calib", str(EUROC_V101), "--format", "euroc", "--d-thr", "0.025"]
+    code, out, _ = _run([*args, "--disturbance", "0,0,0,0.025,0,0"], capsys)
+    assert code == 0
+    lines = out.splitlines()
+    assert lines[0].startswith("delta_thr: ")
+    assert lines[1].startswith("weights_thr: x=") and lines[1].endswith(" rad")
+    assert [ln.split(":")[0] for ln in lines] == [
+        "delta_thr",
+        "weights_thr",
+        "delta",
+        "wode",
+        "weights",
+    ]
+    code, out, _ = _run(
+        [
+            "wode",
+            "--calib",
+            str(KITTI_CALIB),
+            "--rectified",
+            "--cameras",
+            "02,03",
+            "--d-thr",
+            "0.05",
+        ],
+        capsys,
+    )
+    assert code == 0 and out.startswith("delta_thr: ")
+
+
+@pytest.mark.parametrize("bad", ["0", "-0.05", "abc"])
+def test_wode_rejects_non_positive_d_thr(bad, capsys):
+    code, _, err = _run(["wode", "--calib", str(KITTI_CALIB), "--d-thr", bad], capsys)
+    _assert_one_line_error(code, err, "--d-thr")
+
+
+@pytest.mark.parametrize("bad", ["1,2,3", "a,b,c,d,e,f", "1,2,3,4,5,6,7", "0,0,0,0,0,nan"])
+def test_wode_rejects_bad_disturbance_text(bad, capsys):
+    args = ["wode", "--calib", str(KITTI_CALIB), "--d-thr", "0.05", "--disturbance", bad]
+    code, _, err = _run(args, capsys)
+    _assert_one_line_error(code, err, "--disturbance", "6 comma-separated numbers")
+
+
+def test_wode_missing_calibration(tmp_path, capsys):
+    code, _, err = _run(["wode", "--calib", str(tmp_path / "nope.txt"), "--d-thr", "0.05"], capsys)
+    _assert_one_line_error(code, err, "nope.txt")
+
+
+# -- rectify ----------------------------------------------------------------------------------
+
+
+def _rectify_args(out: Path, *extra: str) -> list[str]:
+    return [
+        "rectify",
+        "--calib",
+        str(KITTI_CALIB),
+        "--left",
+        str(LEFT),
+        "--right",
+        str(RIGHT),
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+
+def test_rectify_writes_the_sample_pair_and_record(tmp_path, capsys):
+    out = tmp_path / "r"
+    args = _rectify_args(out, "--disturbance", D, "--d-thr", "0.05", "--output-size", "348x128")
+    code, stdout, err = _run([*args, "--json"], capsys)
+    assert code == 0 and err == ""
+    assert sorted(p.name for p in out.iterdir()) == ["left.png", "rectify.json", "right.png"]
+    record = json.loads((out / "rectify.json").read_text())
+    assert json.loads(stdout) == record
+    d = np.array([float(v) for v in D.split(",")])
+    calib = load_calibration(KITTI_CALIB)
+    pair = rectify_pair(
+        read_image(LEFT), read_image(RIGHT), apply_disturbance(calib, d), (348, 128)
+    )
+    label = wode_label(calib, d, 0.05)
+    assert record["crop"] == list(pair.crop)
+    assert record["disturbance"] == d.tolist()
+    assert record["delta"] == label.delta and record["wode"] == label.wode
+    assert record["output_size"] == [348, 128]
+    np.testing.assert_array_equal(read_image(out / "left.png"), pair.left)
+    np.testing.assert_array_equal(read_image(out / "right.png"), pair.right)
+
+
+def test_rectify_defaults_no_disturbance_no_label(tmp_path, capsys):
+    out = tmp_path / "plain"
+    code, stdout, _ = _run(_rectify_args(out, "--method", "reference"), capsys)
+    assert code == 0 and "crop:" in stdout
+    record = json.loads((out / "rectify.json").read_text())
+    assert record["disturbance"] == [0.0] * 6 and record["delta"] == 0.0
+    assert "wode" not in record
+    assert read_image(out / "left.png").shape == (512, 1392, 3)
+
+
+def test_rectify_wrong_size_image(tmp_path, capsys):
+    small = tmp_path / "small.png"
+    from calq_datagen.images import write_image
+
+    write_image(small, read_image(LEFT)[:, :1000])
+    args = _rectify_args(tmp_path / "o")
+    args[args.index("--left") + 1] = str(small)
+    code, _, err = _run(args, capsys)
+    _assert_one_line_error(code, err, "small.png", "1392x512", "1000x512")
+    assert not (tmp_path / "o" / "left.png").exists()
+
+
+def test_rectify_unreadable_image(tmp_path, capsys):
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"not a png at all")
+    args = _rectify_args(tmp_path / "o")
+    args[args.index("--right") + 1] = str(junk)
+    code, _, err = _run(args, capsys)
+    _assert_one_line_error(code, err, "junk.png")
+    args[args.index("--right") + 1] = str(tmp_path / "missing.png")
+    code, _, err = _run(args, capsys)
+    _assert_one_line_error(code, err, "missing.png")
+
+
+def test_rectify_bad_disturbance_and_d_thr(tmp_path, capsys):
+    code, _, err = _run(_rectify_args(tmp_path / "o", "--disturbance", "1,2"), capsys)
+    _assert_one_line_error(code, err, "--disturbance")
+    code, _, err = _run(_rectify_args(tmp_path / "o", "--d-thr", "0"), capsys)
+    _assert_one_line_error(code, err, "--d-thr")
+    code, _, err = _run(_rectify_args(tmp_path / "o", "--output-size", "10"), capsys)
+    _assert_one_line_error(code, err, "--output-size")
+    assert not (tmp_path / "o").exists()
