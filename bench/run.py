@@ -134,8 +134,12 @@ def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
     per_frame = 16 if quick else 48
     for label, pipeline, root in sequences:
         base = _config(
-            pipeline, root, samples_per_frame=per_frame, seen_samples_per_frame=per_frame,
-            samples_per_shard=per_frame, split={"ratio": 0.6, "seed": 0},
+            pipeline,
+            root,
+            samples_per_frame=per_frame,
+            seen_samples_per_frame=per_frame,
+            samples_per_shard=per_frame,
+            split={"ratio": 0.6, "seed": 0},
         )
         frames = list(open_frames(base).frames)[:n_frames]
         calib = frames[0].calibration
@@ -196,44 +200,55 @@ def _loader_rate(root: Path, workers: int, batch_size: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _compressions() -> list[str]:
+    from calq_datagen.shards import COMPRESSIONS
+
+    try:
+        import hdf5plugin  # noqa: F401
+    except ImportError:
+        return [c for c in COMPRESSIONS if c != "blosc-lz4"]
+    return list(COMPRESSIONS)
+
+
 def bench_reading(quick: bool, tmp: Path) -> dict[str, Any]:
     from calq_datagen.generate import generate, open_frames
-    from calq_datagen.shards import available_compressions, shard_paths
+    from calq_datagen.shards import shard_paths
 
     rows = []
     n_frames = 10
     per_frame = 40 if quick else 100
     base = _config(
-        "synthetic", None, samples_per_frame=per_frame, seen_samples_per_frame=0,
-        output_size=list(SIZES["half"]), samples_per_shard=250, split={"ratio": 1.0, "seed": 0},
+        "synthetic",
+        None,
+        samples_per_frame=per_frame,
+        seen_samples_per_frame=0,
+        output_size=list(SIZES["half"]),
+        samples_per_shard=per_frame,
+        split={"ratio": 0.7, "seed": 0},
     )
     frames = list(open_frames(base).frames)[:n_frames]
-    made = None
-    for comp in available_compressions():
+    for comp in _compressions():
         out = tmp / f"read-{comp}"
-        cfg = base.replace(compression=comp)
-        if made is None:
-            generate(cfg, out, workers=2, progress=False, frames=frames)
-            made = out
-        else:
-            _recompress(made, out, comp)
+        generate(base.replace(compression=comp), out, workers=2, progress=False, frames=frames)
         paths = shard_paths(out, "train")
-        n = sum(1 for _ in paths)
         raw = max(_raw_h5py_rate(paths) for _ in range(2))
-        row = {"compression": comp, "samples": per_frame * n_frames, "shards": n, "raw_sps": raw}
+        n = sum(_count(p) for p in paths)
+        row = {"compression": comp, "samples": n, "shards": len(paths), "raw_sps": raw}
         for w in (0, 1, 2):
             row[f"loader{w}_sps"] = max(_loader_rate(out, w, 32) for _ in range(2))
         row["loader2_vs_raw"] = row["loader2_sps"] / raw
+        row["mb_per_sample"] = sum(p.stat().st_size for p in paths) / n / 1e6
         rows.append(row)
+        shutil.rmtree(out, ignore_errors=True)
         print(f"  reading {comp}: {row}", file=sys.stderr)
     return {"rows": rows, "size": "696x256"}
 
 
-def _recompress(src: Path, dst: Path, compression: str) -> None:
-    """The same samples under another compression (copy through the shard module)."""
-    from calq_datagen.shards import recompress_dataset
+def _count(path: Path) -> int:
+    from calq_datagen.shards import ShardReader
 
-    recompress_dataset(src, dst, compression)
+    with ShardReader(path) as r:
+        return len(r)
 
 
 # -- 3. memory --------------------------------------------------------------------------------
@@ -262,8 +277,7 @@ def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
 def bench_training(quick: bool) -> dict[str, Any]:
     import torch
 
-    from calq_train.model import DEFAULT_INPUT_SIZE
-    from calq_train.train import benchmark_steps
+    from calq_train.train import DEFAULT_INPUT_SIZE, benchmark_steps
 
     rows = []
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -272,8 +286,12 @@ def bench_training(quick: bool) -> dict[str, Any]:
         steps = (3 if quick else 8) if device == "cpu" else 50
         sps = benchmark_steps(DEFAULT_INPUT_SIZE, bs, steps, device)
         rows.append(
-            {"device": device, "input_size": "x".join(map(str, DEFAULT_INPUT_SIZE)),
-             "batch_size": bs, "samples_per_s": sps}
+            {
+                "device": device,
+                "input_size": "x".join(map(str, DEFAULT_INPUT_SIZE)),
+                "batch_size": bs,
+                "samples_per_s": sps,
+            }
         )
         print(f"  training {device}: {rows[-1]}", file=sys.stderr)
     return {"rows": rows}
@@ -286,7 +304,7 @@ def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
     from calq_datagen.crop import largest_common_rect
     from calq_datagen.disturbance import apply_disturbance
     from calq_datagen.rectify import rectification_maps, stereo_rectify, valid_mask
-    from calq_datagen.sources.synthetic import default_calibration, render_pair, SyntheticScene
+    from calq_datagen.sources.synthetic import StereoRenderer, default_calibration
 
     calib = default_calibration()
     d = np.array([0.02, -0.03, 0.04, 0.05, -0.04, 0.03])
@@ -303,11 +321,12 @@ def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
         return (time.perf_counter() - t0) / reps
 
     crop_ms = best_of(crop_once) * 1e3
-    scene = SyntheticScene(seed=0)
+    renderer = StereoRenderer(calib, seed=0)
+    renderer.render_pair(0)  # rays and scene built once, as in a sequence render
 
     def render_once() -> float:
         t0 = time.perf_counter()
-        render_pair(scene, calib, 3)
+        renderer.render_pair(3)
         return time.perf_counter() - t0
 
     render_s = best_of(render_once, 2)
@@ -347,8 +366,9 @@ def _table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]]) -> str:
 
 def render(results: dict[str, Any], command: str) -> str:
     m = results["machine"]
-    g, rd, mem, tr, misc = (results[k] for k in ("generation", "reading", "memory", "training",
-                                                   "misc"))
+    g, rd, mem, tr, misc = (
+        results[k] for k in ("generation", "reading", "memory", "training", "misc")
+    )
     parts = [
         "# calq benchmarks",
         "",
@@ -398,6 +418,7 @@ def render(results: dict[str, Any], command: str) -> str:
                 ("loader1_sps", "loader 1", ".0f"),
                 ("loader2_sps", "loader 2", ".0f"),
                 ("loader2_vs_raw", "loader 2 / raw", ".2f"),
+                ("mb_per_sample", "MB per sample", ".2f"),
             ],
         ),
         "",
