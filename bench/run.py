@@ -118,6 +118,16 @@ def _rate(run: tuple[float, Any]) -> float:
     return run[0]
 
 
+def _split_with_train(frames: list, n_train: int) -> dict[str, Any]:
+    """The first split (ratio 0.6, seed 0, 1, ...) that puts ``n_train`` of ``frames`` in train."""
+    from calq_datagen.sources import split_frames
+
+    for seed in range(1000):
+        if len(split_frames(frames, ratio=0.6, seed=seed)["train"]) == n_train:
+            return {"ratio": 0.6, "seed": seed}
+    raise RuntimeError(f"no split seed gives {n_train} training frames of {len(frames)}")
+
+
 def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
     from calq_datagen.generate import open_frames
 
@@ -127,11 +137,12 @@ def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
         sequences.append(("KITTI 0048 raw", "kitti_0926", KITTI_ROOT))
     sequences.append(("synthetic", "synthetic", None))
     # The method's use: many disturbed samples from each of a few real frames. One shard per
-    # frame and split (train, test, and seen = train frames with fresh disturbances): 8 shards
-    # of 5 frames, so that 2 workers get equal work and each frame's PNGs are decoded once per
-    # shard, as in a pipeline whose shard size is a multiple of its samples per frame.
+    # frame and split (train, test, and seen = train frames with fresh disturbances): 5 frames
+    # split 3 train / 2 test give 8 equal shards, so that 2 workers get equal work, and each
+    # frame's PNGs are decoded once per shard, as in a pipeline whose shard size is a multiple
+    # of its samples per frame.
     n_frames = 5
-    per_frame = 16 if quick else 48
+    per_frame = 16 if quick else 64
     for label, pipeline, root in sequences:
         base = _config(
             pipeline,
@@ -139,9 +150,9 @@ def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
             samples_per_frame=per_frame,
             seen_samples_per_frame=per_frame,
             samples_per_shard=per_frame,
-            split={"ratio": 0.6, "seed": 0},
         )
         frames = list(open_frames(base).frames)[:n_frames]
+        base = base.replace(split=_split_with_train(frames, 3))
         calib = frames[0].calibration
         for size_name, size in SIZES.items():
             cfg = base.replace(output_size=list(size))
@@ -187,16 +198,50 @@ def _raw_h5py_rate(paths: list[Path]) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def _loader_rate(root: Path, workers: int, batch_size: int) -> float:
+def _loader_rate(root: Path, workers: int, batch_size: int, epochs: int = 3) -> float:
+    """Best epoch of ``epochs`` after one untimed epoch (persistent workers started, files
+    open, page cache warm), shuffled as in training."""
     from calq_train.data import make_loader
 
     loader = make_loader(root, "train", batch_size=batch_size, workers=workers, shuffle=True)
-    it = iter(loader)
-    next(it)  # workers started and warm
+    best = 0.0
+    for epoch in range(epochs + 1):
+        loader.batch_sampler.sampler.set_epoch(epoch)
+        n = 0
+        t0 = time.perf_counter()
+        for batch in loader:
+            n += len(batch["wode"])
+        if epoch:
+            best = max(best, n / (time.perf_counter() - t0))
+    return best
+
+
+def _batch_fill_rate(paths: list[Path], shared: bool, batch: int = 32) -> float:
+    """Samples per second of filling batches straight from the files (as a loader worker
+    does) into fresh heap memory, or into fresh shared memory as a worker's batch must be."""
+    import torch
+
+    from calq_datagen.shards import ShardReader
+
+    readers = [ShardReader(p) for p in paths]
+    shape = (batch, *readers[0].image_shape)
+
+    def buffer() -> np.ndarray:
+        if not shared:
+            return torch.empty(shape, dtype=torch.uint8).numpy()
+        storage = torch.UntypedStorage._new_shared(int(np.prod(shape)))
+        return torch.empty(0, dtype=torch.uint8).set_(storage).view(shape).numpy()
+
     n = 0
     t0 = time.perf_counter()
-    for batch in it:
-        n += len(batch["wode"])
+    for r in readers:
+        for start in range(0, len(r) - batch + 1, batch):
+            left, right = buffer(), buffer()
+            for p in range(batch):
+                r.read_pair_into(start + p, left[p], right[p])
+            n += batch
+    for r in readers:
+        r.close()
     return n / (time.perf_counter() - t0)
 
 
@@ -231,12 +276,15 @@ def bench_reading(quick: bool, tmp: Path) -> dict[str, Any]:
         out = tmp / f"read-{comp}"
         generate(base.replace(compression=comp), out, workers=2, progress=False, frames=frames)
         paths = shard_paths(out, "train")
-        raw = max(_raw_h5py_rate(paths) for _ in range(2))
+        raw = max(_raw_h5py_rate(paths) for _ in range(4))
         n = sum(_count(p) for p in paths)
         row = {"compression": comp, "samples": n, "shards": len(paths), "raw_sps": raw}
         for w in (0, 1, 2):
-            row[f"loader{w}_sps"] = max(_loader_rate(out, w, 32) for _ in range(2))
+            row[f"loader{w}_sps"] = _loader_rate(out, w, 32)
         row["loader2_vs_raw"] = row["loader2_sps"] / raw
+        if comp == "none":
+            row["fill_heap_sps"] = max(_batch_fill_rate(paths, False) for _ in range(3))
+            row["fill_shm_sps"] = max(_batch_fill_rate(paths, True) for _ in range(3))
         row["mb_per_sample"] = sum(p.stat().st_size for p in paths) / n / 1e6
         rows.append(row)
         shutil.rmtree(out, ignore_errors=True)
@@ -274,7 +322,7 @@ def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
 # -- 4. training ------------------------------------------------------------------------------
 
 
-def bench_training(quick: bool) -> dict[str, Any]:
+def bench_training(quick: bool, tmp: Path) -> dict[str, Any]:
     import torch
 
     from calq_train.train import DEFAULT_INPUT_SIZE, benchmark_steps
@@ -364,6 +412,35 @@ def _table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]]) -> str:
     return "\n".join(lines)
 
 
+def _reading_profile(rows: list[dict[str, Any]]) -> list[str]:
+    row = next((r for r in rows if "fill_shm_sps" in r), None)
+    if row is None:
+        return []
+    lines = [
+        "Where the time goes (uncompressed, same run): one process filling 32-sample batches "
+        f"straight from the files reaches {row['fill_heap_sps']:.0f} samples/s into heap "
+        f"memory but {row['fill_shm_sps']:.0f} samples/s into fresh shared memory, which is "
+        "how a torch DataLoader worker must hand a batch to the main process (a new shared "
+        "segment per batch; its pages are allocated, zeroed and freed again every batch, about "
+        f"{1e3 / row['fill_shm_sps'] - 1e3 / row['fill_heap_sps']:.2f} ms per "
+        f"{row['mb_per_sample']:.1f} MB sample). The in-process loader (`loader 0`, "
+        f"{row['loader0_sps'] / row['raw_sps']:.0%} of raw h5py) needs no shared memory and "
+        "`preadv`s each image chunk straight into the batch; the worker loaders are bound by "
+        "the shared-memory cost plus the main process's share of the 2 cores.",
+        "",
+    ]
+    if row["loader2_vs_raw"] < 0.8:
+        lines[-2] += (
+            " What would reach 80 % with workers: recycling a pool of shared batch buffers "
+            "between the workers and the main process (a release protocol torch's DataLoader "
+            "does not have), or huge pages for shared memory (this kernel's "
+            "`shmem_enabled` is `never`). With uncompressed shards at the network's input "
+            "size, `--workers 0` is the fastest reader here; workers pay off when the loader "
+            "resizes or decompresses."
+        )
+    return lines
+
+
 def render(results: dict[str, Any], command: str) -> str:
     m = results["machine"]
     g, rd, mem, tr, misc = (
@@ -422,6 +499,7 @@ def render(results: dict[str, Any], command: str) -> str:
             ],
         ),
         "",
+        *_reading_profile(rd["rows"]),
         "## 3. Memory (peak RSS per generator worker)",
         "",
         "Target: flat within 10 % from 1x to 4x the samples.",
@@ -467,34 +545,47 @@ def render(results: dict[str, Any], command: str) -> str:
     return "\n".join(parts) + "\n"
 
 
+SECTIONS: dict[str, Callable[[bool, Path], dict[str, Any]]] = {
+    "generation": bench_generation,
+    "reading": bench_reading,
+    "memory": bench_memory,
+    "training": bench_training,
+    "misc": bench_misc,
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     ap.add_argument("--quick", action="store_true", help="fewer samples (a smoke run)")
+    ap.add_argument(
+        "--only",
+        choices=list(SECTIONS),
+        action="append",
+        help="rerun these sections; the others come from bench/last_results.json",
+    )
     args = ap.parse_args(argv)
     command = "make bench" if not args.quick else "python -m bench.run --quick"
-    results: dict[str, Any] = {
-        "machine": machine(),
-        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-    }
+    last = REPO / "bench" / "last_results.json"
+    results: dict[str, Any] = {}
+    if args.only:
+        results = json.loads(last.read_text()) if last.is_file() else {}
+        command += " (sections " + ", ".join(args.only) + " rerun with --only)"
+    results["machine"] = machine()
+    results["date"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     with tempfile.TemporaryDirectory(prefix="calq-bench-") as tmpdir:
         tmp = Path(tmpdir)
-        print("generation ...", file=sys.stderr)
-        results["generation"] = bench_generation(args.quick, tmp)
-        print("reading ...", file=sys.stderr)
-        results["reading"] = bench_reading(args.quick, tmp)
-        print("memory ...", file=sys.stderr)
-        results["memory"] = bench_memory(args.quick, tmp)
-        print("training ...", file=sys.stderr)
-        results["training"] = bench_training(args.quick)
-        print("misc ...", file=sys.stderr)
-        results["misc"] = bench_misc(args.quick, tmp)
+        for name, bench in SECTIONS.items():
+            if args.only and name not in args.only:
+                continue
+            print(f"{name} ...", file=sys.stderr)
+            results[name] = bench(args.quick, tmp)
     text = render(results, command)
     out = Path(args.out)
     tmp_out = out.with_name(out.name + ".tmp")
     tmp_out.write_text(text)
     os.replace(tmp_out, out)
-    (REPO / "bench" / "last_results.json").write_text(json.dumps(results, indent=1, default=str))
+    last.write_text(json.dumps(results, indent=1, default=str))
     print(text)
     return 0
 

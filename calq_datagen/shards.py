@@ -406,14 +406,16 @@ class ShardReader:
         self._pid: int | None = None
         self._attrs: dict[str, Any] | None = None
         self._len: int | None = None
-        self._raw: bool | None = None
+        self._offsets: dict[str, np.ndarray] | None = None  # byte offset of each raw chunk
+        self._direct: bool | None = None  # whether images can be read without HDF5
+        self._fd: int | None = None
 
     # -- handle ---------------------------------------------------------------------------
 
     def _h5(self) -> h5py.File:
         if self._file is not None and self._pid == os.getpid():
             return self._file
-        self._file = None
+        self._file, self._fd, self._offsets, self._direct = None, None, None, None
         if not self.path.is_file():
             raise ShardError(f"{self.path}: shard not found")
         with contextlib.suppress(ImportError):
@@ -434,10 +436,14 @@ class ShardReader:
         return f
 
     def close(self) -> None:
-        if self._file is not None and self._pid == os.getpid():
-            with contextlib.suppress(Exception):
-                self._file.close()
-        self._file = None
+        if self._pid == os.getpid():
+            if self._file is not None:
+                with contextlib.suppress(Exception):
+                    self._file.close()
+            if self._fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(self._fd)
+        self._file, self._fd, self._offsets, self._direct = None, None, None, None
 
     def __enter__(self) -> ShardReader:
         self._h5()
@@ -500,19 +506,59 @@ class ShardReader:
 
     def pair(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Sample ``i``: ``(left, right)``, each ``(H, W, C)`` uint8."""
+        shape = self.image_shape
+        left, right = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+        self.read_pair_into(i, left, right)
+        return left, right
+
+    def read_pair_into(self, i: int, left: np.ndarray, right: np.ndarray) -> None:
+        """Read sample ``i`` into ``left`` and ``right`` (C-contiguous ``(H, W, C)`` uint8).
+
+        Uncompressed shards store each image as one contiguous chunk: it is read straight from
+        the file into the destination (one ``preadv``, no intermediate buffer, the GIL
+        released); compressed ones are decoded by HDF5 into the destination.
+        """
         j = self._check_index(i)
+        offsets = self._chunk_offsets()
+        if offsets is None:
+            f = self._h5()
+            for name, out in (("left", left), ("right", right)):
+                f[name].read_direct(out, source_sel=np.s_[j])
+            return
+        assert self._fd is not None
+        for name, out in (("left", left), ("right", right)):
+            view = memoryview(out).cast("B")
+            got = os.preadv(self._fd, [view], int(offsets[name][j]))
+            if got != view.nbytes:
+                raise ShardError(f"{self.path}: sample {j} {name} image is truncated")
+
+    def _chunk_offsets(self) -> dict[str, np.ndarray] | None:
+        """File offsets of the one-sample chunks of ``left`` and ``right`` (``None`` when a
+        filter or another chunk layout needs HDF5 to read them)."""
         f = self._h5()
-        left, right = f["left"], f["right"]
-        if self._raw is None:
-            self._raw = left.id.get_create_plist().get_nfilters() == 0
-        if self._raw:
-            shape = left.shape[1:]
-            out = []
-            for d in (left, right):
-                _, buf = d.id.read_direct_chunk((j, 0, 0, 0))
-                out.append(np.frombuffer(buf, dtype=np.uint8).reshape(shape))
-            return out[0], out[1]
-        return left[j], right[j]
+        if self._direct is not None:
+            return self._offsets
+        self._direct = False
+        n, shape = len(self), f["left"].shape[1:]
+        nbytes = int(np.prod(shape))
+        offsets = {}
+        for name in IMAGE_DATASETS:
+            d = f[name]
+            plist = d.id.get_create_plist()
+            if plist.get_nfilters() or d.chunks != (1, *shape) or d.id.get_num_chunks() != n:
+                return None
+            o = np.full(n, -1, dtype=np.int64)
+            for k in range(n):
+                info = d.id.get_chunk_info(k)
+                if info.size != nbytes:
+                    return None
+                o[info.chunk_offset[0]] = info.byte_offset
+            if (o < 0).any():
+                return None
+            offsets[name] = o
+        self._fd = os.open(self.path, os.O_RDONLY)
+        self._offsets, self._direct = offsets, True
+        return offsets
 
     def pairs(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
         """Samples ``start:stop``: ``(left, right)``, each ``(n, H, W, C)`` uint8."""

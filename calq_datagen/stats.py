@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from calq_datagen.atomic import atomic_path
 from calq_datagen.disturbance import DOF_NAMES
 from calq_datagen.errors import ShardError
 from calq_datagen.shards import (
@@ -212,9 +213,8 @@ def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
         ax.legend(loc="upper right", fontsize=7, framealpha=0.6)
     out = Path(png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.stem}.tmp{out.suffix}")
-    fig.savefig(tmp, dpi=80)
-    tmp.replace(out)
+    with atomic_path(out, fsync=False) as tmp:
+        fig.savefig(tmp, dpi=80)
     return out
 
 
@@ -358,7 +358,6 @@ def inspect_sample(
     ax.set_axis_off()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.stem}.tmp{out.suffix}")
-    fig.savefig(tmp, dpi=100)
-    tmp.replace(out)
+    with atomic_path(out, fsync=False) as tmp:
+        fig.savefig(tmp, dpi=100)
     return info

@@ -20,10 +20,12 @@ split (:func:`compute_normalisation`) and are stored in the checkpoint.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import hashlib
 import math
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,11 +128,36 @@ def to_network_input(img: np.ndarray, input_size: tuple[int, int], channels: int
     return a
 
 
+_MADV_POPULATE_WRITE = 23  # Linux >= 5.14
+
+
+@functools.cache
+def _madvise() -> Callable[[int, int, int], int] | None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
 def _uint8_buffer(shape: tuple[int, ...]) -> torch.Tensor:
-    """An uninitialised uint8 tensor; in shared memory when built inside a loader worker."""
+    """An uninitialised uint8 tensor; in shared memory when built inside a loader worker.
+
+    A worker's batch goes to the main process in fresh shared memory (that is how torch's
+    DataLoader passes tensors); it is written straight into it, and its pages are faulted in
+    with one ``madvise(MADV_POPULATE_WRITE)`` instead of one fault per page (where the kernel
+    has it; otherwise the pages fault in as they are written).
+    """
     if get_worker_info() is None:
         return torch.empty(shape, dtype=torch.uint8)
-    storage = torch.UntypedStorage._new_shared(math.prod(shape))
+    n = math.prod(shape)
+    storage = torch.UntypedStorage._new_shared(n)
+    madvise = _madvise()
+    if madvise is not None and n:
+        madvise(storage.data_ptr(), n, _MADV_POPULATE_WRITE)  # a failure changes nothing
     return torch.empty(0, dtype=torch.uint8).set_(storage).view(shape)
 
 
@@ -245,12 +272,12 @@ class ShardDataset(Dataset):
         for p, i in enumerate(items):
             k, j = int(self._shard_of[i]), int(self._local[i])
             reader, labels = self._reader(k)
-            img_left, img_right = reader.pair(j)
             if transform:
-                img_left = to_network_input(img_left, self.input_size, self.channels)
-                img_right = to_network_input(img_right, self.input_size, self.channels)
-            left_np[p] = img_left
-            right_np[p] = img_right
+                img_left, img_right = reader.pair(j)
+                left_np[p] = to_network_input(img_left, self.input_size, self.channels)
+                right_np[p] = to_network_input(img_right, self.input_size, self.channels)
+            else:  # straight from the file into the batch
+                reader.read_pair_into(j, left_np[p], right_np[p])
             wode[p] = labels[j]
         return {
             "left": left,

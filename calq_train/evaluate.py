@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from calq_datagen.atomic import atomic_path, atomic_write_text
 from calq_datagen.errors import CalqError, ConfigError
 from calq_train.data import ShardDataset, make_loader
 from calq_train.train import (
@@ -152,10 +152,11 @@ def plot_scatter(
     ax.set_title(title)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    tmp = p.with_name(f"{p.stem}.tmp-{os.getpid()}{p.suffix}")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, p)
+    try:
+        with atomic_path(p, fsync=False) as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
 
 
 def _json_safe(x: Any) -> Any:
@@ -169,11 +170,8 @@ def _json_safe(x: Any) -> Any:
 
 
 def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
-    """Write ``data`` as JSON (NaN as null) through a temp name and ``os.replace``."""
-    p = Path(path)
-    tmp = p.with_name(f"{p.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(_json_safe(data), indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, p)
+    """Write ``data`` as JSON (NaN as null) atomically."""
+    atomic_write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
 
 
 @dataclass(frozen=True)

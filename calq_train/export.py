@@ -8,8 +8,6 @@ its output on a fixed random pair must match PyTorch's within ``tolerance`` (1e-
 
 from __future__ import annotations
 
-import contextlib
-import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from calq_datagen.atomic import atomic_path
 from calq_datagen.errors import CheckpointError, ConfigError
 from calq_train.model import CalQNet
 from calq_train.train import load_checkpoint, model_from_checkpoint
@@ -40,10 +39,6 @@ def example_inputs(model: CalQNet, batch: int = 2, seed: int = 0) -> tuple[torch
     g = torch.Generator().manual_seed(seed)
     shape = (batch, model.spec.in_channels, h, w)
     return tuple(torch.rand(shape, generator=g) * 255.0 for _ in range(2))
-
-
-def _tmp(path: Path) -> Path:
-    return path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
 
 
 def _export_torchscript(model: CalQNet, inputs: tuple[torch.Tensor, ...], tmp: Path) -> np.ndarray:
@@ -101,8 +96,7 @@ def export_model(
     path = Path(out)
     if not path.parent.is_dir():
         raise CheckpointError(f"{path.parent}: output folder not found")
-    tmp = _tmp(path)
-    try:
+    with atomic_path(path) as tmp:  # checked before it takes the final name
         if fmt == "torchscript":
             got = _export_torchscript(model, inputs, tmp)
         else:
@@ -113,8 +107,4 @@ def export_model(
                 f"{path}: exported {fmt} model differs from PyTorch by {diff:.3g} "
                 f"(more than {tolerance:g})"
             )
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
     return ExportResult(path, fmt, diff)

@@ -36,6 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from calq_datagen import __version__ as calq_version
+from calq_datagen.atomic import atomic_path, atomic_write_text
 from calq_datagen.errors import CheckpointError, ConfigError
 from calq_train.data import (
     Normalisation,
@@ -317,18 +318,12 @@ def _runtime(config: TrainConfig) -> tuple[Runtime, bool]:
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to ``<path>.tmp-<pid>``, fsync, then ``os.replace`` into place."""
+    """``torch.save`` to ``path`` atomically (temporary sibling, fsync, rename)."""
     p = Path(path)
-    tmp = p.with_name(f"{p.name}.tmp-{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
+        with atomic_path(p) as tmp:
+            torch.save(obj, tmp)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
         raise CheckpointError(f"{p}: cannot write checkpoint ({exc.strerror or exc})") from exc
 
 
@@ -546,9 +541,7 @@ def _write_metrics(path: Path, history: list[dict[str, float]]) -> None:
     writer.writeheader()
     for row in history:
         writer.writerow({k: row[k] for k in METRICS_COLUMNS})
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(buf.getvalue(), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, buf.getvalue(), fsync=False)
 
 
 def resume_config(run_dir: str | Path) -> TrainConfig:

@@ -152,6 +152,24 @@ def test_compressed_round_trip(tmp_path, compression):
     assert check_shard(path) == []
 
 
+@pytest.mark.parametrize("compression", ["none", "lzf"])
+def test_read_pair_into_fills_the_given_arrays(tmp_path, compression):
+    """Uncompressed images are read from their chunks' file offsets (no HDF5), compressed
+    ones through HDF5; both into the caller's arrays, equal to what h5py reads."""
+    path = tmp_path / shard_name(0)
+    _write(path, 6, compression=compression)
+    with ShardReader(path) as r, h5py.File(path) as f:
+        batch = np.zeros((2, 6, H, W, 3), dtype=np.uint8)
+        for k in (5, 0, 3):
+            r.read_pair_into(k, batch[0, k], batch[1, k])
+            np.testing.assert_array_equal(batch[0, k], f["left"][k])
+            np.testing.assert_array_equal(batch[1, k], f["right"][k])
+        assert not batch[:, 1].any()  # only the asked-for slots were written
+        assert r._direct is (compression == "none")
+        with pytest.raises(IndexError):
+            r.read_pair_into(6, batch[0, 0], batch[1, 0])
+
+
 def test_grayscale_images_are_stored_with_one_channel(tmp_path):
     path = tmp_path / shard_name(0)
     _write(path, 2, channels=1)

@@ -16,9 +16,7 @@ from pathlib import Path
 import click
 
 from calq_datagen.cli import cli
-from calq_datagen.cli.options import CAMERAS, SIZE
-from calq_datagen.formats import FORMATS, load_calibration
-from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
 from calq_datagen.images import read_image
 from calq_datagen.sweep import (
     CSV_COLUMNS,
@@ -42,13 +40,7 @@ def _default_workers() -> int:
 
 
 @cli.command(name="sweep")
-@click.option(
-    "--calib",
-    "calib_path",
-    required=True,
-    type=click.Path(path_type=Path),
-    help="The rig's true calibration (file or folder, any supported format).",
-)
+@calibration_options("The rig's true calibration (file or folder, any supported format).")
 @click.option(
     "--left", "left_path", required=True, type=click.Path(path_type=Path), help="Raw left image."
 )
@@ -96,22 +88,6 @@ def _default_workers() -> int:
     help="Worker processes (default: all CPU cores).",
 )
 @click.option(
-    "--format",
-    "fmt",
-    type=click.Choice(["auto", *FORMATS]),
-    default="auto",
-    show_default=True,
-    help="Calibration format; auto detects it.",
-)
-@click.option("--cameras", type=CAMERAS, default=None, help="KITTI camera pair (default 02,03).")
-@click.option("--rectified", is_flag=True, help="KITTI: the calibration of rectified images.")
-@click.option(
-    "--image-size",
-    type=SIZE,
-    default=None,
-    help="Image size WxH for calibration files that do not record it (OpenCV).",
-)
-@click.option(
     "--output-size",
     type=SIZE,
     default=None,
@@ -141,13 +117,7 @@ def sweep_cmd(
     OUT/wode.png, OUT/e_epi.png, OUT/matches.png.
     """
     total = 1 + len(DOF_NAMES) * (len(sweep_grid(steps, range_factor)) - 1)  # checks first
-    calib = load_calibration(
-        calib_path,
-        format=fmt,
-        cameras=cameras or DEFAULT_CAMERAS,
-        rectified=rectified,
-        image_size=image_size,
-    )
+    calib = open_calibration(calib_path, fmt, cameras, rectified, image_size)
     left = read_image(left_path)
     right = read_image(right_path)
     n_workers = workers or _default_workers()

@@ -8,9 +8,7 @@ import click
 
 from calq_datagen.calibration import StereoCalibration
 from calq_datagen.cli import cli
-from calq_datagen.cli.options import CAMERAS, SIZE
-from calq_datagen.formats import FORMATS, load_calibration
-from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+from calq_datagen.cli.options import calibration_options, open_calibration
 
 
 @cli.group(name="calib")
@@ -38,27 +36,7 @@ def describe(calib: StereoCalibration) -> list[str]:
 @click.argument(
     "paths", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="PATH [PATH2]"
 )
-@click.option(
-    "--format",
-    "fmt",
-    type=click.Choice(["auto", *FORMATS]),
-    default="auto",
-    show_default=True,
-    help="Calibration format; auto detects it from the folder, file name or content.",
-)
-@click.option(
-    "--cameras",
-    type=CAMERAS,
-    default=None,
-    help="KITTI camera pair left,right (default 02,03).",
-)
-@click.option("--rectified", is_flag=True, help="KITTI: the calibration of rectified images.")
-@click.option(
-    "--image-size",
-    type=SIZE,
-    default=None,
-    help="Image size WxH for files that do not record it (OpenCV).",
-)
+@calibration_options()
 @click.option("--json", "as_json", is_flag=True, help="Print the whole calibration as JSON.")
 def show(
     paths: tuple[Path, ...],
@@ -73,13 +51,7 @@ def show(
     if len(paths) > 2:
         raise click.UsageError(f"expected one PATH or two (an OpenCV pair), got {len(paths)}")
     path = paths[0] if len(paths) == 1 else paths
-    calibration = load_calibration(
-        path,
-        format=fmt,
-        cameras=cameras or DEFAULT_CAMERAS,
-        rectified=rectified,
-        image_size=image_size,
-    )
+    calibration = open_calibration(path, fmt, cameras, rectified, image_size)
     if as_json:
         click.echo(calibration.to_json(indent=2))
         return

@@ -11,7 +11,6 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,51 +19,14 @@ import numpy as np
 
 from calq_datagen.calibration import StereoCalibration
 from calq_datagen.cli import cli
-from calq_datagen.cli.options import CAMERAS, DISTURBANCE, SIZE
+from calq_datagen.cli.options import DISTURBANCE, SIZE, calibration_options, open_calibration
 from calq_datagen.disturbance import DOF_NAMES, apply_disturbance
 from calq_datagen.errors import ImageError
-from calq_datagen.formats import FORMATS, load_calibration
-from calq_datagen.formats.kitti import DEFAULT_CAMERAS
 from calq_datagen.images import read_image, write_image
 from calq_datagen.rectify import DEFAULT_ALPHA, METHODS, rectify_pair
 from calq_datagen.wode import dof_weights, wode_label
 
 _POSITIVE = click.FloatRange(min=0.0, min_open=True)
-
-
-def _calibration_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    """``--calib --format --cameras --rectified``, shared by the verbs."""
-    f = click.option("--rectified", is_flag=True, help="KITTI: the rectified-image calibration.")(f)
-    f = click.option(
-        "--cameras",
-        type=CAMERAS,
-        default=None,
-        help="KITTI camera pair left,right (default 02,03).",
-    )(f)
-    f = click.option(
-        "--format",
-        "fmt",
-        type=click.Choice(["auto", *FORMATS]),
-        default="auto",
-        show_default=True,
-        help="Calibration format.",
-    )(f)
-    f = click.option(
-        "--calib",
-        "calib_path",
-        required=True,
-        type=click.Path(path_type=Path),
-        help="Calibration file or folder (KITTI, EuRoC, Kalibr, OpenCV, calq JSON).",
-    )(f)
-    return f
-
-
-def _load(
-    calib_path: Path, fmt: str, cameras: tuple[str, str] | None, rectified: bool
-) -> StereoCalibration:
-    return load_calibration(
-        calib_path, format=fmt, cameras=cameras or DEFAULT_CAMERAS, rectified=rectified
-    )
 
 
 def _floats(a: np.ndarray) -> list[float]:
@@ -77,7 +39,7 @@ def _dof_line(name: str, values: np.ndarray, unit: str) -> str:
 
 
 @cli.command(name="wode")
-@_calibration_options
+@calibration_options("Calibration file or folder (KITTI, EuRoC, Kalibr, OpenCV, calq JSON).")
 @click.option("--d-thr", "d_thr", type=_POSITIVE, required=True, help="Threshold d_thr (> 0).")
 @click.option(
     "--disturbance",
@@ -91,12 +53,13 @@ def wode(
     fmt: str,
     cameras: tuple[str, str] | None,
     rectified: bool,
+    image_size: tuple[int, int] | None,
     d_thr: float,
     disturbance: np.ndarray | None,
     as_json: bool,
 ) -> None:
     """WODE normalisation of a calibration, and the label of a disturbance."""
-    calibration = _load(calib_path, fmt, cameras, rectified)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size)
     d = disturbance if disturbance is not None else np.zeros(6)
     label = wode_label(calibration, d, d_thr)
     result: dict[str, Any] = {
@@ -141,7 +104,7 @@ def _read_for(calibration: StereoCalibration, path: Path) -> np.ndarray:
 
 
 @cli.command(name="rectify")
-@_calibration_options
+@calibration_options("Calibration file or folder (KITTI, EuRoC, Kalibr, OpenCV, calq JSON).")
 @click.option("--left", "left_path", required=True, type=click.Path(path_type=Path))
 @click.option("--right", "right_path", required=True, type=click.Path(path_type=Path))
 @click.option(
@@ -171,6 +134,7 @@ def rectify(
     fmt: str,
     cameras: tuple[str, str] | None,
     rectified: bool,
+    image_size: tuple[int, int] | None,
     left_path: Path,
     right_path: Path,
     disturbance: np.ndarray | None,
@@ -184,7 +148,7 @@ def rectify(
     """Rectify a raw pair with the (disturbed) calibration, exactly as a training sample is
     made: writes DIR/left.png, DIR/right.png and DIR/rectify.json (crop, disturbance, delta;
     wode with --d-thr)."""
-    calibration = _load(calib_path, fmt, cameras, rectified)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size)
     left, right = (_read_for(calibration, p) for p in (left_path, right_path))
     d = disturbance if disturbance is not None else np.zeros(6)
     believed = apply_disturbance(calibration, d)

@@ -1,9 +1,20 @@
-"""Click parameter types shared by the verbs: sizes, vectors, camera pairs."""
+"""Click parameter types and option groups shared by the verbs: sizes, vectors, camera pairs,
+the calibration options."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
 import click
 import numpy as np
+
+from calq_datagen.calibration import StereoCalibration
+from calq_datagen.formats import FORMATS, load_calibration
+from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 class SizeType(click.ParamType):
@@ -59,3 +70,58 @@ class CameraPairType(click.ParamType):
 SIZE = SizeType()
 DISTURBANCE = VectorType(6, "x,y,z,a,b,g")
 CAMERAS = CameraPairType()
+
+
+def calibration_options(calib_help: str | None = None) -> Callable[[F], F]:
+    """Decorator adding ``--format --cameras --rectified --image-size`` (the arguments of
+    :func:`open_calibration`), and ``--calib`` (parameter ``calib_path``) with ``calib_help``."""
+
+    def decorate(f: F) -> F:
+        f = click.option(
+            "--image-size",
+            type=SIZE,
+            default=None,
+            help="Image size WxH for calibration files that do not record it (OpenCV).",
+        )(f)
+        f = click.option(
+            "--rectified", is_flag=True, help="KITTI: the calibration of rectified images."
+        )(f)
+        f = click.option(
+            "--cameras", type=CAMERAS, default=None, help="KITTI camera pair (default 02,03)."
+        )(f)
+        f = click.option(
+            "--format",
+            "fmt",
+            type=click.Choice(["auto", *FORMATS]),
+            default="auto",
+            show_default=True,
+            help="Calibration format; auto detects it from the folder, file name or content.",
+        )(f)
+        if calib_help is not None:
+            f = click.option(
+                "--calib",
+                "calib_path",
+                required=True,
+                type=click.Path(path_type=Path),
+                help=calib_help,
+            )(f)
+        return f
+
+    return decorate
+
+
+def open_calibration(
+    path: Path | tuple[Path, ...],
+    fmt: str,
+    cameras: tuple[str, str] | None,
+    rectified: bool,
+    image_size: tuple[int, int] | None,
+) -> StereoCalibration:
+    """``load_calibration`` with the values of :func:`calibration_options`."""
+    return load_calibration(
+        path,
+        format=fmt,
+        cameras=cameras or DEFAULT_CAMERAS,
+        rectified=rectified,
+        image_size=image_size,
+    )

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from calq_datagen import __version__
+from calq_datagen.atomic import atomic_write_bytes
 from calq_datagen.calibration import StereoCalibration
 from calq_datagen.errors import CalqError, ConfigError, SourceError
 from calq_datagen.odometry.groundtruth import GroundTruth, load_ground_truth
@@ -212,16 +213,10 @@ class TrialResult:
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through ``<path>.tmp-<pid>``, fsync, ``os.replace``."""
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    """Write ``data`` to ``path`` atomically; an OS error becomes an :class:`OdometryError`."""
     try:
-        with open(tmp, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        atomic_write_bytes(path, data.encode("utf-8") if isinstance(data, str) else data)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise OdometryError(f"{path}: cannot write ({exc.strerror})") from exc
 
 

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from calq_datagen.atomic import atomic_write_text
 from calq_datagen.errors import CalqError
 from calq_datagen.images import to_gray
 
@@ -266,14 +267,7 @@ def vocabulary_text(vocab: Vocabulary) -> str:
 
 def write_vocabulary(path: str | Path, vocab: Vocabulary) -> Path:
     """Write ``vocab`` to ``path`` atomically (temp name, then rename)."""
-    p = Path(path)
-    tmp = p.with_name(f"{p.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(vocabulary_text(vocab), encoding="ascii")
-        os.replace(tmp, p)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return p
+    return atomic_write_text(path, vocabulary_text(vocab))
 
 
 def read_vocabulary(path: str | Path) -> Vocabulary:

@@ -1,0 +1,249 @@
+"""Long documented runs (not CI): CalQNet trained to convergence on CPU, and the ORB-SLAM3 trials.
+
+Each subcommand runs calq's own command-line verbs, times them, and stores what they wrote in
+``bench/long_results.json``; ``make bench`` copies the markdown kept there into BENCHMARKS.md.
+
+- ``python -m bench.long train``: generate a larger synthetic dataset
+  (``pipelines/synthetic.yaml`` with more samples per frame), fit CalQNet with
+  ``pipelines/train_long.yaml`` and evaluate it on the new-scene (``test``) and seen-scene
+  (``seen``) splits: sigma, Spearman, the 2 sigma rule.
+- ``python -m bench.long odometry``: ``calq-datagen odometry pipelines/synthetic_odometry.yaml``
+  with N trials (default 30) on the 300-frame synthetic drive, optionally with the trained
+  checkpoint: the Spearman table of ATE RMSE against WODE and ``e_epi`` (method section 8).
+- ``python -m bench.long report``: rewrite the markdown from the stored results.
+
+The output folders (``data/``, ``runs/``) are ignored by git; the commands are printed and
+stored so that anyone can rerun them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "bench" / "long_results.json"
+BIN = REPO / ".venv" / "bin"
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+
+
+def _run(argv: list[str], log: list[dict[str, Any]]) -> float:
+    """Run one calq command from the repository root; store it with its wall time."""
+    shown = " ".join(shlex.quote(a) for a in argv)
+    print(f"$ {shown}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    subprocess.run(argv, cwd=REPO, check=True)
+    seconds = time.perf_counter() - t0
+    log.append({"command": shown, "seconds": round(seconds, 1)})
+    return seconds
+
+
+def _tool(name: str) -> str:
+    path = BIN / name
+    return str(path) if path.exists() else name
+
+
+def _load() -> dict[str, Any]:
+    return json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
+
+
+def _store(name: str, record: dict[str, Any]) -> None:
+    results = _load()
+    results["runs"][name] = record
+    results["markdown"] = markdown(results["runs"])
+    tmp = RESULTS.with_name(RESULTS.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(RESULTS)
+
+
+# -- training -------------------------------------------------------------------------------
+
+
+def run_train(args: argparse.Namespace) -> dict[str, Any]:
+    shards = f"data/shards/{args.name}"
+    run_dir = f"runs/{args.name}"
+    log: list[dict[str, Any]] = []
+    gen = [_tool("calq-datagen"), "generate", "pipelines/synthetic.yaml", "--out", shards]
+    gen += ["--workers", str(args.workers), "--samples-per-frame", str(args.samples_per_frame)]
+    if args.frames:
+        gen += ["--max-frames", str(args.frames)]
+    _run(gen, log)
+    fit = [_tool("calq-train"), "fit", "--shards", shards, "--config", args.config]
+    fit += ["--out", run_dir, "--no-progress"]
+    if args.epochs:
+        fit += ["--epochs", str(args.epochs)]
+    if (REPO / run_dir / "last.pt").exists():
+        fit.append("--resume")
+    _run(fit, log)
+    evals = {}
+    for split in ("test", "seen"):
+        out = f"{run_dir}/eval_{split}"
+        ev = [_tool("calq-train"), "eval", "--checkpoint", f"{run_dir}/best.pt"]
+        ev += ["--shards", shards, "--split", split, "--out", out]
+        _run(ev, log)
+        evals[split] = json.loads((REPO / out / "metrics.json").read_text())
+    manifest = json.loads((REPO / shards / "manifest.json").read_text())
+    metrics_csv = (REPO / run_dir / "metrics.csv").read_text().splitlines()
+    return {
+        "date": _now(),
+        "commands": log,
+        "samples": manifest.get("totals", {}),
+        "epochs_csv": metrics_csv,
+        "eval": {
+            split: {
+                k: m.get(k)
+                for k in ("n", "sigma", "spearman", "mae", "bias", "decision", "checkpoint_epoch")
+            }
+            for split, m in evals.items()
+        },
+    }
+
+
+# -- odometry -------------------------------------------------------------------------------
+
+
+def run_odometry(args: argparse.Namespace) -> dict[str, Any]:
+    out = f"runs/{args.name}"
+    log: list[dict[str, Any]] = []
+    cmd = [_tool("calq-datagen"), "odometry", args.pipeline, "--trials", str(args.trials)]
+    cmd += ["--d-thr", args.d_thr, "--workers", str(args.workers), "--out", out, "--no-progress"]
+    if args.checkpoint:
+        cmd += ["--checkpoint", args.checkpoint]
+    _run(cmd, log)
+    summary = json.loads((REPO / out / "summary.json").read_text())
+    return {
+        "date": _now(),
+        "commands": log,
+        "d_thr": args.d_thr,
+        "summary": summary,
+        "trials_csv": (REPO / out / "trials.csv").read_text().splitlines(),
+    }
+
+
+# -- report ---------------------------------------------------------------------------------
+
+
+def _f(v: Any, spec: str = ".3f") -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def _p(v: Any) -> str:
+    return "n/a" if v is None else f"{v:.2g}"
+
+
+def _commands(record: dict[str, Any]) -> list[str]:
+    lines = ["```"]
+    for c in record["commands"]:
+        lines.append(f"{c['command']}    # {c['seconds']:.0f} s")
+    return [*lines, "```", ""]
+
+
+def markdown(runs: dict[str, Any]) -> list[str]:
+    lines: list[str] = []
+    for name, r in runs.items():
+        if "eval" in r:
+            lines += [f"### CalQNet on CPU, synthetic default (`{name}`, {r['date']})", ""]
+            lines += _commands(r)
+            total = sum(c["seconds"] for c in r["commands"])
+            lines += [f"Samples: {r['samples']}. Total wall time {total / 60:.1f} min.", ""]
+            lines += ["| split | scenes | n | sigma | Spearman | MAE | rule accuracy | "]
+            lines[-1] += "precision | recall |"
+            lines += ["|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+            for split, m in r["eval"].items():
+                d = m.get("decision") or {}
+                scene = "new" if split == "test" else "seen"
+                lines.append(
+                    f"| {split} | {scene} | {m['n']} | {_f(m['sigma'])} | {_f(m['spearman'])} "
+                    f"| {_f(m['mae'])} | {_f(d.get('accuracy'))} | {_f(d.get('precision'))} "
+                    f"| {_f(d.get('recall'))} |"
+                )
+            lines += ["", "Per epoch (`metrics.csv`):", "", "```", *r["epochs_csv"], "```", ""]
+        elif "summary" in r:
+            s = r["summary"]
+            u = s["undisturbed"]
+            lines += [f"### ORB-SLAM3 trials (`{name}`, {r['date']})", ""]
+            lines += _commands(r)
+            lines += [
+                f"{s['trials']} trials (the undisturbed one and {s['trials'] - 1} disturbances, "
+                f"`d_thr` {r['d_thr']}, range 1.5), {s['frames']} frames, path "
+                f"{s['path_length_m']:.1f} m, {s['seconds'] / 60:.1f} min. Undisturbed: tracked "
+                f"to the end {bool(u['tracked'])}, tracked fraction {u['tracked_fraction']:.3f}, "
+                f"ATE RMSE {_f(u['ate_rmse'])} m "
+                f"({100 * u['ate_rmse'] / s['path_length_m']:.2f} % of the path). "
+                f"Tracked to the end: {s['tracked_to_end']} of {s['trials']}; odometry works "
+                f"(ATE under {s['ate_limit_m']:.3g} m): {s['works']}.",
+                "",
+                "Spearman rank correlation of ATE RMSE with each metric (runs tracked to the end;"
+                " and all runs with a failed run ranked worst):",
+                "",
+                "| metric | r | p | n | r (all runs) | p (all runs) |",
+                "|---|---:|---:|---:|---:|---:|",
+            ]
+            for metric, v in s["spearman"].items():
+                a = s["spearman_all_runs"][metric]
+                lines.append(
+                    f"| {metric} | {_f(v['r'])} | {_p(v['p'])} | {v['n']} | {_f(a['r'])} "
+                    f"| {_p(a['p'])} |"
+                )
+            rule = s["rule"]
+            lines += [
+                "",
+                f"2 sigma rule on `{rule['score']}` (sigma {rule['sigma']:.3g}, "
+                f"{rule['sigma_source']}): accuracy {_f(rule['accuracy'])}, precision "
+                f"{_f(rule['precision'])} (tp {rule['tp']}, fp {rule['fp']}, tn {rule['tn']}, "
+                f"fn {rule['fn']}).",
+                "",
+                "`trials.csv`:",
+                "",
+                "```",
+                *r["trials_csv"],
+                "```",
+                "",
+            ]
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    t = sub.add_parser("train", help="generate, fit and evaluate on the synthetic default")
+    t.add_argument("--name", default="synthetic_long")
+    t.add_argument("--samples-per-frame", type=int, default=24)
+    t.add_argument("--frames", type=int, default=None, help="--max-frames for generate")
+    t.add_argument("--config", default="pipelines/train_long.yaml")
+    t.add_argument("--epochs", type=int, default=None)
+    t.add_argument("--workers", type=int, default=2)
+    o = sub.add_parser("odometry", help="ORB-SLAM3 trials on the 300-frame synthetic drive")
+    o.add_argument("--name", default="odometry_synthetic")
+    o.add_argument("--pipeline", default="pipelines/synthetic_odometry.yaml")
+    o.add_argument("--trials", type=int, default=30)
+    o.add_argument("--d-thr", default="0.002")
+    o.add_argument("--workers", type=int, default=2)
+    o.add_argument("--checkpoint", default=None)
+    sub.add_parser("report", help="rewrite the markdown from the stored results")
+    args = ap.parse_args(argv)
+    if args.what == "train":
+        _store(args.name, run_train(args))
+    elif args.what == "odometry":
+        _store(args.name, run_odometry(args))
+    else:
+        results = _load()
+        _store_all = results["runs"]
+        results["markdown"] = markdown(_store_all)
+        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+    print("\n".join(_load().get("markdown", [])))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
