@@ -3,10 +3,10 @@
 Each subcommand runs calq's own command-line verbs, times them, and stores what they wrote in
 ``bench/long_results.json``; ``make bench`` copies the markdown kept there into BENCHMARKS.md.
 
-- ``python -m bench.long train``: generate a larger synthetic dataset
-  (``pipelines/synthetic.yaml`` with more samples per frame), fit CalQNet with
-  ``pipelines/train_long.yaml`` and evaluate it on the new-scene (``test``) and seen-scene
-  (``seen``) splits: sigma, Spearman, the 2 sigma rule.
+- ``python -m bench.long train [--pipeline P] [--samples-per-frame K]``: generate a larger
+  synthetic dataset (default ``pipelines/synthetic.yaml`` with more samples per frame), fit
+  CalQNet with ``pipelines/train_long.yaml`` and evaluate it on the new-scene (``test``) and
+  seen-scene (``seen``) splits: sigma, Spearman, the 2 sigma rule.
 - ``python -m bench.long odometry``: ``calq-datagen odometry pipelines/synthetic_odometry.yaml``
   with N trials (default 30) on the 300-frame synthetic drive, optionally with the trained
   checkpoint: the Spearman table of ATE RMSE against WODE and ``e_epi`` (method section 8).
@@ -73,7 +73,7 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
     shards = f"data/shards/{args.name}"
     run_dir = f"runs/{args.name}"
     log: list[dict[str, Any]] = []
-    gen = [_tool("calq-datagen"), "generate", "pipelines/synthetic.yaml", "--out", shards]
+    gen = [_tool("calq-datagen"), "generate", args.pipeline, "--out", shards]
     gen += ["--workers", str(args.workers), "--samples-per-frame", str(args.samples_per_frame)]
     if args.frames:
         gen += ["--max-frames", str(args.frames)]
@@ -97,6 +97,7 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "date": _now(),
         "commands": log,
+        "pipeline": args.pipeline,
         "samples": manifest.get("totals", {}),
         "epochs_csv": metrics_csv,
         "eval": {
@@ -121,9 +122,15 @@ def run_odometry(args: argparse.Namespace) -> dict[str, Any]:
         cmd += ["--checkpoint", args.checkpoint]
     _run(cmd, log)
     summary = json.loads((REPO / out / "summary.json").read_text())
+    # the trials' own wall time, from the first result to the last (a re-run resumes and
+    # takes only seconds, so the command's time alone would hide it)
+    results = [p.stat().st_mtime for p in (REPO / out / "trials").glob("trial-????.json")]
+    trials_wall = max(results) - min(results)
     return {
         "date": _now(),
         "commands": log,
+        "trials_wall_s": round(trials_wall, 1),
+        "workers": args.workers,
         "d_thr": args.d_thr,
         "summary": summary,
         "trials_csv": (REPO / out / "trials.csv").read_text().splitlines(),
@@ -141,6 +148,13 @@ def _p(v: Any) -> str:
     return "n/a" if v is None else f"{v:.2g}"
 
 
+def _median_slam(record: dict[str, Any]) -> float:
+    rows = [line.split(",") for line in record["trials_csv"]]
+    col = rows[0].index("slam_seconds")
+    values = sorted(float(r[col]) for r in rows[1:] if r[col])
+    return values[len(values) // 2] if values else float("nan")
+
+
 def _commands(record: dict[str, Any]) -> list[str]:
     lines = ["```"]
     for c in record["commands"]:
@@ -152,7 +166,8 @@ def markdown(runs: dict[str, Any]) -> list[str]:
     lines: list[str] = []
     for name, r in runs.items():
         if "eval" in r:
-            lines += [f"### CalQNet on CPU, synthetic default (`{name}`, {r['date']})", ""]
+            pipeline = r.get("pipeline", "pipelines/synthetic.yaml")
+            lines += [f"### CalQNet on CPU, `{pipeline}` (`{name}`, {r['date']})", ""]
             lines += _commands(r)
             total = sum(c["seconds"] for c in r["commands"])
             lines += [f"Samples: {r['samples']}. Total wall time {total / 60:.1f} min.", ""]
@@ -176,7 +191,9 @@ def markdown(runs: dict[str, Any]) -> list[str]:
             lines += [
                 f"{s['trials']} trials (the undisturbed one and {s['trials'] - 1} disturbances, "
                 f"`d_thr` {r['d_thr']}, range 1.5), {s['frames']} frames, path "
-                f"{s['path_length_m']:.1f} m, {s['seconds'] / 60:.1f} min. Undisturbed: tracked "
+                f"{s['path_length_m']:.1f} m; {r['trials_wall_s'] / 60:.1f} min wall from the "
+                f"first trial's result to the last, {r.get('workers', 2)} workers (each "
+                f"ORB-SLAM3 run about {_median_slam(r):.0f} s). Undisturbed: tracked "
                 f"to the end {bool(u['tracked'])}, tracked fraction {u['tracked_fraction']:.3f}, "
                 f"ATE RMSE {_f(u['ate_rmse'])} m "
                 f"({100 * u['ate_rmse'] / s['path_length_m']:.2f} % of the path). "
@@ -195,6 +212,18 @@ def markdown(runs: dict[str, Any]) -> list[str]:
                     f"| {metric} | {_f(v['r'])} | {_p(v['p'])} | {v['n']} | {_f(a['r'])} "
                     f"| {_p(a['p'])} |"
                 )
+            by_dof = s.get("spearman_by_dof")
+            if by_dof:
+                lines += [
+                    "",
+                    "Spearman of ATE RMSE with each degree of freedom's disturbance size "
+                    "`|d_i|` (runs tracked to the end): which DoF this odometry is sensitive to.",
+                    "",
+                    "| DoF | " + " | ".join(by_dof) + " |",
+                    "|---|" + "---:|" * len(by_dof),
+                    "| r | " + " | ".join(_f(v["r"]) for v in by_dof.values()) + " |",
+                    "| p | " + " | ".join(_p(v["p"]) for v in by_dof.values()) + " |",
+                ]
             rule = s["rule"]
             lines += [
                 "",
@@ -218,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="what", required=True)
     t = sub.add_parser("train", help="generate, fit and evaluate on the synthetic default")
     t.add_argument("--name", default="synthetic_long")
+    t.add_argument("--pipeline", default="pipelines/synthetic.yaml")
     t.add_argument("--samples-per-frame", type=int, default=24)
     t.add_argument("--frames", type=int, default=None, help="--max-frames for generate")
     t.add_argument("--config", default="pipelines/train_long.yaml")

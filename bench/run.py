@@ -328,21 +328,23 @@ def bench_training(quick: bool, tmp: Path) -> dict[str, Any]:
     from calq_train.train import DEFAULT_INPUT_SIZE, benchmark_steps
 
     rows = []
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    for device in devices:
-        bs = 8 if device == "cpu" else 64
+    runs = [("cpu", DEFAULT_INPUT_SIZE, 8), ("cpu", SIZES["quarter"], 16)]
+    if torch.cuda.is_available():
+        runs += [("cuda", DEFAULT_INPUT_SIZE, 64), ("cuda", FULL, 32)]
+    for device, size, bs in runs:
         steps = (3 if quick else 8) if device == "cpu" else 50
-        sps = benchmark_steps(DEFAULT_INPUT_SIZE, bs, steps, device)
+        sps = benchmark_steps(size, bs, steps, device)
+        name = torch.cuda.get_device_name(0) if device == "cuda" else platform.processor()
         rows.append(
             {
-                "device": device,
-                "input_size": "x".join(map(str, DEFAULT_INPUT_SIZE)),
+                "device": f"{device} ({name or platform.machine()})",
+                "input_size": "x".join(map(str, size)),
                 "batch_size": bs,
                 "samples_per_s": sps,
             }
         )
         print(f"  training {device}: {rows[-1]}", file=sys.stderr)
-    return {"rows": rows}
+    return {"rows": rows, "cuda": torch.cuda.is_available()}
 
 
 # -- 5. smaller figures -----------------------------------------------------------------------
@@ -515,6 +517,17 @@ def render(results: dict[str, Any], command: str) -> str:
         ),
         "",
         "## 4. Training step throughput",
+        "",
+        "`calq_train.train.benchmark_steps`: forward, MSE, backward and Adam step on batches "
+        "already in memory (no loading), after two warm-up steps; the default input size is "
+        "the synthetic default's shard size."
+        + (
+            ""
+            if tr.get("cuda")
+            else " No GPU on this machine, and none was lent to the session that ran this: "
+            "the CUDA rows (AMP, channels-last) appear when `make bench` runs where "
+            "`torch.cuda.is_available()`."
+        ),
         "",
         _table(
             tr["rows"],

@@ -11,7 +11,7 @@ source:
 d_thr: 0.05
 range_factor: 1.5
 samples_per_frame: 4
-seen_samples_per_frame: 0
+seen_samples_per_frame: 1
 output_size: [696, 256]
 alpha: 0.0
 split: {ratio: 0.8, seed: 0}

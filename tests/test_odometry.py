@@ -334,10 +334,17 @@ def test_trajectory_errors_scale_error_and_gaps():
 # -- summary and table --------------------------------------------------------------------
 
 
-def _result(trial: int, wode: float, e_epi: float, ate: float, tracked: bool = True):
+def _result(
+    trial: int,
+    wode: float,
+    e_epi: float,
+    ate: float,
+    tracked: bool = True,
+    disturbance: tuple[float, ...] = (0.0,) * 6,
+):
     return TrialResult(
         trial=trial,
-        disturbance=(0.0,) * 6,
+        disturbance=disturbance,
         wode=wode,
         delta=wode * 0.1,
         e_epi=e_epi,
@@ -372,6 +379,22 @@ def test_summarize_spearman_and_rule():
     s2 = summarize(results, ate_limit_m=0.6, sigma=1.0, sigma_source="--sigma")
     assert s2["works"] == 2 and s2["rule"]["fp"] == 5 and s2["rule"]["sigma_source"] == "--sigma"
     json.dumps(s, allow_nan=False)
+
+
+def test_summarize_relates_ate_to_each_dof():
+    """ATE driven by |beta| alone: its per-DoF Spearman is 1, the others' are not."""
+    rng = np.random.default_rng(3)
+    d = rng.uniform(-1, 1, (12, 6)) * 0.003
+    d[0] = 0.0
+    ate = 0.05 + 2000.0 * np.abs(d[:, 4])
+    results = [
+        _result(i, float(np.abs(d[i]).sum()), 0.5, float(ate[i]), disturbance=tuple(d[i]))
+        for i in range(12)
+    ]
+    by_dof = summarize(results)["spearman_by_dof"]
+    assert list(by_dof) == ["x", "y", "z", "alpha", "beta", "gamma"]
+    assert by_dof["beta"]["r"] == pytest.approx(1.0) and by_dof["beta"]["n"] == 12
+    assert all(abs(by_dof[k]["r"]) < 0.9 for k in ("x", "y", "z", "alpha", "gamma"))
 
 
 def test_csv_rows_in_trial_order():

@@ -50,6 +50,12 @@ def format_summary(summary: dict[str, Any]) -> str:
     ]
     for name, s in summary["spearman"].items():
         lines.append(f"  {name:15s} r = {_fmt(s['r'])}  p = {_fmt(s['p'])}  n = {s['n']}")
+    by_dof = summary.get("spearman_by_dof", {})
+    if by_dof:
+        lines.append(
+            "Spearman of ATE RMSE with |d_i|: "
+            + ", ".join(f"{name} {_fmt(s['r'], '.2f')}" for name, s in by_dof.items())
+        )
     rule = summary["rule"]
     lines.append(
         f"2 sigma rule on {rule['score']} (sigma {rule['sigma']:.3g}, {rule['sigma_source']}): "

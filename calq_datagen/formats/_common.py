@@ -240,3 +240,24 @@ def image_size_from(value: Any, path: Path, key: str) -> tuple[int, int]:
             f"expected [width, height] as two positive integers, got {wh.tolist()}", path, key
         )
     return int(wh[0]), int(wh[1])
+
+
+def check_same_camera_kind(
+    left: Mapping[str, Any], right: Mapping[str, Any], path: Path, key_prefix: str = ""
+) -> None:
+    """The right camera has the left's distortion ``model`` and image ``size`` (cam0, cam1).
+
+    ``key_prefix`` names where the right camera's keys live (``"cam1."`` in a camchain).
+    """
+    if right["model"] != left["model"]:
+        raise CalibrationError(
+            f"expected the distortion model of cam0 ({left['model']}), got {right['model']}",
+            path,
+            f"{key_prefix}distortion_model",
+        )
+    if right["size"] != left["size"]:
+        raise CalibrationError(
+            f"expected the resolution of cam0 {list(left['size'])}, got {list(right['size'])}",
+            path,
+            f"{key_prefix}resolution",
+        )

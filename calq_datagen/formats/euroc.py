@@ -26,6 +26,7 @@ from calq_datagen.errors import CalibrationError
 from calq_datagen.formats._common import (
     as_float_array,
     build_calibration,
+    check_same_camera_kind,
     check_transform,
     image_size_from,
     intrinsic_matrix,
@@ -117,18 +118,7 @@ def read_euroc(path: str | Path) -> StereoCalibration:
                 "T_BS",
             )
     left, right = read_sensor_yaml(left_path), read_sensor_yaml(right_path)
-    if right["model"] != left["model"]:
-        raise CalibrationError(
-            f"expected the distortion model of cam0 ({left['model']}), got {right['model']}",
-            right_path,
-            "distortion_model",
-        )
-    if right["size"] != left["size"]:
-        raise CalibrationError(
-            f"expected the resolution of cam0 {list(left['size'])}, got {list(right['size'])}",
-            right_path,
-            "resolution",
-        )
+    check_same_camera_kind(left, right, right_path)
     T_right_left = _rigid_inverse(right["T_BS"]) @ left["T_BS"]
     fields = {
         "K_left": left["K"],

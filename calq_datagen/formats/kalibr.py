@@ -27,6 +27,7 @@ from calq_datagen.errors import CalibrationError
 from calq_datagen.formats._common import (
     as_float_array,
     build_calibration,
+    check_same_camera_kind,
     check_transform,
     image_size_from,
     intrinsic_matrix,
@@ -75,18 +76,7 @@ def read_kalibr(path: str | Path) -> StereoCalibration:
     path = Path(path)
     chain = load_yaml(path, _WHAT, "cam0")
     left, right = _camera(chain, "cam0", path), _camera(chain, "cam1", path)
-    if left["model"] != right["model"]:
-        raise CalibrationError(
-            f"expected the distortion model of cam0 ({left['model']}), got {right['model']}",
-            path,
-            "cam1.distortion_model",
-        )
-    if left["size"] != right["size"]:
-        raise CalibrationError(
-            f"expected the resolution of cam0 {list(left['size'])}, got {list(right['size'])}",
-            path,
-            "cam1.resolution",
-        )
+    check_same_camera_kind(left, right, path, "cam1.")
     key = "cam1.T_cn_cnm1"
     T = as_float_array(require(right["raw"], "T_cn_cnm1", path, key), path, key, 16)
     T_right_left = check_transform(T.reshape(4, 4), path, key)

@@ -52,6 +52,7 @@ import numpy as np
 from calq_datagen import __version__
 from calq_datagen.atomic import atomic_write_bytes
 from calq_datagen.calibration import StereoCalibration
+from calq_datagen.disturbance import DOF_NAMES
 from calq_datagen.errors import CalqError, ConfigError, SourceError
 from calq_datagen.odometry.groundtruth import GroundTruth, load_ground_truth
 from calq_datagen.odometry.slam import OrbParams, StereoRig
@@ -731,7 +732,9 @@ def summarize(
 
     - ``spearman``: rank correlation (r, p, n) of ATE RMSE with WODE, ``e_epi`` and (when
       present) the predicted WODE, over the successful runs (tracked to the end, finite ATE);
-      ``spearman_all_runs`` ranks the failed runs above every ATE.
+      ``spearman_all_runs`` ranks the failed runs above every ATE; ``spearman_by_dof``
+      relates ATE to each degree of freedom's disturbance size ``|d_i|`` (successful runs),
+      which shows the DoF the odometry is most sensitive to, for choosing a per-DoF ``d_thr``.
     - ``rule``: "calibration still valid" when the score (the predicted WODE with a checkpoint,
       else the true WODE) is within ``2 sigma`` of zero, against "odometry still works"
       (tracked to the end with ATE RMSE under the limit); accuracy and precision (of "valid").
@@ -751,6 +754,10 @@ def summarize(
         metrics["predicted_wode"] = predicted
     spearman = {name: _spearman(v[ok], ate[ok]) for name, v in metrics.items()}
     spearman_all = {name: _spearman(v, ate_all) for name, v in metrics.items()}
+    # which degree of freedom the odometry is sensitive to: the diagnostic for choosing a
+    # per-DoF d_thr (the threshold of each DoF is where odometry stops working)
+    size = np.abs(np.array([r.disturbance for r in results], dtype=np.float64).reshape(-1, 6))
+    by_dof = {name: _spearman(size[ok, i], ate[ok]) for i, name in enumerate(DOF_NAMES)}
     works = np.array([r.works(ate_limit) for r in results])
     if sigma is None:
         sigma, sigma_source = PAPER_SIGMA_KITTI, "the paper's KITTI new-scene value (method §8)"
@@ -772,6 +779,7 @@ def summarize(
         "undisturbed": results[0].to_dict(),
         "spearman": spearman,
         "spearman_all_runs": spearman_all,
+        "spearman_by_dof": by_dof,
         "rule": {
             "score": score_name,
             "sigma": float(sigma),
