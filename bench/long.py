@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import math
 import shlex
 import subprocess
 import sys
@@ -31,6 +32,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "long_results.json"
 BIN = REPO / ".venv" / "bin"
+DOF_ORDER = ("x", "y", "z", "alpha", "beta", "gamma")
+METRIC_ORDER = {"wode": 0, "predicted_wode": 1, "e_epi": 2}
 
 
 def _now() -> str:
@@ -191,9 +194,9 @@ def markdown(runs: dict[str, Any]) -> list[str]:
             lines += [
                 f"{s['trials']} trials (the undisturbed one and {s['trials'] - 1} disturbances, "
                 f"`d_thr` {r['d_thr']}, range 1.5), {s['frames']} frames, path "
-                f"{s['path_length_m']:.1f} m; {r['trials_wall_s'] / 60:.1f} min wall from the "
-                f"first trial's result to the last, {r.get('workers', 2)} workers (each "
-                f"ORB-SLAM3 run about {_median_slam(r):.0f} s). Undisturbed: tracked "
+                f"{s['path_length_m']:.1f} m; {r.get('trials_wall_s', math.nan) / 60:.1f} min "
+                f"wall from the first trial's result to the last, {r.get('workers', 2)} workers "
+                f"(each ORB-SLAM3 run about {_median_slam(r):.0f} s). Undisturbed: tracked "
                 f"to the end {bool(u['tracked'])}, tracked fraction {u['tracked_fraction']:.3f}, "
                 f"ATE RMSE {_f(u['ate_rmse'])} m "
                 f"({100 * u['ate_rmse'] / s['path_length_m']:.2f} % of the path). "
@@ -206,7 +209,7 @@ def markdown(runs: dict[str, Any]) -> list[str]:
                 "| metric | r | p | n | r (all runs) | p (all runs) |",
                 "|---|---:|---:|---:|---:|---:|",
             ]
-            for metric, v in s["spearman"].items():
+            for metric, v in sorted(s["spearman"].items(), key=lambda kv: METRIC_ORDER[kv[0]]):
                 a = s["spearman_all_runs"][metric]
                 lines.append(
                     f"| {metric} | {_f(v['r'])} | {_p(v['p'])} | {v['n']} | {_f(a['r'])} "
@@ -214,6 +217,7 @@ def markdown(runs: dict[str, Any]) -> list[str]:
                 )
             by_dof = s.get("spearman_by_dof")
             if by_dof:
+                by_dof = {k: by_dof[k] for k in DOF_ORDER if k in by_dof}
                 lines += [
                     "",
                     "Spearman of ATE RMSE with each degree of freedom's disturbance size "
@@ -224,6 +228,15 @@ def markdown(runs: dict[str, Any]) -> list[str]:
                     "| r | " + " | ".join(_f(v["r"]) for v in by_dof.values()) + " |",
                     "| p | " + " | ".join(_p(v["p"]) for v in by_dof.values()) + " |",
                 ]
+                ranked = [(k, v) for k, v in by_dof.items() if v["r"] is not None]
+                if ranked:
+                    top, v = max(ranked, key=lambda kv: abs(kv[1]["r"]))
+                    w = s["spearman"]["wode"]
+                    lines += [
+                        "",
+                        f"ATE follows `|{top}|` most closely (r = {v['r']:.2f}); WODE's "
+                        f"r = {_f(w['r'], '.2f')} (p = {_p(w['p'])}).",
+                    ]
             rule = s["rule"]
             lines += [
                 "",

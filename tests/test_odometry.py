@@ -543,3 +543,49 @@ def test_stopped_or_failing_trial_is_an_error(tmp_path, fake_worker):
     )
     with pytest.raises(OdometryError, match=r"trial 1: left\.png: image not found"):
         _run_in_process(tmp_path, 1, settings, gt, timeout_s=60)
+
+
+# -- predicted WODE with a checkpoint -------------------------------------------------------
+
+
+def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
+    """``--checkpoint``: CalQNet sees each evaluation frame prepared as ``calq-train check``
+    does; its median is the trial's ``predicted_wode``, equal to the predictor's own median."""
+    from conftest import KITTI_CALIB, KITTI_EXTRACT
+    from test_train_support import kitti_run
+
+    from calq_datagen.disturbance import apply_disturbance
+    from calq_datagen.formats import load_calibration
+    from calq_datagen.odometry.trials import FrameRef, OdometrySettings, trial_labels
+    from calq_train.check import Predictor
+
+    ckpt = kitti_run(tmp_path_factory) / "best.pt"
+    calib = load_calibration(KITTI_CALIB)
+    lefts = sorted((KITTI_EXTRACT / "image_02" / "data").glob("*.png"))[:3]
+    frames = tuple(
+        FrameRef(p.stem, str(p), str(KITTI_EXTRACT / "image_03" / "data" / p.name), 0.1 * i)
+        for i, p in enumerate(lefts)
+    )
+    settings = OdometrySettings(
+        calibration=calib.to_json(),
+        d_thr=(0.05,) * 6,
+        range_factor=1.5,
+        seed=0,
+        alpha=0.0,
+        method="fast",
+        frames=frames,
+        vocabulary="unused",
+        e_epi_frames=3,
+        checkpoint=str(ckpt),
+    )
+    d = np.array([0.01, -0.02, 0.0, 0.02, 0.0, -0.01])
+    labels = trial_labels(settings, d)
+    predictor = Predictor.load(ckpt)
+    believed = predictor.resolve_calibration(apply_disturbance(calib, d))
+    expected = []
+    for f in frames:
+        x_l, x_r = predictor.prepare(read_image(f.left), read_image(f.right), believed)
+        expected.append(float(predictor.predict([x_l], [x_r])[0]))
+    assert labels["predicted_wode"] == pytest.approx(float(np.median(expected)), abs=1e-6)
+    assert labels["wode"] > 0 and labels["e_epi_matches"] > 0
+    assert math.isnan(trial_labels(replace(settings, checkpoint=None), d)["predicted_wode"])
