@@ -161,7 +161,7 @@ def _median_slam(record: dict[str, Any]) -> float:
 def _commands(record: dict[str, Any]) -> list[str]:
     lines = ["```"]
     for c in record["commands"]:
-        lines.append(f"{c['command']}    # {c['seconds']:.0f} s")
+        lines.append(f"{c['command'].replace(f'{REPO}/', '')}    # {c['seconds']:.0f} s")
     return [*lines, "```", ""]
 
 

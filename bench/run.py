@@ -577,9 +577,18 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         help="rerun these sections; the others come from bench/last_results.json",
     )
+    ap.add_argument(
+        "--render",
+        action="store_true",
+        help="measure nothing: rewrite the report from bench/last_results.json and the long runs",
+    )
     args = ap.parse_args(argv)
     command = "make bench" if not args.quick else "python -m bench.run --quick"
     last = REPO / "bench" / "last_results.json"
+    if args.render:
+        results = json.loads(last.read_text())
+        _write_report(Path(args.out), render(results, results.get("command", command)))
+        return 0
     results: dict[str, Any] = {}
     if args.only:
         results = json.loads(last.read_text()) if last.is_file() else {}
@@ -593,14 +602,18 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"{name} ...", file=sys.stderr)
             results[name] = bench(args.quick, tmp)
+    results["command"] = command
     text = render(results, command)
-    out = Path(args.out)
-    tmp_out = out.with_name(out.name + ".tmp")
-    tmp_out.write_text(text)
-    os.replace(tmp_out, out)
+    _write_report(Path(args.out), text)
     last.write_text(json.dumps(results, indent=1, default=str))
     print(text)
     return 0
+
+
+def _write_report(out: Path, text: str) -> None:
+    tmp_out = out.with_name(out.name + ".tmp")
+    tmp_out.write_text(text)
+    os.replace(tmp_out, out)
 
 
 if __name__ == "__main__":
