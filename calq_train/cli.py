@@ -131,11 +131,15 @@ def eval_cmd(checkpoint, shards, split, out, works_below, batch_size, workers, d
         device=device,
     )
     m, d = r.metrics, r.metrics["decision"]
+
+    def ratio(v: float) -> str:  # precision has no value when nothing is judged valid
+        return "n/a" if v != v else f"{v:.3f}"
+
     click.echo(
         f"{split} ({m['scene']} scenes): n {m['n']}, sigma {m['sigma']:.4f}, "
         f"mae {m['mae']:.4f}, mse {m['mse']:.4f}, spearman {m['spearman']:.3f}; "
-        f"2-sigma rule: accuracy {d['accuracy']:.3f}, precision {d['precision']:.3f}, "
-        f"recall {d['recall']:.3f} -> {r.metrics_path}"
+        f"2-sigma rule: accuracy {ratio(d['accuracy'])}, precision {ratio(d['precision'])}, "
+        f"recall {ratio(d['recall'])} -> {r.metrics_path}"
     )
 
 
