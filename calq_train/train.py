@@ -403,6 +403,26 @@ def _autocast(rt: Runtime):
     return contextlib.nullcontext()
 
 
+def train_step(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    rt: Runtime,
+    left: torch.Tensor,
+    right: torch.Tensor,
+    y: torch.Tensor,
+) -> torch.Tensor:
+    """One optimisation step (forward under autocast, MSE, scaled backward, Adam); the loss."""
+    with _autocast(rt):
+        pred = model(left, right)
+    loss = nn.functional.mse_loss(pred.float(), y)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
+    return loss
+
+
 def train_epoch(
     model: nn.Module,
     loader: Any,
@@ -424,13 +444,7 @@ def train_epoch(
         left, right, y = to_device(batch, rt.device, channels_last)
         left = augment_images(left, aug, generator)
         right = augment_images(right, aug, generator)
-        with _autocast(rt):
-            pred = model(left, right)
-        loss = nn.functional.mse_loss(pred.float(), y)
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.step(optimizer)
-        scaler.update()
+        loss = train_step(model, optimizer, scaler, rt, left, right, y)
         n = y.shape[0]
         total += loss.detach().double() * n
         count += n
@@ -816,13 +830,7 @@ def benchmark_steps(
     rt = Runtime(dev, 0, 1, use_amp, False)
 
     def step() -> None:
-        with _autocast(rt):
-            pred = model(left, right)
-        loss = nn.functional.mse_loss(pred.float(), y)
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.step(optimizer)
-        scaler.update()
+        train_step(model, optimizer, scaler, rt, left, right, y)
 
     model.train()
     for _ in range(warmup):

@@ -261,3 +261,20 @@ def check_same_camera_kind(
             path,
             f"{key_prefix}resolution",
         )
+
+
+def stereo_fields(
+    left: Mapping[str, Any], right: Mapping[str, Any], T_right_left: np.ndarray
+) -> dict[str, Any]:
+    """:func:`build_calibration`'s values from two read cameras (``K``, ``D``, ``size``,
+    ``model``) and the 4x4 left-to-right transform."""
+    return {
+        "K_left": left["K"],
+        "D_left": left["D"],
+        "K_right": right["K"],
+        "D_right": right["D"],
+        "R_right_left": T_right_left[:3, :3],
+        "T_right_left": T_right_left[:3, 3],
+        "image_size": left["size"],
+        "distortion_model": left["model"],
+    }

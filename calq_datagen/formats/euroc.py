@@ -32,6 +32,7 @@ from calq_datagen.formats._common import (
     intrinsic_matrix,
     load_yaml,
     require,
+    stereo_fields,
 )
 
 _WHAT = "a EuRoC camera sensor.yaml"
@@ -120,16 +121,7 @@ def read_euroc(path: str | Path) -> StereoCalibration:
     left, right = read_sensor_yaml(left_path), read_sensor_yaml(right_path)
     check_same_camera_kind(left, right, right_path)
     T_right_left = _rigid_inverse(right["T_BS"]) @ left["T_BS"]
-    fields = {
-        "K_left": left["K"],
-        "D_left": left["D"],
-        "K_right": right["K"],
-        "D_right": right["D"],
-        "R_right_left": T_right_left[:3, :3],
-        "T_right_left": T_right_left[:3, 3],
-        "image_size": left["size"],
-        "distortion_model": left["model"],
-    }
+    fields = stereo_fields(left, right, T_right_left)
     keys: dict[str, str | tuple[Path, str]] = {
         "K_left": (left_path, "intrinsics"),
         "D_left": (left_path, "distortion_coefficients"),

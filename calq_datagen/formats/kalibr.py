@@ -33,6 +33,7 @@ from calq_datagen.formats._common import (
     intrinsic_matrix,
     load_yaml,
     require,
+    stereo_fields,
 )
 
 _WHAT = "a Kalibr camchain.yaml"
@@ -80,16 +81,7 @@ def read_kalibr(path: str | Path) -> StereoCalibration:
     key = "cam1.T_cn_cnm1"
     T = as_float_array(require(right["raw"], "T_cn_cnm1", path, key), path, key, 16)
     T_right_left = check_transform(T.reshape(4, 4), path, key)
-    fields = {
-        "K_left": left["K"],
-        "D_left": left["D"],
-        "K_right": right["K"],
-        "D_right": right["D"],
-        "R_right_left": T_right_left[:3, :3],
-        "T_right_left": T_right_left[:3, 3],
-        "image_size": left["size"],
-        "distortion_model": left["model"],
-    }
+    fields = stereo_fields(left, right, T_right_left)
     keys = {
         "K_left": "cam0.intrinsics",
         "D_left": "cam0.distortion_coeffs",
