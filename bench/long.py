@@ -60,9 +60,11 @@ def _load() -> dict[str, Any]:
     return json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
 
 
-def _store(name: str, record: dict[str, Any]) -> None:
+def _store(name: str | None = None, record: dict[str, Any] | None = None) -> None:
+    """Add or replace run ``name`` (none: keep the runs) and rewrite the markdown."""
     results = _load()
-    results["runs"][name] = record
+    if name is not None:
+        results["runs"][name] = record
     results["markdown"] = markdown(results["runs"])
     tmp = RESULTS.with_name(RESULTS.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
@@ -280,10 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.what == "odometry":
         _store(args.name, run_odometry(args))
     else:
-        results = _load()
-        _store_all = results["runs"]
-        results["markdown"] = markdown(_store_all)
-        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+        _store()
     print("\n".join(_load().get("markdown", [])))
     return 0
 

@@ -8,7 +8,6 @@ without it the verb exits 2 with one line saying so.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -16,18 +15,19 @@ import click
 
 from calq_datagen.cli import cli
 from calq_datagen.config import load_config
+from calq_datagen.disturbance import d_thr_vector
+from calq_datagen.errors import ConfigError
 
 
 def _d_thr(value: str) -> float | tuple[float, ...]:
     try:
         parts = [float(v) for v in str(value).split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) not in (1, 6) or not all(math.isfinite(v) and v > 0 for v in parts):
+        d_thr_vector(parts)  # the generator's own check: one or six finite positive numbers
+    except (ValueError, ConfigError):
         raise click.BadParameter(
             f"expected a positive number or 6 comma-separated positive numbers, got {value!r}",
             param_hint="--d-thr",
-        )
+        ) from None
     return parts[0] if len(parts) == 1 else tuple(parts)
 
 

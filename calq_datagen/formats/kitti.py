@@ -23,7 +23,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import IO
 
-import cv2
 import numpy as np
 
 from calq_datagen.calibration import StereoCalibration
@@ -36,6 +35,7 @@ from calq_datagen.formats._common import (
     parse_numbers,
     read_text,
 )
+from calq_datagen.rectify import stereo_rectify
 
 FILE_NAME = "calib_cam_to_cam.txt"
 DEFAULT_CAMERAS = ("02", "03")
@@ -236,17 +236,8 @@ def write_kitti_cam_to_cam(
             path,
             "distortion_model",
         )
-    R1, R2, P1, P2, *_ = cv2.stereoRectify(
-        calib.K_left,
-        calib.D_left,
-        calib.K_right,
-        calib.D_right,
-        calib.image_size,
-        calib.R_right_left,
-        calib.T_right_left.reshape(3, 1),
-        flags=cv2.CALIB_ZERO_DISPARITY,
-        alpha=float(alpha),
-    )
+    rect = stereo_rectify(calib, alpha)
+    R1, R2, P1, P2 = rect.R1, rect.R2, rect.P1, rect.P2
     for key, M in ((f"P_rect_{left}", P1), (f"P_rect_{right}", P2), (f"R_rect_{left}", R1)):
         if not np.all(np.isfinite(M)):
             raise CalibrationError(
