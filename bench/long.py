@@ -33,6 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "long_results.json"
 BIN = REPO / ".venv" / "bin"
 DOF_ORDER = ("x", "y", "z", "alpha", "beta", "gamma")
+FIRST_TRIALS = 30  # the trials the method's table needs at least
 METRIC_ORDER = {"wode": 0, "predicted_wode": 1, "e_epi": 2}
 
 
@@ -125,12 +126,18 @@ def run_odometry(args: argparse.Namespace) -> dict[str, Any]:
     cmd += ["--d-thr", args.d_thr, "--workers", str(args.workers), "--out", out, "--no-progress"]
     if args.checkpoint:
         cmd += ["--checkpoint", args.checkpoint]
-    _run(cmd, log)
+    previous = _load()["runs"].get(args.name)
+    seconds = _run(cmd, log)
     summary = json.loads((REPO / out / "summary.json").read_text())
-    # the trials' own wall time, from the first result to the last (a re-run resumes and
-    # takes only seconds, so the command's time alone would hide it)
-    results = [p.stat().st_mtime for p in (REPO / out / "trials").glob("trial-????.json")]
-    trials_wall = max(results) - min(results)
+    if previous and previous.get("d_thr") == args.d_thr and "trials_wall_s" in previous:
+        # more trials added to a stored run: its wall time plus this command's
+        trials_wall = previous["trials_wall_s"] + seconds
+        log = previous["commands"] + log
+    else:
+        # the trials' own wall time, from the first result to the last (a re-run resumes and
+        # takes only seconds, so the command's time alone would hide it)
+        results = [p.stat().st_mtime for p in (REPO / out / "trials").glob("trial-????.json")]
+        trials_wall = max(results) - min(results)
     return {
         "date": _now(),
         "commands": log,
@@ -153,6 +160,31 @@ def _p(v: Any) -> str:
     return "n/a" if v is None else f"{v:.2g}"
 
 
+def _ci(ci: list[float] | None) -> str:
+    return "n/a" if ci is None else f"{ci[0]:.2f} to {ci[1]:.2f}"
+
+
+def _first_trials(record: dict[str, Any]) -> str:
+    """The Spearman of the first ``FIRST_TRIALS`` disturbances alone (successful runs), so that
+    a run extended with more trials still shows what its first 30 said."""
+    from scipy.stats import spearmanr
+
+    rows = [line.split(",") for line in record["trials_csv"]]
+    col = {c: i for i, c in enumerate(rows[0])}
+    first = [r for r in rows[1 : FIRST_TRIALS + 2] if r[col["tracked"]] == "1"]
+    parts = []
+    for metric in ("wode", "e_epi"):
+        pairs = [
+            (float(r[col[metric]]), float(r[col["ate_rmse"]])) for r in first if r[col[metric]]
+        ]
+        res = spearmanr([m for m, _ in pairs], [a for _, a in pairs])
+        parts.append(f"{metric} r = {res.statistic:.3f}, p = {res.pvalue:.2g}")
+    return (
+        f"The first {FIRST_TRIALS} disturbances alone (trials 0 to {FIRST_TRIALS}, "
+        f"{len(first)} tracked to the end): " + "; ".join(parts) + "."
+    )
+
+
 def _median_slam(record: dict[str, Any]) -> float:
     rows = [line.split(",") for line in record["trials_csv"]]
     col = rows[0].index("slam_seconds")
@@ -160,10 +192,16 @@ def _median_slam(record: dict[str, Any]) -> float:
     return values[len(values) // 2] if values else float("nan")
 
 
-def _commands(record: dict[str, Any]) -> list[str]:
+def _commands(record: dict[str, Any], timed: bool = True) -> list[str]:
+    """The commands of a run, with their wall times; untimed: each distinct command once, in
+    order (a resumed odometry run repeats its command, and its time is in ``trials_wall_s``)."""
     lines = ["```"]
     for c in record["commands"]:
-        lines.append(f"{c['command'].replace(f'{REPO}/', '')}    # {c['seconds']:.0f} s")
+        shown = c["command"].replace(f"{REPO}/", "")
+        if timed:
+            lines.append(f"{shown}    # {c['seconds']:.0f} s")
+        elif shown not in lines:
+            lines.append(shown)
     return [*lines, "```", ""]
 
 
@@ -192,12 +230,12 @@ def markdown(runs: dict[str, Any]) -> list[str]:
             s = r["summary"]
             u = s["undisturbed"]
             lines += [f"### ORB-SLAM3 trials (`{name}`, {r['date']})", ""]
-            lines += _commands(r)
+            lines += _commands(r, timed=False)
             lines += [
                 f"{s['trials']} trials (the undisturbed one and {s['trials'] - 1} disturbances, "
                 f"`d_thr` {r['d_thr']}, range 1.5), {s['frames']} frames, path "
                 f"{s['path_length_m']:.1f} m; {r.get('trials_wall_s', math.nan) / 60:.1f} min "
-                f"wall from the first trial's result to the last, {r.get('workers', 2)} workers "
+                f"wall for the trials on {r.get('workers', 2)} workers "
                 f"(each ORB-SLAM3 run about {_median_slam(r):.0f} s). Undisturbed: tracked "
                 f"to the end {bool(u['tracked'])}, tracked fraction {u['tracked_fraction']:.3f}, "
                 f"ATE RMSE {_f(u['ate_rmse'])} m "
@@ -208,15 +246,26 @@ def markdown(runs: dict[str, Any]) -> list[str]:
                 "Spearman rank correlation of ATE RMSE with each metric (runs tracked to the end;"
                 " and all runs with a failed run ranked worst):",
                 "",
-                "| metric | r | p | n | r (all runs) | p (all runs) |",
-                "|---|---:|---:|---:|---:|---:|",
+                "| metric | r | 95 % CI of r | p | n | r (all runs) | p (all runs) |",
+                "|---|---:|---:|---:|---:|---:|---:|",
             ]
             for metric, v in sorted(s["spearman"].items(), key=lambda kv: METRIC_ORDER[kv[0]]):
                 a = s["spearman_all_runs"][metric]
                 lines.append(
-                    f"| {metric} | {_f(v['r'])} | {_p(v['p'])} | {v['n']} | {_f(a['r'])} "
-                    f"| {_p(a['p'])} |"
+                    f"| {metric} | {_f(v['r'])} | {_ci(v.get('ci95'))} | {_p(v['p'])} | {v['n']} "
+                    f"| {_f(a['r'])} | {_p(a['p'])} |"
                 )
+            compare = s.get("wode_vs_e_epi")
+            if compare:
+                ok, every = compare["successful_runs"], compare["all_runs"]
+                lines += [
+                    "",
+                    f"r(WODE) - r(e_epi), paired bootstrap: {_f(ok['r_difference'])} "
+                    f"(95 % CI {_ci(ok['ci95'])}) on the successful runs, "
+                    f"{_f(every['r_difference'])} (95 % CI {_ci(every['ci95'])}) on all runs.",
+                ]
+            if s["trials"] > FIRST_TRIALS + 1:
+                lines += ["", _first_trials(r)]
             by_dof = s.get("spearman_by_dof")
             if by_dof:
                 by_dof = {k: by_dof[k] for k in DOF_ORDER if k in by_dof}

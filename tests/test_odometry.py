@@ -369,7 +369,12 @@ def test_summarize_spearman_and_rule():
     results.append(_result(6, 1.5, float("nan"), float("nan"), tracked=False))
     s = summarize(results)
     assert s["ate_limit_m"] == 1.0 and "1 % of the path length" in s["ate_limit_source"]
-    assert s["spearman"]["wode"] == {"r": 1.0, "p": pytest.approx(0.0, abs=1e-6), "n": 6}
+    assert s["spearman"]["wode"] == {
+        "r": 1.0,
+        "p": pytest.approx(0.0, abs=1e-6),
+        "n": 6,
+        "ci95": None,  # too few runs for a bootstrap interval
+    }
     assert s["spearman"]["e_epi"]["n"] == 6 and s["spearman"]["e_epi"]["r"] < 0.7
     assert s["spearman_all_runs"]["wode"]["n"] == 7 and s["spearman_all_runs"]["wode"]["r"] == 1.0
     rule = s["rule"]  # valid when wode <= 2 * 0.13: trials 0, 1, 2; works: ATE < 1 m: 0, 1, 2
@@ -395,6 +400,29 @@ def test_summarize_relates_ate_to_each_dof():
     assert list(by_dof) == ["x", "y", "z", "alpha", "beta", "gamma"]
     assert by_dof["beta"]["r"] == pytest.approx(1.0) and by_dof["beta"]["n"] == 12
     assert all(abs(by_dof[k]["r"]) < 0.9 for k in ("x", "y", "z", "alpha", "gamma"))
+
+
+def test_spearman_bootstrap_interval_and_comparison():
+    """The interval holds r, is [1, 1] for a monotone relation, is reproducible, and the
+    paired comparison says which metric ranks ATE better."""
+    rng = np.random.default_rng(5)
+    n = 60
+    good = rng.uniform(0, 2, n)
+    noise = rng.uniform(0, 2, n)
+    ate = np.exp(good) + 0.5 * rng.normal(size=n)
+    results = [_result(i, float(good[i]), float(noise[i]), float(ate[i]) + 10.0) for i in range(n)]
+    s = summarize(results)
+    w, e = s["spearman"]["wode"], s["spearman"]["e_epi"]
+    assert w["ci95"][0] < w["r"] < w["ci95"][1] and w["ci95"][0] > 0.5
+    assert e["ci95"][0] < 0.0 < e["ci95"][1]  # unrelated: the interval holds 0
+    assert summarize(results)["spearman"] == s["spearman"]  # seeded
+    ok = s["wode_vs_e_epi"]["successful_runs"]
+    assert ok["r_difference"] == pytest.approx(w["r"] - e["r"]) and ok["n"] == n
+    assert ok["ci95"][0] > 0.0  # WODE ranks the ATE better than e_epi, clearly
+    monotone = [_result(i, float(i), 1.0, float(i) ** 2) for i in range(10)]
+    assert summarize(monotone)["spearman"]["wode"]["ci95"] == [1.0, 1.0]
+    assert summarize(monotone)["spearman"]["e_epi"]["r"] is None  # constant e_epi
+    json.dumps(s, allow_nan=False)
 
 
 def test_csv_rows_in_trial_order():

@@ -68,6 +68,7 @@ def test_odometry_two_trials_and_resume(synthetic_pipeline, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["trials"] == 3 and summary["frames"] == FRAMES
     assert set(summary["spearman"]) == {"wode", "e_epi"}
+    assert summary["wode_vs_e_epi"]["successful_runs"]["n"] == 3 and "r(wode) - r(e_epi)" in stdout
     assert math.isclose(summary["ate_limit_m"], 0.01 * float(u["path_length"]), rel_tol=1e-4)
     for name in ("ate_vs_wode.png", "ate_vs_e_epi.png", "success_by_wode.png"):
         assert (out / name).stat().st_size > 1000

@@ -35,6 +35,10 @@ def _fmt(v: Any, spec: str = ".3g") -> str:
     return "n/a" if v is None else format(v, spec)
 
 
+def _interval(ci: list[float] | None) -> str:
+    return "" if ci is None else f"(95 % CI {ci[0]:.2f} to {ci[1]:.2f})"
+
+
 def format_summary(summary: dict[str, Any]) -> str:
     """A few lines for the terminal: counts, the Spearman table, the 2 sigma rule."""
     u = summary["undisturbed"]
@@ -49,7 +53,16 @@ def format_summary(summary: dict[str, Any]) -> str:
         "Spearman of ATE RMSE with (successful runs):",
     ]
     for name, s in summary["spearman"].items():
-        lines.append(f"  {name:15s} r = {_fmt(s['r'])}  p = {_fmt(s['p'])}  n = {s['n']}")
+        lines.append(
+            f"  {name:15s} r = {_fmt(s['r'])} {_interval(s.get('ci95'))}  p = {_fmt(s['p'])}  "
+            f"n = {s['n']}"
+        )
+    diff = summary.get("wode_vs_e_epi", {}).get("successful_runs")
+    if diff:
+        lines.append(
+            f"  r(wode) - r(e_epi) = {_fmt(diff['r_difference'])} "
+            f"{_interval(diff.get('ci95'))}  n = {diff['n']}"
+        )
     by_dof = summary.get("spearman_by_dof", {})
     if by_dof:
         lines.append(

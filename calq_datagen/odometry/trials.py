@@ -42,6 +42,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -699,15 +700,83 @@ def prepare_settings(
 # -- summary ----------------------------------------------------------------------------------
 
 
-def _spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | int | None]:
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_MIN_N = 8  # below this, most resamples are degenerate: no interval
+
+
+def _rank_corr(*arrays: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Spearman's r of each array with the last one along ``axis`` (vectorised for the
+    bootstrap); with three arrays, the difference r(a, c) - r(b, c). NaN where undefined."""
+    from scipy.stats import rankdata
+
+    ranks = [rankdata(a, axis=axis) for a in arrays]
+    ranks = [r - r.mean(axis=axis, keepdims=True) for r in ranks]
+    target = ranks[-1]
+
+    def corr(r: np.ndarray) -> np.ndarray:
+        den = np.sqrt((r * r).sum(axis=axis) * (target * target).sum(axis=axis))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(den > 0, (r * target).sum(axis=axis) / den, np.nan)
+
+    values = [corr(r) for r in ranks[:-1]]
+    return values[0] if len(values) == 1 else values[0] - values[1]
+
+
+def bootstrap_interval(*arrays: np.ndarray, seed: int = 0) -> list[float] | None:
+    """95 % percentile bootstrap interval (``scipy.stats.bootstrap``, the rows resampled as
+    pairs) of Spearman's r of the first array with the last, or, given three arrays, of the
+    difference ``r(a, c) - r(b, c)``; None below ``BOOTSTRAP_MIN_N`` rows. Resamples on which r
+    is undefined (a constant column) are left out. Seeded, so a summary is reproducible."""
+    from scipy.stats import DegenerateDataWarning, bootstrap
+
+    if len(arrays[0]) < BOOTSTRAP_MIN_N:
+        return None
+    with warnings.catch_warnings():
+        # scipy's own interval is NaN when some resamples are degenerate; the percentiles
+        # below leave those out instead
+        warnings.simplefilter("ignore", DegenerateDataWarning)
+        res = bootstrap(
+            arrays,
+            _rank_corr,
+            paired=True,
+            vectorized=True,
+            n_resamples=BOOTSTRAP_RESAMPLES,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+    dist = res.bootstrap_distribution
+    dist = dist[np.isfinite(dist)]
+    if dist.size < BOOTSTRAP_RESAMPLES // 2:
+        return None
+    lo, hi = np.percentile(dist, [2.5, 97.5])
+    return [float(lo), float(hi)]
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """Spearman's r, its p-value (``scipy.stats.spearmanr``), n and a 95 % bootstrap interval
+    of r over the rows where both are defined (``y`` may hold +inf: a failed run ranked worst)."""
     from scipy.stats import spearmanr
 
     keep = np.isfinite(x) & ~np.isnan(y)
     n = int(keep.sum())
     if n < 3 or np.ptp(x[keep]) == 0 or np.ptp(y[keep]) == 0:
-        return {"r": None, "p": None, "n": n}
+        return {"r": None, "p": None, "n": n, "ci95": None}
     res = spearmanr(x[keep], y[keep])
-    return {"r": float(res.statistic), "p": float(res.pvalue), "n": n}
+    ci = bootstrap_interval(x[keep], y[keep])
+    return {"r": float(res.statistic), "p": float(res.pvalue), "n": n, "ci95": ci}
+
+
+def _compare(a: np.ndarray, b: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """How much better ``a`` ranks ``y`` than ``b`` does: r(a, y) - r(b, y) over the rows where
+    all three are defined, with its paired 95 % bootstrap interval (0 outside it: a real
+    difference at that level)."""
+    keep = np.isfinite(a) & np.isfinite(b) & ~np.isnan(y)
+    n = int(keep.sum())
+    if n < 3:
+        return {"r_difference": None, "n": n, "ci95": None}
+    diff = float(_rank_corr(a[keep], b[keep], y[keep]))
+    ci = bootstrap_interval(a[keep], b[keep], y[keep])
+    return {"r_difference": None if math.isnan(diff) else diff, "n": n, "ci95": ci}
 
 
 def ate_limit_for(results: Sequence[TrialResult], ate_limit_m: float | None) -> tuple[float, str]:
@@ -732,7 +801,9 @@ def summarize(
 
     - ``spearman``: rank correlation (r, p, n) of ATE RMSE with WODE, ``e_epi`` and (when
       present) the predicted WODE, over the successful runs (tracked to the end, finite ATE);
-      ``spearman_all_runs`` ranks the failed runs above every ATE; ``spearman_by_dof``
+      ``spearman_all_runs`` ranks the failed runs above every ATE; each has a 95 % bootstrap
+      interval of r (``ci95``); ``wode_vs_e_epi`` is r(WODE) - r(e_epi) on the same runs,
+      with its paired bootstrap interval; ``spearman_by_dof``
       relates ATE to each degree of freedom's disturbance size ``|d_i|`` (successful runs),
       which shows the DoF the odometry is most sensitive to, for choosing a per-DoF ``d_thr``.
     - ``rule``: "calibration still valid" when the score (the predicted WODE with a checkpoint,
@@ -754,6 +825,10 @@ def summarize(
         metrics["predicted_wode"] = predicted
     spearman = {name: _spearman(v[ok], ate[ok]) for name, v in metrics.items()}
     spearman_all = {name: _spearman(v, ate_all) for name, v in metrics.items()}
+    compare = {
+        "successful_runs": _compare(metrics["wode"][ok], metrics["e_epi"][ok], ate[ok]),
+        "all_runs": _compare(metrics["wode"], metrics["e_epi"], ate_all),
+    }
     # which degree of freedom the odometry is sensitive to: the diagnostic for choosing a
     # per-DoF d_thr (the threshold of each DoF is where odometry stops working)
     size = np.abs(np.array([r.disturbance for r in results], dtype=np.float64).reshape(-1, 6))
@@ -780,6 +855,7 @@ def summarize(
         "spearman": spearman,
         "spearman_all_runs": spearman_all,
         "spearman_by_dof": by_dof,
+        "wode_vs_e_epi": compare,
         "rule": {
             "score": score_name,
             "sigma": float(sigma),
