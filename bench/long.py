@@ -8,7 +8,7 @@ Each subcommand runs calq's own command-line verbs, times them, and stores what 
   CalQNet with ``pipelines/train_long.yaml`` and evaluate it on the new-scene (``test``) and
   seen-scene (``seen``) splits: sigma, Spearman, the 2 sigma rule.
 - ``python -m bench.long odometry``: ``calq-datagen odometry pipelines/synthetic_odometry.yaml``
-  with N trials (default 30) on the 300-frame synthetic drive, optionally with the trained
+  with N trials (default 100) on the 300-frame synthetic drive, optionally with the trained
   checkpoint: the Spearman table of ATE RMSE against WODE and ``e_epi`` (method section 8).
 - ``python -m bench.long report``: rewrite the markdown from the stored results.
 
@@ -279,6 +279,12 @@ def markdown(runs: dict[str, Any]) -> list[str]:
                     "| r | " + " | ".join(_f(v["r"]) for v in by_dof.values()) + " |",
                     "| p | " + " | ".join(_p(v["p"]) for v in by_dof.values()) + " |",
                 ]
+                every = s.get("spearman_by_dof_all_runs")
+                if every and s["tracked_to_end"] < s["trials"]:
+                    lines += [
+                        "| r (all runs) | " + " | ".join(_f(every[k]["r"]) for k in by_dof) + " |",
+                        "| p (all runs) | " + " | ".join(_p(every[k]["p"]) for k in by_dof) + " |",
+                    ]
                 ranked = [(k, v) for k, v in by_dof.items() if v["r"] is not None]
                 if ranked:
                     top, v = max(ranked, key=lambda kv: abs(kv[1]["r"]))
@@ -320,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     o = sub.add_parser("odometry", help="ORB-SLAM3 trials on the 300-frame synthetic drive")
     o.add_argument("--name", default="odometry_synthetic")
     o.add_argument("--pipeline", default="pipelines/synthetic_odometry.yaml")
-    o.add_argument("--trials", type=int, default=30)
+    o.add_argument("--trials", type=int, default=100)
     o.add_argument("--d-thr", default="0.002")
     o.add_argument("--workers", type=int, default=2)
     o.add_argument("--checkpoint", default=None)

@@ -400,6 +400,13 @@ def test_summarize_relates_ate_to_each_dof():
     assert list(by_dof) == ["x", "y", "z", "alpha", "beta", "gamma"]
     assert by_dof["beta"]["r"] == pytest.approx(1.0) and by_dof["beta"]["n"] == 12
     assert all(abs(by_dof[k]["r"]) < 0.9 for k in ("x", "y", "z", "alpha", "gamma"))
+    # the runs with the largest |alpha| lost track: ranked worst, alpha leads the all-runs table
+    lost = np.argsort(np.abs(d[:, 3]))[-4:]
+    results = [replace(r, tracked=False) if r.trial in lost else r for r in results]
+    s = summarize(results)
+    assert s["spearman_by_dof"]["beta"]["n"] == 8
+    every = s["spearman_by_dof_all_runs"]
+    assert every["alpha"]["n"] == 12 and max(every, key=lambda k: every[k]["r"]) == "alpha"
 
 
 def test_spearman_bootstrap_interval_and_comparison():

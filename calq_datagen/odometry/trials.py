@@ -805,7 +805,9 @@ def summarize(
       interval of r (``ci95``); ``wode_vs_e_epi`` is r(WODE) - r(e_epi) on the same runs,
       with its paired bootstrap interval; ``spearman_by_dof``
       relates ATE to each degree of freedom's disturbance size ``|d_i|`` (successful runs),
-      which shows the DoF the odometry is most sensitive to, for choosing a per-DoF ``d_thr``.
+      which shows the DoF the odometry is most sensitive to, for choosing a per-DoF ``d_thr``
+      (``spearman_by_dof_all_runs``: the same with a failed run ranked worst, which shows the
+      DoF that breaks tracking).
     - ``rule``: "calibration still valid" when the score (the predicted WODE with a checkpoint,
       else the true WODE) is within ``2 sigma`` of zero, against "odometry still works"
       (tracked to the end with ATE RMSE under the limit); accuracy and precision (of "valid").
@@ -833,6 +835,7 @@ def summarize(
     # per-DoF d_thr (the threshold of each DoF is where odometry stops working)
     size = np.abs(np.array([r.disturbance for r in results], dtype=np.float64).reshape(-1, 6))
     by_dof = {name: _spearman(size[ok, i], ate[ok]) for i, name in enumerate(DOF_NAMES)}
+    by_dof_all = {name: _spearman(size[:, i], ate_all) for i, name in enumerate(DOF_NAMES)}
     works = np.array([r.works(ate_limit) for r in results])
     if sigma is None:
         sigma, sigma_source = PAPER_SIGMA_KITTI, "the paper's KITTI new-scene value (method §8)"
@@ -855,6 +858,7 @@ def summarize(
         "spearman": spearman,
         "spearman_all_runs": spearman_all,
         "spearman_by_dof": by_dof,
+        "spearman_by_dof_all_runs": by_dof_all,
         "wode_vs_e_epi": compare,
         "rule": {
             "score": score_name,
