@@ -33,6 +33,14 @@ from calq_train.train import load_checkpoint, model_from_checkpoint, resolve_dev
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
 
+def _positive_or_none(value: Any) -> float | None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
 @dataclass(frozen=True)
 class Predictor:
     """A loaded checkpoint ready for live pairs.
@@ -44,6 +52,9 @@ class Predictor:
         output_size: ``(w, h)`` of the shards' rectified images, pixels.
         alpha, method: the rectification settings of the shards.
         shard_channels: channels of the shard images (1: the generator stored grayscale).
+        delta_thr: the WODE normalisation of the training shards (``delta`` at every DoF's
+            ``d_thr``), so that a prediction converts to another ``d_thr``; None when the
+            checkpoint does not store it.
     """
 
     model: CalQNet
@@ -55,6 +66,7 @@ class Predictor:
     shard_channels: int
     device: torch.device
     checkpoint: Path
+    delta_thr: float | None = None
 
     @property
     def threshold(self) -> float:
@@ -90,6 +102,7 @@ class Predictor:
             shard_channels=shard_channels,
             device=dev,
             checkpoint=path,
+            delta_thr=_positive_or_none(data.get("delta_thr")),
         )
 
     def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:

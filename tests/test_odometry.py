@@ -591,7 +591,14 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
 
     from calq_datagen.disturbance import apply_disturbance
     from calq_datagen.formats import load_calibration
-    from calq_datagen.odometry.trials import FrameRef, OdometrySettings, trial_labels
+    from calq_datagen.odometry.trials import (
+        FrameRef,
+        OdometrySettings,
+        _checkpoint_sigma,
+        prediction_scale,
+        trial_labels,
+    )
+    from calq_datagen.wode import wode_threshold
     from calq_train.check import Predictor
 
     ckpt = kitti_run(tmp_path_factory) / "best.pt"
@@ -623,4 +630,17 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
         expected.append(float(predictor.predict([x_l], [x_r])[0]))
     assert labels["predicted_wode"] == pytest.approx(float(np.median(expected)), abs=1e-6)
     assert labels["wode"] > 0 and labels["e_epi_matches"] > 0
+    # a run with a smaller d_thr than the network's: the prediction in this run's units
+    assert predictor.delta_thr is not None
+    smaller = replace(settings, d_thr=(0.01,) * 6)
+    scale = prediction_scale(smaller, predictor)
+    assert (
+        scale == pytest.approx(predictor.delta_thr / wode_threshold(calib, np.full(6, 0.01))[0])
+        and scale > 5.0
+    )  # delta grows about with d^2
+    small = trial_labels(smaller, d)
+    assert small["predicted_wode"] == pytest.approx(scale * labels["predicted_wode"], rel=1e-6)
+    assert small["wode"] == pytest.approx(scale * labels["wode"], rel=1e-6)  # the same units
+    sigma, source = _checkpoint_sigma(smaller)
+    assert sigma == pytest.approx(scale * predictor.sigma) and "from its d_thr" in source
     assert math.isnan(trial_labels(replace(settings, checkpoint=None), d)["predicted_wode"])

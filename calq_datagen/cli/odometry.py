@@ -120,7 +120,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     "--checkpoint",
     type=click.Path(path_type=Path),
     default=None,
-    help="CalQNet checkpoint: adds predicted_wode and its sigma for the 2 sigma rule.",
+    help="CalQNet checkpoint: adds predicted_wode and its sigma for the 2 sigma rule, both "
+    "converted to this run's --d-thr when the network was trained with another.",
 )
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True)
 @click.option(

@@ -244,8 +244,22 @@ def load_predictor(checkpoint: str | Path):
     return Predictor.load(checkpoint)
 
 
+def prediction_scale(settings: OdometrySettings, predictor: Any) -> float:
+    """The factor from a checkpoint's WODE to this run's: WODE is ``delta / delta_thr``, and a
+    network trained with another ``d_thr`` predicts in its own units; ``delta`` itself does not
+    depend on ``d_thr``. 1 when the checkpoint does not store its ``delta_thr``."""
+    from calq_datagen.wode import wode_threshold
+
+    if predictor.delta_thr is None:
+        return 1.0
+    delta_thr, _ = wode_threshold(settings.calib, np.asarray(settings.d_thr))
+    scale = predictor.delta_thr / delta_thr
+    return 1.0 if math.isclose(scale, 1.0, rel_tol=1e-9) else scale
+
+
 def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
-    """WODE, ``e_epi`` (median over the evaluation frames) and CalQNet's median prediction.
+    """WODE, ``e_epi`` (median over the evaluation frames) and CalQNet's median prediction,
+    converted to this run's ``d_thr`` (:func:`prediction_scale`).
 
     ``e_epi`` is measured on the full-size training-style sample (rectified with the believed
     calibration, validity crop, resized to the raw size); CalQNet sees the pair prepared as in
@@ -258,6 +272,7 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
     calib = settings.calib
     d_thr = np.asarray(settings.d_thr)
     predictor = load_predictor(settings.checkpoint) if settings.checkpoint else None
+    scale = prediction_scale(settings, predictor) if predictor is not None else 1.0
     believed = apply_disturbance(calib, d)
     e, matches, preds = [], [], []
     label = None
@@ -272,7 +287,7 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
         matches.append(ee.matches)
         if predictor is not None:
             x_l, x_r = predictor.prepare(left, right, predictor.resolve_calibration(believed))
-            preds.append(float(predictor.predict([x_l], [x_r])[0]))
+            preds.append(scale * float(predictor.predict([x_l], [x_r])[0]))
     finite = [v for v in e if math.isfinite(v)]
     return {
         "wode": float(label.wode),
@@ -1002,7 +1017,7 @@ def evaluate_odometry(
     if sigma is not None:
         sigma_source = "--sigma"
     elif checkpoint is not None:
-        sigma, sigma_source = _checkpoint_sigma(checkpoint)
+        sigma, sigma_source = _checkpoint_sigma(settings)
     summary = summarize(results, ate_limit_m, sigma, sigma_source)
     summary["seconds"] = time.perf_counter() - t0
     summary["frames"] = len(settings.frames)
@@ -1011,6 +1026,12 @@ def evaluate_odometry(
     return OdometryResult(tuple(results), summary, files, summary["seconds"])
 
 
-def _checkpoint_sigma(checkpoint: str | Path) -> tuple[float, str]:
-    """The decision sigma stored with a checkpoint (by ``calq-train eval``)."""
-    return float(load_predictor(checkpoint).sigma), f"the checkpoint ({checkpoint})"
+def _checkpoint_sigma(settings: OdometrySettings) -> tuple[float, str]:
+    """The decision sigma stored with the checkpoint (by ``calq-train eval``), in this run's
+    WODE units."""
+    predictor = load_predictor(settings.checkpoint)
+    scale = prediction_scale(settings, predictor)
+    source = f"the checkpoint ({settings.checkpoint})"
+    if scale != 1.0:
+        source += f", times {scale:.4g} from its d_thr to this run's"
+    return scale * float(predictor.sigma), source
