@@ -633,7 +633,7 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
     # a run with a smaller d_thr than the network's: the prediction in this run's units
     assert predictor.delta_thr is not None
     smaller = replace(settings, d_thr=(0.01,) * 6)
-    scale = prediction_scale(smaller, predictor)
+    scale = prediction_scale(predictor, wode_threshold(calib, np.full(6, 0.01))[0])
     assert (
         scale == pytest.approx(predictor.delta_thr / wode_threshold(calib, np.full(6, 0.01))[0])
         and scale > 5.0

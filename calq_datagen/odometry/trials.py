@@ -244,15 +244,13 @@ def load_predictor(checkpoint: str | Path):
     return Predictor.load(checkpoint)
 
 
-def prediction_scale(settings: OdometrySettings, predictor: Any) -> float:
-    """The factor from a checkpoint's WODE to this run's: WODE is ``delta / delta_thr``, and a
-    network trained with another ``d_thr`` predicts in its own units; ``delta`` itself does not
-    depend on ``d_thr``. 1 when the checkpoint does not store its ``delta_thr``."""
-    from calq_datagen.wode import wode_threshold
-
+def prediction_scale(predictor: Any, delta_thr: float) -> float:
+    """The factor from a checkpoint's WODE to that of a run normalised by ``delta_thr``: WODE is
+    ``delta / delta_thr``, and a network trained with another ``d_thr`` predicts in its own
+    units; ``delta`` itself does not depend on ``d_thr``. 1 when the checkpoint does not store
+    its ``delta_thr``."""
     if predictor.delta_thr is None:
         return 1.0
-    delta_thr, _ = wode_threshold(settings.calib, np.asarray(settings.d_thr))
     scale = predictor.delta_thr / delta_thr
     return 1.0 if math.isclose(scale, 1.0, rel_tol=1e-9) else scale
 
@@ -272,7 +270,6 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
     calib = settings.calib
     d_thr = np.asarray(settings.d_thr)
     predictor = load_predictor(settings.checkpoint) if settings.checkpoint else None
-    scale = prediction_scale(settings, predictor) if predictor is not None else 1.0
     believed = apply_disturbance(calib, d)
     e, matches, preds = [], [], []
     label = None
@@ -287,14 +284,17 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
         matches.append(ee.matches)
         if predictor is not None:
             x_l, x_r = predictor.prepare(left, right, predictor.resolve_calibration(believed))
-            preds.append(scale * float(predictor.predict([x_l], [x_r])[0]))
+            preds.append(float(predictor.predict([x_l], [x_r])[0]))
     finite = [v for v in e if math.isfinite(v)]
+    predicted = float("nan")
+    if preds:  # in this run's units: the label's delta_thr
+        predicted = prediction_scale(predictor, label.delta_thr) * float(np.median(preds))
     return {
         "wode": float(label.wode),
         "delta": float(label.delta),
         "e_epi": float(np.median(finite)) if finite else float("nan"),
         "e_epi_matches": float(np.median(matches)),
-        "predicted_wode": float(np.median(preds)) if preds else float("nan"),
+        "predicted_wode": predicted,
     }
 
 
@@ -1029,8 +1029,11 @@ def evaluate_odometry(
 def _checkpoint_sigma(settings: OdometrySettings) -> tuple[float, str]:
     """The decision sigma stored with the checkpoint (by ``calq-train eval``), in this run's
     WODE units."""
+    from calq_datagen.wode import wode_threshold
+
     predictor = load_predictor(settings.checkpoint)
-    scale = prediction_scale(settings, predictor)
+    delta_thr, _ = wode_threshold(settings.calib, np.asarray(settings.d_thr))
+    scale = prediction_scale(predictor, delta_thr)
     source = f"the checkpoint ({settings.checkpoint})"
     if scale != 1.0:
         source += f", times {scale:.4g} from its d_thr to this run's"
