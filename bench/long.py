@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import io
 import json
 import math
 import shlex
@@ -167,18 +168,16 @@ def _ci(ci: list[float] | None) -> str:
 def _first_trials(record: dict[str, Any]) -> str:
     """The Spearman of the first ``FIRST_TRIALS`` disturbances alone (successful runs), so that
     a run extended with more trials still shows what its first 30 said."""
-    from scipy.stats import spearmanr
+    from calq_datagen.sweep import correlate
 
-    rows = [line.split(",") for line in record["trials_csv"]]
-    col = {c: i for i, c in enumerate(rows[0])}
-    first = [r for r in rows[1 : FIRST_TRIALS + 2] if r[col["tracked"]] == "1"]
+    header, *rows = record["trials_csv"]
+    tracked = header.split(",").index("tracked")
+    first = [r for r in rows[: FIRST_TRIALS + 1] if r.split(",")[tracked] == "1"]
+    table = "\n".join([header, *first])
     parts = []
     for metric in ("wode", "e_epi"):
-        pairs = [
-            (float(r[col[metric]]), float(r[col["ate_rmse"]])) for r in first if r[col[metric]]
-        ]
-        res = spearmanr([m for m, _ in pairs], [a for _, a in pairs])
-        parts.append(f"{metric} r = {res.statistic:.3f}, p = {res.pvalue:.2g}")
+        c = correlate(io.StringIO(table), metric, "ate_rmse")
+        parts.append(f"{metric} r = {c.rho:.3f}, p = {c.p_value:.2g}")
     return (
         f"The first {FIRST_TRIALS} disturbances alone (trials 0 to {FIRST_TRIALS}, "
         f"{len(first)} tracked to the end): " + "; ".join(parts) + "."
