@@ -77,7 +77,7 @@ def best_of(fn: Callable[[], float], repeats: int = 3) -> float:
 
 
 def _config(name: str, data_root: Path | None, **overrides: Any):
-    from calq_datagen.config import load_config
+    from calq_datagen.run.config import load_config
 
     return load_config(name, data_root=data_root, overrides=overrides)
 
@@ -88,8 +88,8 @@ def _config(name: str, data_root: Path | None, **overrides: Any):
 def naive_reference(frames: list, calib, config, n: int) -> float:
     """Samples per second of the plain loop: full-resolution maps + remap of both images, crop,
     resize, WODE; frames decoded beforehand (no I/O)."""
-    from calq_datagen.generate import disturbance_for
-    from calq_datagen.sample import make_sample
+    from calq_datagen.geometry.sample import make_sample
+    from calq_datagen.run.generate import disturbance_for
 
     images = [f.load() for f in frames]
     d_thr = np.asarray(config.d_thr_vector)
@@ -103,7 +103,7 @@ def naive_reference(frames: list, calib, config, n: int) -> float:
 
 
 def generator_rate(config, frames: list, workers: int, tmp: Path) -> tuple[float, Any]:
-    from calq_datagen.generate import generate
+    from calq_datagen.run.generate import generate
 
     out = tmp / f"gen-{workers}"
     shutil.rmtree(out, ignore_errors=True)
@@ -129,7 +129,7 @@ def _split_with_train(frames: list, n_train: int) -> dict[str, Any]:
 
 
 def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.generate import open_frames
+    from calq_datagen.run.generate import open_frames
 
     rows = []
     sequences = []
@@ -256,7 +256,7 @@ def _compressions() -> list[str]:
 
 
 def bench_reading(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.generate import generate, open_frames
+    from calq_datagen.run.generate import generate, open_frames
     from calq_datagen.shards import shard_paths
 
     rows = []
@@ -303,7 +303,7 @@ def _count(path: Path) -> int:
 
 
 def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.generate import open_frames
+    from calq_datagen.run.generate import open_frames
 
     base = _config("synthetic", None, seen_samples_per_frame=0, samples_per_shard=32)
     frames = list(open_frames(base).frames)[:4]
@@ -351,10 +351,10 @@ def bench_training(quick: bool, tmp: Path) -> dict[str, Any]:
 
 
 def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.crop import largest_common_rect
-    from calq_datagen.disturbance import apply_disturbance
-    from calq_datagen.rectify import rectification_maps, stereo_rectify, valid_mask
-    from calq_datagen.sources.synthetic import StereoRenderer, default_calibration
+    from calq_datagen.geometry.crop import largest_common_rect
+    from calq_datagen.geometry.disturbance import apply_disturbance
+    from calq_datagen.geometry.rectify import rectification_maps, stereo_rectify, valid_mask
+    from calq_datagen.synthetic import StereoRenderer, default_calibration
 
     calib = default_calibration()
     d = np.array([0.02, -0.03, 0.04, 0.05, -0.04, 0.03])
@@ -382,9 +382,9 @@ def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
     render_s = best_of(render_once, 2)
     out: dict[str, Any] = {"crop_ms": crop_ms, "render_pair_s": render_s}
     if KITTI_ROOT.is_dir() and not quick:
+        from calq_common.images import read_image
+        from calq_datagen.analysis.sweep import sweep
         from calq_datagen.formats import load_calibration
-        from calq_datagen.images import read_image
-        from calq_datagen.sweep import sweep
 
         date = KITTI_ROOT / "2011_09_26"
         drive = date / "2011_09_26_drive_0048_extract"
@@ -463,7 +463,7 @@ def render(results: dict[str, Any], command: str) -> str:
         "",
         "`naive`: plain loop of full-resolution `initUndistortRectifyMap` + `remap` of both "
         "images, validity crop, `resize`, WODE; frames decoded beforehand, no I/O. `calq N`: "
-        "`calq_datagen.generate.generate` end to end with N worker processes, reading the PNGs "
+        "`calq_datagen.run.generate.generate` end to end with N worker processes, reading the PNGs "
         "and writing the HDF5 shards and manifest (fast path). Targets: calq 1 >= 1.0x naive at "
         "full size, >= 3x at half size; calq 2 >= 1.8x calq 1.",
         "",

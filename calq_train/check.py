@@ -1,7 +1,8 @@
 """The on-board use: is this rig's stored calibration still good enough?
 
 A raw (unrectified) pair is rectified with the rig's stored calibration by
-:func:`calq_datagen.rectify.rectify_pair` -- the very function the generator used -- with the
+:func:`calq_datagen.geometry.rectify.rectify_pair` -- the very function the generator used --
+with the
 output size, alpha and method the training shards were made with (kept in the checkpoint),
 then brought to the network input exactly as training samples were
 (:func:`calq_train.data.to_network_input`). CalQNet predicts WODE and the method's rule gives
@@ -22,9 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CheckpointError, ImageError, SourceError
-from calq_datagen.images import read_image
+from calq_common.errors import CheckpointError, ImageError, SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_train.data import to_network_input
 from calq_train.evaluate import verdict
 from calq_train.model import CalQNet
@@ -122,7 +123,7 @@ class Predictor:
         self, left: np.ndarray, right: np.ndarray, calib: StereoCalibration
     ) -> tuple[np.ndarray, np.ndarray]:
         """Raw pair (H, W[, C]) uint8 -> network input pair (h, w, C) uint8."""
-        from calq_datagen.rectify import rectify_pair
+        from calq_datagen.geometry.rectify import rectify_pair
 
         rect = rectify_pair(
             left, right, calib, output_size=self.output_size, alpha=self.alpha, method=self.method

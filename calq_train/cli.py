@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from calq_datagen.errors import ConfigError, run_cli
+from calq_common.errors import ConfigError, run_cli
 from calq_train import __doc__ as _pkg_doc
 
 

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_worker_info
 
-from calq_datagen.errors import ImageError, ShardError
+from calq_common.errors import ImageError, ShardError
 from calq_datagen.shards import SPLITS, ShardReader, read_manifest
 
 _MAX_OPEN_READERS = 32

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from calq_datagen.atomic import atomic_path, atomic_write_text
-from calq_datagen.errors import CalqError, ConfigError
+from calq_common.atomic import atomic_path, atomic_write_text
+from calq_common.errors import CalqError, ConfigError
 from calq_train.data import ShardDataset, make_loader
 from calq_train.train import (
     load_checkpoint,

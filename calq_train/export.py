@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from calq_datagen.atomic import atomic_path
-from calq_datagen.errors import CheckpointError, ConfigError
+from calq_common.atomic import atomic_path
+from calq_common.errors import CheckpointError, ConfigError
 from calq_train.model import CalQNet
 from calq_train.train import load_checkpoint, model_from_checkpoint
 

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
 
 BACKBONE_FILTERS: tuple[int, ...] = (32, 32, 32, 64, 128, 128, 128)
 HEAD_UNITS: tuple[int, int] = (512, 128)

@@ -35,9 +35,9 @@ import yaml
 from torch import nn
 from tqdm import tqdm
 
+from calq_common.atomic import atomic_path, atomic_write_text
+from calq_common.errors import CheckpointError, ConfigError
 from calq_datagen import __version__ as calq_version
-from calq_datagen.atomic import atomic_path, atomic_write_text
-from calq_datagen.errors import CheckpointError, ConfigError
 from calq_train.data import (
     Normalisation,
     ShardDataset,

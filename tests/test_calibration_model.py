@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
+from calq_datagen.geometry.calibration import StereoCalibration
 
 
 def _calib(**kw) -> StereoCalibration:

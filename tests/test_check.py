@@ -9,10 +9,10 @@ import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT
 from test_train_support import kitti_run
 
-from calq_datagen.errors import CheckpointError, ImageError, SourceError
+from calq_common.errors import CheckpointError, ImageError, SourceError
+from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
-from calq_datagen.images import read_image
-from calq_datagen.sample import make_sample
+from calq_datagen.geometry.sample import make_sample
 from calq_train.check import Predictor, check_pair, check_pairs, folder_pairs
 from calq_train.evaluate import verdict
 from calq_train.train import update_checkpoint

@@ -13,10 +13,10 @@ import pytest
 from conftest import KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT, REPO_ROOT
 
 from calq_datagen.cli import main
-from calq_datagen.config import load_config
-from calq_datagen.generate import disturbance_for
+from calq_datagen.geometry.wode import wode_label
+from calq_datagen.run.config import load_config
+from calq_datagen.run.generate import disturbance_for
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
-from calq_datagen.wode import wode_label
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 TINY = ["--output-size", "64x24", "--samples-per-frame", "2", "--no-progress"]

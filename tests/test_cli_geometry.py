@@ -10,13 +10,13 @@ import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 
 import calq_datagen.cli.geometry  # noqa: F401  (registers the verbs on cli)
+from calq_common.errors import run_cli
+from calq_common.images import read_image
 from calq_datagen.cli import cli
-from calq_datagen.disturbance import apply_disturbance
-from calq_datagen.errors import run_cli
 from calq_datagen.formats import load_calibration
-from calq_datagen.images import read_image
-from calq_datagen.rectify import rectify_pair
-from calq_datagen.wode import wode_label
+from calq_datagen.geometry.disturbance import apply_disturbance
+from calq_datagen.geometry.rectify import rectify_pair
+from calq_datagen.geometry.wode import wode_label
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 
@@ -170,7 +170,7 @@ def test_rectify_defaults_no_disturbance_no_label(tmp_path, capsys):
 
 def test_rectify_wrong_size_image(tmp_path, capsys):
     small = tmp_path / "small.png"
-    from calq_datagen.images import write_image
+    from calq_common.images import write_image
 
     write_image(small, read_image(LEFT)[:, :1000])
     args = _rectify_args(tmp_path / "o")

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from calq_datagen.config import PIPELINES_DIR, PipelineConfig, find_pipeline, load_config
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
+from calq_datagen.run.config import PIPELINES_DIR, PipelineConfig, find_pipeline, load_config
 
 MINIMAL = {
     "name": "unit",

@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.crop import (
+from calq_common.errors import CalibrationError, ImageError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.crop import (
     Crop,
     aspect_width,
     crop_and_resize,
@@ -19,9 +20,8 @@ from calq_datagen.crop import (
     largest_valid_rectangle,
     resize_interpolation,
 )
-from calq_datagen.disturbance import apply_disturbance, sample_disturbance
-from calq_datagen.errors import CalibrationError, ImageError
-from calq_datagen.rectify import full_validity_masks, stereo_rectify
+from calq_datagen.geometry.disturbance import apply_disturbance, sample_disturbance
+from calq_datagen.geometry.rectify import full_validity_masks, stereo_rectify
 
 
 def _brute_height(valid: np.ndarray, width_of) -> int:

@@ -10,8 +10,8 @@ import pytest
 import torch
 from test_train_support import write_shards
 
+from calq_common.errors import ImageError, ShardError
 from calq_datagen import shards
-from calq_datagen.errors import ImageError, ShardError
 from calq_datagen.shards import ShardReader
 from calq_train.data import (
     EpochShuffleSampler,

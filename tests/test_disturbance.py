@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.disturbance import (
+from calq_common.errors import CalqError, ConfigError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import (
     DOF_NAMES,
     apply_disturbance,
     as_disturbance,
@@ -15,7 +16,6 @@ from calq_datagen.disturbance import (
     sample_disturbance,
     unit_disturbance,
 )
-from calq_datagen.errors import CalqError, ConfigError
 
 
 def _calib() -> StereoCalibration:

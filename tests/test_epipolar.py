@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 
-from calq_datagen.epipolar import (
+from calq_common.errors import ImageError
+from calq_datagen.geometry.epipolar import (
     MIN_MATCHES,
     EpipolarError,
     RowMatches,
@@ -17,7 +18,6 @@ from calq_datagen.epipolar import (
     epipolar_error,
     match_sift,
 )
-from calq_datagen.errors import ImageError
 
 W, H = 480, 320
 
@@ -167,9 +167,9 @@ def test_bad_inputs_raise():
 
 
 def _rectified(calib_path, left_path, right_path, output_size=None):
+    from calq_common.images import read_image
     from calq_datagen.formats import load_calibration
-    from calq_datagen.images import read_image
-    from calq_datagen.rectify import rectify_pair
+    from calq_datagen.geometry.rectify import rectify_pair
 
     calib = load_calibration(calib_path)
     pair = rectify_pair(read_image(left_path), read_image(right_path), calib, output_size)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_train_support import trained_run
 
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
 from calq_train.evaluate import decision_metrics, evaluate, regression_metrics, verdict
 from calq_train.train import load_checkpoint
 

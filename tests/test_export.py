@@ -7,7 +7,7 @@ import pytest
 import torch
 from test_train_support import trained_run
 
-from calq_datagen.errors import CheckpointError, ConfigError
+from calq_common.errors import CheckpointError, ConfigError
 from calq_train.export import TOLERANCE, export_model
 from calq_train.train import load_checkpoint, model_from_checkpoint
 

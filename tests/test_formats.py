@@ -11,8 +11,7 @@ from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_DATE, OPENC
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 from calq_datagen.formats import (
     detect_format,
     load_calibration,
@@ -21,6 +20,7 @@ from calq_datagen.formats import (
     write_json,
     write_kitti_cam_to_cam,
 )
+from calq_datagen.geometry.calibration import StereoCalibration
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 

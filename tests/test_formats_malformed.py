@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, OPENCV_STEREO
 
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 from calq_datagen.formats import load_calibration, write_json
 
 pytestmark = pytest.mark.usefixtures("shared_data")

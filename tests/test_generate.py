@@ -17,18 +17,18 @@ import numpy as np
 import pytest
 from conftest import KITTI_ROOT
 
-from calq_datagen.config import load_config
-from calq_datagen.disturbance import sample_disturbance
-from calq_datagen.errors import ConfigError
-from calq_datagen.generate import (
+from calq_common.errors import ConfigError
+from calq_datagen.analysis.stats import verify_dataset
+from calq_datagen.geometry.disturbance import sample_disturbance
+from calq_datagen.geometry.wode import wode_label
+from calq_datagen.run.config import load_config
+from calq_datagen.run.generate import (
     PARTIAL_DIR,
     disturbance_for,
     generate,
     plan_jobs,
 )
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
-from calq_datagen.stats import verify_dataset
-from calq_datagen.wode import wode_label
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 
@@ -247,8 +247,8 @@ def test_sigkill_halfway_then_resume_is_byte_identical(tmp_path):
 
 def _peak_rss_mb(samples_per_frame: int, out: Path) -> float:
     code = (
-        "from calq_datagen.config import load_config\n"
-        "from calq_datagen.generate import generate\n"
+        "from calq_datagen.run.config import load_config\n"
+        "from calq_datagen.run.generate import generate\n"
         f"cfg = load_config('kitti_0926', data_root={str(KITTI_ROOT)!r}).replace("
         f"output_size=None, samples_per_frame={samples_per_frame}, seen_samples_per_frame=0,"
         " samples_per_shard=1000)\n"
@@ -273,7 +273,7 @@ def test_peak_memory_does_not_grow_with_samples(tmp_path):
 
 def test_wode_of_a_500_sample_synthetic_run_spans_0_to_2():
     """Label-only: the disturbances the synthetic pipeline draws for samples 0..499."""
-    from calq_datagen.sources.synthetic import default_calibration
+    from calq_datagen.synthetic import default_calibration
 
     cfg = load_config("synthetic")
     d_thr = np.asarray(cfg.d_thr_vector)

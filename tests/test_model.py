@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
 from calq_train.model import (
     BACKBONE_FILTERS,
     CalQNet,

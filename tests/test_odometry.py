@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from conftest import EUROC_V101, KITTI_DATE, KITTI_SYNC
 
-from calq_datagen.errors import CalqError, SourceError
-from calq_datagen.images import read_image
+from calq_common.errors import CalqError, SourceError
+from calq_common.images import read_image
 from calq_datagen.odometry import groundtruth as gtm
 from calq_datagen.odometry import vocabulary as voc
 from calq_datagen.odometry.metrics import trajectory_errors
@@ -532,7 +532,7 @@ def fake_worker(tmp_path, monkeypatch):
 
 def _settings_and_gt(out: Path):
     from calq_datagen.odometry.trials import OdometrySettings, trial_path
-    from calq_datagen.sources.synthetic import default_calibration
+    from calq_datagen.synthetic import default_calibration
 
     settings = OdometrySettings(
         calibration=default_calibration().to_json(include_source=False),
@@ -589,8 +589,9 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
     from conftest import KITTI_CALIB, KITTI_EXTRACT
     from test_train_support import kitti_run
 
-    from calq_datagen.disturbance import apply_disturbance
     from calq_datagen.formats import load_calibration
+    from calq_datagen.geometry.disturbance import apply_disturbance
+    from calq_datagen.geometry.wode import wode_threshold
     from calq_datagen.odometry.trials import (
         FrameRef,
         OdometrySettings,
@@ -598,7 +599,6 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
         prediction_scale,
         trial_labels,
     )
-    from calq_datagen.wode import wode_threshold
     from calq_train.check import Predictor
 
     ckpt = kitti_run(tmp_path_factory) / "best.pt"

@@ -27,7 +27,7 @@ SIZE = (696, 256)
 @pytest.fixture(scope="module")
 def synthetic_pipeline(tmp_path_factory) -> Path:
     """A 20-frame synthetic street (exact poses.txt) and a pipeline reading it as KITTI raw."""
-    from calq_datagen.sources.synthetic import render_sequence
+    from calq_datagen.synthetic import render_sequence
 
     root = tmp_path_factory.mktemp("odometry_seq")
     render_sequence(root / "data", frames=FRAMES, seed=0, image_size=SIZE)

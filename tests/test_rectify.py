@@ -10,14 +10,18 @@ import numpy as np
 import pytest
 from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_EXTRACT, KITTI_SYNC
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.crop import Crop
-from calq_datagen.disturbance import apply_disturbance, sample_disturbance, unit_disturbance
-from calq_datagen.epipolar import epipolar_error
-from calq_datagen.errors import CalibrationError, ConfigError, ImageError
+from calq_common.errors import CalibrationError, ConfigError, ImageError
+from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
-from calq_datagen.images import read_image
-from calq_datagen.rectify import (
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.crop import Crop
+from calq_datagen.geometry.disturbance import (
+    apply_disturbance,
+    sample_disturbance,
+    unit_disturbance,
+)
+from calq_datagen.geometry.epipolar import epipolar_error
+from calq_datagen.geometry.rectify import (
     DEFAULT_ALPHA,
     RectifiedPair,
     RectifyPlan,

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from conftest import KITTI_CALIB, KITTI_EXTRACT
 
-from calq_datagen.disturbance import apply_disturbance, sample_disturbance
-from calq_datagen.errors import ImageError
+from calq_common.errors import ImageError
+from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
-from calq_datagen.images import read_image
-from calq_datagen.rectify import rectify_pair
-from calq_datagen.sample import Sample, make_sample
-from calq_datagen.wode import wode_label
+from calq_datagen.geometry.disturbance import apply_disturbance, sample_disturbance
+from calq_datagen.geometry.rectify import rectify_pair
+from calq_datagen.geometry.sample import Sample, make_sample
+from calq_datagen.geometry.wode import wode_label
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 

@@ -11,8 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ShardError
+from calq_common.errors import ShardError
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards import (
     SCHEMA_VERSION,
     ShardReader,

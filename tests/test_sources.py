@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from conftest import EUROC_ROOT, EUROC_V101, KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT, KITTI_SYNC
 
-from calq_datagen.errors import CalibrationError, ConfigError, ImageError, SourceError
+from calq_common.errors import CalibrationError, ConfigError, ImageError, SourceError
+from calq_common.images import write_image
 from calq_datagen.formats import load_calibration
-from calq_datagen.images import write_image
 from calq_datagen.sources import (
     EurocSource,
     FolderSource,

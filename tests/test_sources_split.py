@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from calq_datagen.errors import ConfigError, SourceError
+from calq_common.errors import ConfigError, SourceError
 from calq_datagen.sources import Frame, split_by_sequence, split_frames
-from calq_datagen.sources.synthetic import default_calibration
+from calq_datagen.synthetic import default_calibration
 
 CALIB = default_calibration()
 

@@ -8,15 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ShardError
-from calq_datagen.shards import (
-    SCHEMA_VERSION,
-    ShardWriter,
-    shard_name,
-    write_manifest,
-)
-from calq_datagen.stats import (
+from calq_common.errors import ShardError
+from calq_datagen.analysis.stats import (
     dataset_stats,
     format_stats,
     inspect_sample,
@@ -24,6 +17,13 @@ from calq_datagen.stats import (
     plot_stats,
     text_histogram,
     verify_dataset,
+)
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.shards import (
+    SCHEMA_VERSION,
+    ShardWriter,
+    shard_name,
+    write_manifest,
 )
 
 H, W = 24, 64

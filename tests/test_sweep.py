@@ -9,8 +9,8 @@ import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 from scipy.stats import spearmanr
 
-from calq_datagen.errors import ConfigError, ImageError
-from calq_datagen.sweep import (
+from calq_common.errors import ConfigError, ImageError
+from calq_datagen.analysis.sweep import (
     CSV_COLUMNS,
     DOF_NAMES,
     SweepResult,
@@ -235,8 +235,8 @@ def test_correlate_errors(tmp_path):
 
 
 def _kitti_pair():
+    from calq_common.images import read_image
     from calq_datagen.formats import load_calibration
-    from calq_datagen.images import read_image
 
     frame = "0000000005.png"
     left = read_image(KITTI_EXTRACT / "image_02" / "data" / frame)
@@ -245,8 +245,8 @@ def _kitti_pair():
 
 
 def _euroc_pair():
+    from calq_common.images import read_image
     from calq_datagen.formats import load_calibration
-    from calq_datagen.images import read_image
 
     ts = "1403715274312143104.png"
     cam = EUROC_V101 / "mav0"

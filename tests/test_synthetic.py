@@ -11,14 +11,15 @@ import numpy as np
 import pytest
 from conftest import KALIBR_CAMCHAIN, KITTI_CALIB
 
-from calq_datagen.epipolar import match_sift
-from calq_datagen.errors import SourceError
+from calq_common.errors import SourceError
+from calq_common.images import read_image
+from calq_datagen import synthetic as sy
 from calq_datagen.formats import load_calibration
-from calq_datagen.images import read_image
+from calq_datagen.geometry.epipolar import match_sift
 from calq_datagen.sources import open_source
-from calq_datagen.sources import synthetic as sy
-from calq_datagen.sources._raycast import camera_rays
 from calq_datagen.sources.kitti import read_timestamps
+from calq_datagen.synthetic import sequence
+from calq_datagen.synthetic.raycast import camera_rays
 
 SMALL = (348, 128)  # a quarter of the KITTI size in each direction
 
@@ -146,8 +147,8 @@ def test_scale_calibration_keeps_pixel_centres():
 
 
 def test_the_drive_is_smooth_gentle_and_never_touches_the_scene():
-    from calq_datagen.sources import _street as st
-    from calq_datagen.sources._raycast import _box_distance
+    from calq_datagen.synthetic import street as st
+    from calq_datagen.synthetic.raycast import _box_distance
 
     poses = sy.left_poses(0, 600)
     assert np.allclose(poses[0], np.eye(4), atol=1e-12)
@@ -210,7 +211,7 @@ def test_an_interrupted_render_leaves_nothing_under_the_final_name(tmp_path, mon
         calls.append(args)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(sy, "_render_chunk", failing)
+    monkeypatch.setattr(sequence, "_render_chunk", failing)
     with pytest.raises(KeyboardInterrupt):
         sy.render_sequence(tmp_path, frames=2, seed=0, image_size=SMALL)
     assert calls and not (tmp_path / sy.DATE).exists()

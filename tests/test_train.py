@@ -8,7 +8,7 @@ import pytest
 import torch
 from test_train_support import write_shards
 
-from calq_datagen.errors import CheckpointError, ConfigError
+from calq_common.errors import CheckpointError, ConfigError
 from calq_train.data import ShardDataset, compute_normalisation, make_loader
 from calq_train.model import CalQNet, ModelSpec
 from calq_train.train import (

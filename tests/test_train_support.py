@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from calq_datagen import shards
-from calq_datagen.calibration import StereoCalibration
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards import ShardWriter, shard_name, write_manifest
 
 MAX_SHIFT = 4
@@ -153,8 +153,8 @@ def kitti_run(tmp_path_factory) -> Path:
     if "kitti" not in _RUNS:
         from conftest import KITTI_ROOT
 
-        from calq_datagen.config import from_dict
-        from calq_datagen.generate import generate
+        from calq_datagen.run.config import from_dict
+        from calq_datagen.run.generate import generate
         from calq_train.train import fit, load_config
 
         base = tmp_path_factory.mktemp("kitti")

@@ -7,17 +7,17 @@ import numpy as np
 import pytest
 from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.disturbance import (
+from calq_common.errors import ConfigError
+from calq_datagen.formats import load_calibration
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import (
     apply_disturbance,
     d_thr_vector,
     sample_disturbance,
     unit_disturbance,
 )
-from calq_datagen.errors import ConfigError
-from calq_datagen.formats import load_calibration
-from calq_datagen.rectify import stereo_rectify
-from calq_datagen.wode import WodeLabel, dof_weights, wode_label, wode_threshold
+from calq_datagen.geometry.rectify import stereo_rectify
+from calq_datagen.geometry.wode import WodeLabel, dof_weights, wode_label, wode_threshold
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 

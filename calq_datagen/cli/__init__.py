@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import click
 
+from calq_common.errors import run_cli
 from calq_datagen import __version__
-from calq_datagen.errors import run_cli
 
 
 @click.group(name="calq-datagen")

@@ -1,7 +1,8 @@
 """calq-datagen verbs (analysis): ``sweep`` and ``correlate``.
 
-Thin layers over :func:`calq_datagen.sweep.sweep` / :func:`calq_datagen.sweep.save_sweep` and
-:func:`calq_datagen.sweep.correlate`: load, call, save, print.
+Thin layers over :func:`calq_datagen.analysis.sweep.sweep` /
+:func:`calq_datagen.analysis.sweep.save_sweep` and
+:func:`calq_datagen.analysis.sweep.correlate`: load, call, save, print.
 """
 
 from __future__ import annotations
@@ -15,10 +16,8 @@ from pathlib import Path
 
 import click
 
-from calq_datagen.cli import cli
-from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
-from calq_datagen.images import read_image
-from calq_datagen.sweep import (
+from calq_common.images import read_image
+from calq_datagen.analysis.sweep import (
     CSV_COLUMNS,
     DEFAULT_RANGE,
     DEFAULT_STEPS,
@@ -28,6 +27,8 @@ from calq_datagen.sweep import (
     sweep,
     sweep_grid,
 )
+from calq_datagen.cli import cli
+from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
 
 
 def _short(path: Path, parts: int = 3) -> str:

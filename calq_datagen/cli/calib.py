@@ -6,9 +6,9 @@ from pathlib import Path
 
 import click
 
-from calq_datagen.calibration import StereoCalibration
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import calibration_options, open_calibration
+from calq_datagen.geometry.calibration import StereoCalibration
 
 
 @cli.group(name="calib")

@@ -8,19 +8,19 @@ from pathlib import Path
 
 import click
 
-from calq_datagen.cli import cli
-from calq_datagen.cli.options import SIZE
-from calq_datagen.config import load_config
-from calq_datagen.shards import SPLITS
-from calq_datagen.stats import (
+from calq_datagen.analysis.stats import (
     dataset_stats,
     format_stats,
     inspect_sample,
     plot_stats,
     verify_dataset,
 )
+from calq_datagen.cli import cli
+from calq_datagen.cli.options import SIZE
+from calq_datagen.run.config import load_config
+from calq_datagen.shards import SPLITS
 
-BACKENDS = ("loky", "dask")  # calq_datagen.generate.BACKENDS, without importing it at start-up
+BACKENDS = ("loky", "dask")  # calq_datagen.run.generate.BACKENDS, without importing it at start-up
 
 
 @cli.command(name="generate")
@@ -83,7 +83,7 @@ def generate_cmd(
         "samples_per_shard": samples_per_shard,
         "output_size": list(output_size) if output_size else None,
     }
-    from calq_datagen.generate import generate, result_dict
+    from calq_datagen.run.generate import generate, result_dict
 
     config = load_config(pipeline, data_root=data_root, overrides=overrides)
     result = generate(

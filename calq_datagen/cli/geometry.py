@@ -1,8 +1,8 @@
 """calq-datagen verbs (geometry): ``wode`` and ``rectify``.
 
-Each verb loads, calls the library and saves: :func:`calq_datagen.wode.wode_label`, and
-:func:`calq_datagen.rectify.rectify_pair` with the disturbed calibration (the very path of
-:func:`calq_datagen.sample.make_sample`).
+Each verb loads, calls the library and saves: :func:`calq_datagen.geometry.wode.wode_label`, and
+:func:`calq_datagen.geometry.rectify.rectify_pair` with the disturbed calibration (the very path of
+:func:`calq_datagen.geometry.sample.make_sample`).
 """
 
 from __future__ import annotations
@@ -17,14 +17,14 @@ from typing import Any
 import click
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
+from calq_common.errors import ImageError
+from calq_common.images import read_image, write_image
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import DISTURBANCE, SIZE, calibration_options, open_calibration
-from calq_datagen.disturbance import DOF_NAMES, apply_disturbance
-from calq_datagen.errors import ImageError
-from calq_datagen.images import read_image, write_image
-from calq_datagen.rectify import DEFAULT_ALPHA, METHODS, rectify_pair
-from calq_datagen.wode import dof_weights, wode_label
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance
+from calq_datagen.geometry.rectify import DEFAULT_ALPHA, METHODS, rectify_pair
+from calq_datagen.geometry.wode import dof_weights, wode_label
 
 _POSITIVE = click.FloatRange(min=0.0, min_open=True)
 

@@ -13,10 +13,10 @@ from typing import Any
 
 import click
 
+from calq_common.errors import ConfigError
 from calq_datagen.cli import cli
-from calq_datagen.config import load_config
-from calq_datagen.disturbance import d_thr_vector
-from calq_datagen.errors import ConfigError
+from calq_datagen.geometry.disturbance import d_thr_vector
+from calq_datagen.run.config import load_config
 
 
 def _d_thr(value: str) -> float | tuple[float, ...]:
@@ -171,8 +171,8 @@ def odometry_cmd(
     Writes OUT/trials.csv, OUT/summary.json (Spearman of ATE with WODE and e_epi, the 2 sigma
     rule's accuracy and precision) and plots. Re-running the same command resumes.
     """
-    from calq_datagen.generate import open_frames
     from calq_datagen.odometry.trials import evaluate_odometry, sequence_frames
+    from calq_datagen.run.generate import open_frames
 
     threshold = _d_thr(d_thr)
     config = load_config(pipeline, data_root=data_root)

@@ -10,9 +10,9 @@ from typing import Any, TypeVar
 import click
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
 from calq_datagen.formats import FORMATS, load_calibration
 from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+from calq_datagen.geometry.calibration import StereoCalibration
 
 F = TypeVar("F", bound=Callable[..., Any])
 

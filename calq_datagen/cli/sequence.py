@@ -43,7 +43,7 @@ def synth(
     from tqdm import tqdm
 
     from calq_datagen.formats import load_calibration
-    from calq_datagen.sources.synthetic import ensure_synthetic, render_sequence
+    from calq_datagen.synthetic import ensure_synthetic, render_sequence
 
     calibration = load_calibration(calib) if calib is not None else None
     with tqdm(total=frames, unit="pair", disable=None, leave=False) as bar:

@@ -10,7 +10,7 @@ Formats (see each module for its layout and conventions):
   (:mod:`calq_datagen.formats.opencv`).
 - ``json``: the JSON that calq writes (:meth:`StereoCalibration.to_json`).
 
-Every malformed input raises :class:`~calq_datagen.errors.CalibrationError` naming the file and
+Every malformed input raises :class:`~calq_common.errors.CalibrationError` naming the file and
 the key.
 """
 
@@ -22,8 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import as_float_array, atomic_write, read_text
 from calq_datagen.formats.euroc import read_euroc
 from calq_datagen.formats.kalibr import read_kalibr
@@ -35,6 +34,7 @@ from calq_datagen.formats.kitti import (
 )
 from calq_datagen.formats.kitti import FILE_NAME as KITTI_FILE_NAME
 from calq_datagen.formats.opencv import read_opencv
+from calq_datagen.geometry.calibration import StereoCalibration
 
 FORMATS = ("kitti", "euroc", "kalibr", "opencv", "json")
 PathLike = str | Path

@@ -1,6 +1,6 @@
 """Helpers shared by the calibration readers and writers: text loading, checks, atomic writes.
 
-Everything here raises :class:`~calq_datagen.errors.CalibrationError` with a one-line message
+Everything here raises :class:`~calq_common.errors.CalibrationError` with a one-line message
 that names the file and, where there is one, the key.
 """
 
@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 import yaml
 
-from calq_datagen.atomic import atomic_path
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.atomic import atomic_path
+from calq_common.errors import CalibrationError
+from calq_datagen.geometry.calibration import StereoCalibration
 
 _ORTHO_LIMIT = 1e-3  # the repair limit of StereoCalibration: larger errors are not rounding
 

@@ -22,8 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     as_float_array,
     build_calibration,
@@ -35,6 +34,7 @@ from calq_datagen.formats._common import (
     require,
     stereo_fields,
 )
+from calq_datagen.geometry.calibration import StereoCalibration
 
 _WHAT = "a Kalibr camchain.yaml"
 _MODELS = {"radtan": "radtan", "equidistant": "equidistant", "none": "radtan"}

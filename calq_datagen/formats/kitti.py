@@ -25,8 +25,7 @@ from typing import IO
 
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     atomic_write,
     build_calibration,
@@ -35,7 +34,8 @@ from calq_datagen.formats._common import (
     parse_numbers,
     read_text,
 )
-from calq_datagen.rectify import stereo_rectify
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.rectify import stereo_rectify
 
 FILE_NAME = "calib_cam_to_cam.txt"
 DEFAULT_CAMERAS = ("02", "03")

@@ -28,8 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     as_float_array,
     build_calibration,
@@ -37,6 +36,7 @@ from calq_datagen.formats._common import (
     image_size_from,
     load_yaml,
 )
+from calq_datagen.geometry.calibration import StereoCalibration
 
 _WHAT = "an OpenCV FileStorage YAML stereo calibration"
 _INTRINSICS = ("intrinsics.yml", "intrinsics.yaml")

@@ -31,7 +31,7 @@ from typing import Protocol
 
 import numpy as np
 
-from calq_datagen.errors import SourceError
+from calq_common.errors import SourceError
 
 EARTH_RADIUS_M = 6378137.0
 

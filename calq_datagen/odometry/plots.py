@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calq_datagen.atomic import atomic_path
+from calq_common.atomic import atomic_path
 
 N_BINS = 6
 

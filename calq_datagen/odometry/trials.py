@@ -50,11 +50,11 @@ from typing import Any
 
 import numpy as np
 
+from calq_common.atomic import atomic_write_bytes
+from calq_common.errors import CalqError, ConfigError, SourceError
 from calq_datagen import __version__
-from calq_datagen.atomic import atomic_write_bytes
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.disturbance import DOF_NAMES
-from calq_datagen.errors import CalqError, ConfigError, SourceError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import DOF_NAMES
 from calq_datagen.odometry.groundtruth import GroundTruth, load_ground_truth
 from calq_datagen.odometry.slam import OrbParams, StereoRig
 from calq_datagen.odometry.vocabulary import check_vocabulary
@@ -153,7 +153,7 @@ def trial_disturbance(settings: OdometrySettings, trial: int) -> np.ndarray:
     """(6,) disturbance of ``trial``: zero for trial 0, else drawn as in training."""
     if trial == 0:
         return np.zeros(6)
-    from calq_datagen.generate import disturbance_for
+    from calq_datagen.run.generate import disturbance_for
 
     return disturbance_for(settings.seed, trial, settings.d_thr, settings.range_factor)
 
@@ -230,7 +230,7 @@ def trial_path(out: Path, trial: int, suffix: str) -> Path:
 
 
 def _read_pair(ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
-    from calq_datagen.images import read_image
+    from calq_common.images import read_image
 
     return read_image(ref.left), read_image(ref.right)
 
@@ -263,9 +263,9 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
     calibration, validity crop, resized to the raw size); CalQNet sees the pair prepared as in
     ``calq-train check`` (its checkpoint's output size, alpha and method).
     """
-    from calq_datagen.disturbance import apply_disturbance
-    from calq_datagen.epipolar import epipolar_error
-    from calq_datagen.sample import make_sample
+    from calq_datagen.geometry.disturbance import apply_disturbance
+    from calq_datagen.geometry.epipolar import epipolar_error
+    from calq_datagen.geometry.sample import make_sample
 
     calib = settings.calib
     d_thr = np.asarray(settings.d_thr)
@@ -317,7 +317,7 @@ class FullRectifier:
     def build(cls, calib: StereoCalibration, alpha: float, fps: float) -> FullRectifier:
         import cv2
 
-        from calq_datagen.rectify import stereo_rectify, undistort_rectify_map
+        from calq_datagen.geometry.rectify import stereo_rectify, undistort_rectify_map
 
         rect = stereo_rectify(calib, alpha)
         size = calib.image_size
@@ -331,7 +331,7 @@ class FullRectifier:
         """Grey rectified images (H, W) uint8 of a raw pair."""
         import cv2
 
-        from calq_datagen.images import to_gray
+        from calq_common.images import to_gray
 
         out = []
         for img, (m1, m2) in ((left, self.maps_left), (right, self.maps_right)):
@@ -346,7 +346,7 @@ def run_trial(settings: OdometrySettings, gt: GroundTruth, trial: int, out: Path
     ``trial-NNNN.npz`` (states, poses) and the result ``trial-NNNN.json``, all atomically;
     ORB-SLAM3's output goes to ``trial-NNNN.log``.
     """
-    from calq_datagen.disturbance import apply_disturbance
+    from calq_datagen.geometry.disturbance import apply_disturbance
     from calq_datagen.odometry.metrics import trajectory_errors
     from calq_datagen.odometry.slam import run_stereo_slam
 
@@ -667,7 +667,7 @@ def prepare_settings(
     Raises :class:`SourceError` when the sequence has no ground truth or several calibrations,
     :class:`VocabularyError` for a file that is not a DBoW2 vocabulary.
     """
-    from calq_datagen.disturbance import d_thr_vector
+    from calq_datagen.geometry.disturbance import d_thr_vector
     from calq_datagen.odometry.vocabulary import ensure_vocabulary
 
     if not frames:
@@ -1029,7 +1029,7 @@ def evaluate_odometry(
 def _checkpoint_sigma(settings: OdometrySettings) -> tuple[float, str]:
     """The decision sigma stored with the checkpoint (by ``calq-train eval``), in this run's
     WODE units."""
-    from calq_datagen.wode import wode_threshold
+    from calq_datagen.geometry.wode import wode_threshold
 
     predictor = load_predictor(settings.checkpoint)
     delta_thr, _ = wode_threshold(settings.calib, np.asarray(settings.d_thr))

@@ -34,9 +34,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from calq_datagen.atomic import atomic_write_text
-from calq_datagen.errors import CalqError
-from calq_datagen.images import to_gray
+from calq_common.atomic import atomic_write_text
+from calq_common.errors import CalqError
+from calq_common.images import to_gray
 
 DESCRIPTOR_BYTES = 32
 SCORING_L1 = 0

@@ -12,7 +12,7 @@ import inspect
 from pathlib import Path
 from typing import Any
 
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
 from calq_datagen.sources.base import (
     Frame,
     SequenceReport,

@@ -25,9 +25,9 @@ from typing import ClassVar
 
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ConfigError, ImageError, SourceError
-from calq_datagen.images import read_image
+from calq_common.errors import ConfigError, ImageError, SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
 FIRST_NAMES = 5  # unmatched names kept per side in a report

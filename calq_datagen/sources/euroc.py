@@ -24,8 +24,8 @@ import csv
 from collections.abc import Iterable
 from pathlib import Path
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ConfigError, SourceError
+from calq_common.errors import ConfigError, SourceError
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.sources.base import (
     Entry,
     SequenceLayout,

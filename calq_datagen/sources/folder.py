@@ -22,9 +22,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import CalibrationError, ConfigError, SourceError
-from calq_datagen.images import read_image
+from calq_common.errors import CalibrationError, ConfigError, SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.sources.base import Entry, SequenceLayout, SequenceSource, list_images
 
 DEFAULT_CALIBRATION = "calibration.json"

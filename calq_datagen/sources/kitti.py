@@ -29,8 +29,8 @@ from collections.abc import Iterable
 from datetime import datetime
 from pathlib import Path
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ConfigError, SourceError
+from calq_common.errors import ConfigError, SourceError
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.sources.base import Entry, SequenceLayout, SequenceSource, select_names
 
 CALIB_FILE = "calib_cam_to_cam.txt"

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calq_datagen.errors import ImageError
+from calq_common.errors import ImageError
 
 
 @contextlib.contextmanager

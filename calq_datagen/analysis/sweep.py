@@ -3,12 +3,12 @@
 Method sections 5, 6 and 8: to compare the label WODE with the classic epipolar error, disturb
 one degree of freedom ``i`` at a time by ``d_i`` over ``[-f d_thr_i, f d_thr_i]`` (the others held
 at 0), re-rectify a real raw pair with the disturbed calibration exactly as the generator does
-(:func:`calq_datagen.rectify.rectify_pair`), and record at each step
+(:func:`calq_datagen.geometry.rectify.rectify_pair`), and record at each step
 
-- ``wode``: :func:`calq_datagen.wode.wode_label` of the true calibration and ``d``
+- ``wode``: :func:`calq_datagen.geometry.wode.wode_label` of the true calibration and ``d``
   (dimensionless, 1 = every DoF at ``d_thr``);
-- ``e_epi``: :func:`calq_datagen.epipolar.epipolar_error` of the rectified pair, in pixels of the
-  rectified output images (NaN when SIFT finds too few matches);
+- ``e_epi``: :func:`calq_datagen.geometry.epipolar.epipolar_error` of the rectified pair, in
+  pixels of the rectified output images (NaN when SIFT finds too few matches);
 - ``matches``: the number of SIFT matches behind ``e_epi``.
 
 :func:`sweep` returns a :class:`SweepResult`; :func:`save_sweep` writes ``sweep.csv`` (columns
@@ -35,13 +35,13 @@ from typing import TYPE_CHECKING, Any, TextIO
 import cv2
 import numpy as np
 
-from calq_datagen.atomic import atomic_path
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.disturbance import DOF_NAMES, apply_disturbance, d_thr_vector
-from calq_datagen.epipolar import DEFAULT_RATIO, MIN_MATCHES, epipolar_error
-from calq_datagen.errors import CalqError, ConfigError, ImageError
-from calq_datagen.rectify import METHODS, rectify_pair
-from calq_datagen.wode import wode_label
+from calq_common.atomic import atomic_path
+from calq_common.errors import CalqError, ConfigError, ImageError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance, d_thr_vector
+from calq_datagen.geometry.epipolar import DEFAULT_RATIO, MIN_MATCHES, epipolar_error
+from calq_datagen.geometry.rectify import METHODS, rectify_pair
+from calq_datagen.geometry.wode import wode_label
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

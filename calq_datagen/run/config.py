@@ -54,7 +54,7 @@ from typing import Any
 
 import yaml
 
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
 
 SOURCE_KINDS = ("kitti", "euroc", "folder", "synthetic")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
@@ -67,7 +67,7 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "folder": ("calibration", "image_size", "name"),
     "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
-PIPELINES_DIR = Path(__file__).resolve().parents[1] / "pipelines"
+PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _VAR = re.compile(r"\$\{([^}]*)\}")
 
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from calq_datagen.errors import CalibrationError
+from calq_common.errors import CalibrationError
 
 DISTORTION_MODELS = ("radtan", "equidistant")
 _RADTAN_LENGTHS = (0, 4, 5, 8, 12, 14)

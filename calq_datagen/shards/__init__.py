@@ -50,10 +50,10 @@ from typing import Any
 import h5py
 import numpy as np
 
+from calq_common.atomic import atomic_write_text, fsync_path, temp_sibling
+from calq_common.errors import ShardError
 from calq_datagen import __version__
-from calq_datagen.atomic import atomic_write_text, fsync_path, temp_sibling
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ShardError
+from calq_datagen.geometry.calibration import StereoCalibration
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"

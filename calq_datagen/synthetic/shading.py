@@ -19,7 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
-from calq_datagen.sources import _street as st
+from calq_datagen.synthetic import street as st
 
 F32 = np.float32
 _M_A = np.uint32(0x9E3779B1)

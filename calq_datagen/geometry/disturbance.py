@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.errors import ConfigError
+from calq_common.errors import ConfigError
+from calq_datagen.geometry.calibration import StereoCalibration
 
 DOF_NAMES = ("x", "y", "z", "alpha", "beta", "gamma")
 DEFAULT_RANGE_FACTOR = 1.5

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calq_datagen.errors import ImageError
-from calq_datagen.images import to_gray
+from calq_common.errors import ImageError
+from calq_common.images import to_gray
 
 DEFAULT_RATIO = 0.75
 MIN_MATCHES = 8  # the eight-point minimum of the RANSAC fundamental-matrix fit

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from calq_datagen.errors import CalibrationError, ImageError
+from calq_common.errors import CalibrationError, ImageError
 
 
 class Crop(NamedTuple):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calq_datagen.sources._street import FACE_POS_Z, Prims
+from calq_datagen.synthetic.street import FACE_POS_Z, Prims
 
 TILE = 8
 NEAR_M = 0.05

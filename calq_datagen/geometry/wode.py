@@ -23,14 +23,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.disturbance import (
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import (
     as_disturbance,
     d_thr_vector,
     rotation_xyz,
     unit_disturbance,
 )
-from calq_datagen.rectify import rectifying_rotations
+from calq_datagen.geometry.rectify import rectifying_rotations
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,7 +54,7 @@ class WodeLabel:
 
 def _rotation_angles(R: np.ndarray) -> np.ndarray:
     """(n,) angles (radians) of the rotations ``R`` (n, 3, 3); vectorised
-    :func:`~calq_datagen.calibration.rotation_angle_rad` (atan2: exact near 0)."""
+    :func:`~calq_datagen.geometry.calibration.rotation_angle_rad` (atan2: exact near 0)."""
     c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
     skew = np.stack(
         [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1
@@ -74,7 +74,7 @@ def dof_weights(
         calib_true: the true calibration.
         d: (6,) disturbance ``(x, y, z, alpha, beta, gamma)``, metres and radians; each
             component is applied alone, with the convention of
-            :func:`~calq_datagen.disturbance.apply_disturbance`.
+            :func:`~calq_datagen.geometry.disturbance.apply_disturbance`.
         reference: ``(R1*, R2*)`` of ``calib_true`` if already computed.
     """
     d = as_disturbance(d)

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from calq_datagen.atomic import atomic_path
-from calq_datagen.disturbance import DOF_NAMES
-from calq_datagen.errors import ShardError
+from calq_common.atomic import atomic_path
+from calq_common.errors import ShardError
+from calq_datagen.geometry.disturbance import DOF_NAMES
 from calq_datagen.shards import (
     MANIFEST_NAME,
     SPLITS,

@@ -9,8 +9,8 @@ that coordinate lies inside the raw image, ``0 <= x <= W - 1`` and ``0 <= y <= H
 
 :func:`rectify_pair` is the one function the dataset generator and ``calq-train check`` share:
 rectify with the calibration the rig believes, crop both images to the largest common valid
-rectangle of the raw aspect ratio (:mod:`calq_datagen.crop`), resize to the output size. Two
-methods give the same images within interpolation noise:
+rectangle of the raw aspect ratio (:mod:`calq_datagen.geometry.crop`), resize to the output size.
+Two methods give the same images within interpolation noise:
 
 - ``"reference"``: full-resolution ``initUndistortRectifyMap`` + ``remap`` of both images, the
   masks from those maps, the crop, then ``resize`` (area when shrinking, bilinear otherwise).
@@ -46,9 +46,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.crop import Crop, crop_and_resize, largest_valid_rectangle
-from calq_datagen.errors import ConfigError, ImageError
+from calq_common.errors import ConfigError, ImageError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.crop import Crop, crop_and_resize, largest_valid_rectangle
 
 DEFAULT_ALPHA = 0.0
 """Default free-scaling parameter: ``alpha`` of ``cv2.stereoRectify`` (radtan) or ``balance``

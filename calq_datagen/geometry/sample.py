@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calq_datagen.calibration import StereoCalibration
-from calq_datagen.crop import Crop
-from calq_datagen.disturbance import apply_disturbance, as_disturbance
-from calq_datagen.rectify import DEFAULT_ALPHA, rectify_pair
-from calq_datagen.wode import WodeLabel, wode_label
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.crop import Crop
+from calq_datagen.geometry.disturbance import apply_disturbance, as_disturbance
+from calq_datagen.geometry.rectify import DEFAULT_ALPHA, rectify_pair
+from calq_datagen.geometry.wode import WodeLabel, wode_label
 
 
 @dataclass(frozen=True, eq=False)
@@ -24,7 +24,7 @@ class Sample:
             cropped to the common valid rectangle and resized to the output size.
         crop: ``(x, y, w, h)`` of that rectangle in the full-size rectified image.
         disturbance: (6,) float64 ``(x, y, z, alpha, beta, gamma)``, metres and radians.
-        label: the :class:`~calq_datagen.wode.WodeLabel` of ``disturbance``.
+        label: the :class:`~calq_datagen.geometry.wode.WodeLabel` of ``disturbance``.
     """
 
     left: np.ndarray
@@ -51,12 +51,12 @@ def make_sample(
         left, right: raw images, (H, W) or (H, W, C) uint8, of ``calib_true.image_size``.
         calib_true: the rig's valid calibration.
         d: (6,) disturbance, metres and radians (e.g. from
-            :func:`~calq_datagen.disturbance.sample_disturbance`).
+            :func:`~calq_datagen.geometry.disturbance.sample_disturbance`).
         d_thr: WODE threshold, scalar or (6,), metres and radians.
         output_size: ``(width, height)`` of the sample's images, default the raw size.
         alpha: rectification free scaling (fisheye ``balance``).
-        method: ``"fast"`` or ``"reference"`` (:func:`~calq_datagen.rectify.rectify_pair`).
-        prefiltered: a per-frame cache for :func:`~calq_datagen.rectify.rectify_pair`.
+        method: ``"fast"`` or ``"reference"`` (:func:`~calq_datagen.geometry.rectify.rectify_pair`).
+        prefiltered: a per-frame cache for :func:`~calq_datagen.geometry.rectify.rectify_pair`.
     """
     disturbance = as_disturbance(d)
     calib_believed = apply_disturbance(calib_true, disturbance)

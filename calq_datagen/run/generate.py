@@ -1,6 +1,6 @@
 """The parallel, deterministic, resumable shard generator.
 
-A run turns a :class:`~calq_datagen.config.PipelineConfig` into a dataset folder (layout in
+A run turns a :class:`~calq_datagen.run.config.PipelineConfig` into a dataset folder (layout in
 :mod:`calq_datagen.shards`):
 
 1. **Plan** (main process, cheap): list the source's frames, split them by frame into
@@ -42,13 +42,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from calq_common.errors import ConfigError, ImageError, ShardError, SourceError
+from calq_common.images import read_image
 from calq_datagen import __version__
-from calq_datagen.config import PipelineConfig
-from calq_datagen.disturbance import sample_disturbance
-from calq_datagen.epipolar import epipolar_error
-from calq_datagen.errors import ConfigError, ImageError, ShardError, SourceError
-from calq_datagen.images import read_image
-from calq_datagen.sample import Sample, make_sample
+from calq_datagen.geometry.disturbance import sample_disturbance
+from calq_datagen.geometry.epipolar import epipolar_error
+from calq_datagen.geometry.sample import Sample, make_sample
+from calq_datagen.geometry.wode import wode_label
+from calq_datagen.run.config import PipelineConfig
 from calq_datagen.shards import (
     MANIFEST_NAME,
     SCHEMA_VERSION,
@@ -61,7 +62,6 @@ from calq_datagen.shards import (
     write_text,
 )
 from calq_datagen.sources import open_source, split_by_sequence, split_frames
-from calq_datagen.wode import wode_label
 
 PARTIAL_DIR = ".partial"
 BACKENDS = ("loky", "dask")
