@@ -669,13 +669,11 @@ def prepare_settings(
     """
     from calq_datagen.geometry.disturbance import d_thr_vector
     from calq_datagen.odometry.vocabulary import ensure_vocabulary
+    from calq_datagen.sources.base import single_calibration
 
     if not frames:
         raise SourceError("no frames to evaluate")
-    calib = frames[0].calibration
-    for f in frames[1:]:
-        if f.calibration is not calib and f.calibration != calib:
-            raise SourceError(f"frame {f.frame_id}: its calibration differs from the first frame's")
+    calib = single_calibration(frames)
     gt = load_ground_truth(frames)
     if checkpoint is not None:
         if not Path(checkpoint).is_file():

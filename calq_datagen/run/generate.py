@@ -62,6 +62,7 @@ from calq_datagen.shards import (
     write_text,
 )
 from calq_datagen.sources import open_source, split_by_sequence, split_frames
+from calq_datagen.sources.base import single_calibration
 
 PARTIAL_DIR = ".partial"
 BACKENDS = ("loky", "dask")
@@ -489,17 +490,6 @@ def _keep(job: ShardJob, out: Path, records: dict[str, ShardResult]) -> ShardRes
     return r
 
 
-def _single_calibration(frames: Sequence[Any]) -> Any:
-    calib = frames[0].calibration
-    for f in frames[1:]:
-        if f.calibration is not calib and f.calibration != calib:
-            raise SourceError(
-                f"frame {f.frame_id}: its calibration differs from that of {frames[0].frame_id}; "
-                "one pipeline is one rig (split the sources into separate pipelines)"
-            )
-    return calib
-
-
 def _probe_channels(frames: Sequence[Any], skip_bad: bool) -> int:
     for f in frames:
         try:
@@ -686,7 +676,7 @@ def generate(
         frames, unmatched = list(frames), 0
     if not frames:
         raise SourceError("no frames to generate from")
-    calib = _single_calibration(frames)
+    calib = single_calibration(frames)
     by_split = split_frames_for(config, frames)
     per_frame = {
         "train": config.samples_per_frame,

@@ -359,6 +359,23 @@ def _sorted(keys: Iterable) -> list:
 # -- splits -------------------------------------------------------------------------------------
 
 
+def single_calibration(frames: Sequence[Frame]) -> StereoCalibration:
+    """The one calibration that all ``frames`` share; SourceError naming the first that differs.
+
+    One pipeline (and one odometry run) is one rig: frames of several rigs are refused.
+    """
+    if not frames:
+        raise SourceError("no frames")
+    calib = frames[0].calibration
+    for f in frames[1:]:
+        if f.calibration is not calib and f.calibration != calib:
+            raise SourceError(
+                f"frame {f.frame_id}: its calibration differs from that of {frames[0].frame_id}; "
+                "one pipeline is one rig (split the sources into separate pipelines)"
+            )
+    return calib
+
+
 def _draw(seed: int, frame_id: str) -> float:
     """A uniform number in [0, 1) fixed by ``(seed, frame_id)`` alone."""
     digest = hashlib.blake2b(f"{int(seed)}\x00{frame_id}".encode(), digest_size=8).digest()
