@@ -9,6 +9,8 @@ Formats (see each module for its layout and conventions):
 - ``opencv``: OpenCV FileStorage YAML, one file or ``intrinsics.yml`` + ``extrinsics.yml``
   (:mod:`calq_datagen.formats.opencv`).
 - ``json``: the JSON that calq writes (:meth:`StereoCalibration.to_json`).
+- ``rosbag``: the ``sensor_msgs/CameraInfo`` topics of a ROS 1 ``.bag`` or ROS 2 bag folder
+  (:mod:`calq_datagen.formats.camerainfo`; needs the ``ros`` extra).
 
 Every malformed input raises :class:`~calq_common.errors.CalibrationError` naming the file and
 the key.
@@ -36,7 +38,7 @@ from calq_datagen.formats.kitti import FILE_NAME as KITTI_FILE_NAME
 from calq_datagen.formats.opencv import read_opencv
 from calq_datagen.geometry.calibration import StereoCalibration
 
-FORMATS = ("kitti", "euroc", "kalibr", "opencv", "json")
+FORMATS = ("kitti", "euroc", "kalibr", "opencv", "json", "rosbag")
 PathLike = str | Path
 CalibrationPath = PathLike | Sequence[PathLike]
 
@@ -58,6 +60,8 @@ _KALIBR_CAM = re.compile(r"^cam0\s*:", re.MULTILINE)
 
 
 def _detect_folder(path: Path) -> str:
+    if (path / "metadata.yaml").is_file():
+        return "rosbag"
     if path.name == "mav0" or (path / "mav0").is_dir() or (path / "cam0" / "sensor.yaml").exists():
         return "euroc"
     if (path / KITTI_FILE_NAME).is_file():
@@ -91,6 +95,8 @@ def detect_format(path: CalibrationPath) -> str:
         return "kalibr"
     if name.endswith(".json"):
         return "json"
+    if name.endswith(".bag"):
+        return "rosbag"
     if not path.exists():
         raise CalibrationError("path does not exist, expected a calibration file or folder", path)
     text = read_text(path, "a calibration file")
@@ -178,6 +184,10 @@ def _load(path: Path, fmt: str, cameras: tuple[str, str], rectified: bool) -> St
         return read_kitti_cam_to_cam(path, cameras=cameras, rectified=rectified)
     if fmt == "euroc":
         return read_euroc(path)
+    if fmt == "rosbag":
+        from calq_datagen.sources.rosbag import bag_calibration
+
+        return bag_calibration(path)
     if fmt == "kalibr":
         if path.is_dir():
             chains = sorted(path.glob("*camchain*.yaml"))

@@ -43,7 +43,6 @@ import numpy as np
 from tqdm import tqdm
 
 from calq_common.errors import ConfigError, ImageError, ShardError, SourceError
-from calq_common.images import read_image
 from calq_datagen import __version__
 from calq_datagen.geometry.disturbance import sample_disturbance
 from calq_datagen.geometry.epipolar import epipolar_error
@@ -493,7 +492,7 @@ def _keep(job: ShardJob, out: Path, records: dict[str, ShardResult]) -> ShardRes
 def _probe_channels(frames: Sequence[Any], skip_bad: bool) -> int:
     for f in frames:
         try:
-            img = read_image(f.left_path)
+            img = f.load()[0]  # sources whose frames are no files (ROS bags) too
         except ImageError:
             if skip_bad:
                 continue

@@ -1,4 +1,4 @@
-"""Frame sources: KITTI raw, EuRoC, plain folders, and the embedded synthetic street.
+"""Frame sources: KITTI raw, EuRoC, plain folders, ROS bags, and the embedded synthetic street.
 
 ``open_source(kind, root, **options)`` builds a source from a pipeline config; its
 ``frames()`` lists :class:`Frame` objects (paths only, images read by ``Frame.load``) and its
@@ -24,8 +24,9 @@ from calq_datagen.sources.base import (
 from calq_datagen.sources.euroc import EurocSource
 from calq_datagen.sources.folder import FolderSource
 from calq_datagen.sources.kitti import KittiSource
+from calq_datagen.sources.rosbag import RosbagSource
 
-SOURCE_KINDS = ("kitti", "euroc", "folder", "synthetic")
+SOURCE_KINDS = ("kitti", "euroc", "folder", "rosbag", "synthetic")
 
 __all__ = [
     "SOURCE_KINDS",
@@ -33,6 +34,7 @@ __all__ = [
     "FolderSource",
     "Frame",
     "KittiSource",
+    "RosbagSource",
     "SequenceReport",
     "SequenceSource",
     "SourceReport",
@@ -48,7 +50,12 @@ def _factory(kind: str):
         from calq_datagen.sources.synthetic import synthetic_source
 
         return synthetic_source
-    return {"kitti": KittiSource, "euroc": EurocSource, "folder": FolderSource}[kind]
+    return {
+        "kitti": KittiSource,
+        "euroc": EurocSource,
+        "folder": FolderSource,
+        "rosbag": RosbagSource,
+    }[kind]
 
 
 def source_options(kind: str) -> tuple[str, ...]:
@@ -68,6 +75,9 @@ def open_source(kind: str, root: str | Path, **options: Any) -> SequenceSource:
       (``"extract"`` raw or ``"sync"`` rectified).
     - ``"euroc"``: ``sequences`` (names or globs), ``tolerance_ns`` (default 0).
     - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``.
+    - ``"rosbag"``: ``bags`` (names or globs), ``left_topic``, ``right_topic``,
+      ``tolerance_ns`` (default: frame period / 4), ``every``, ``calibration`` (default: the
+      bag's CameraInfo); ``root`` may be the bag itself.
     - ``"synthetic"``: ``frames``, ``seed``, ``image_size``, ``calibration`` (path or
       StereoCalibration), ``workers``, ``progress``: renders into ``root`` when missing or
       different, reuses it when current, and returns the KITTI source over it.
