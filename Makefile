@@ -25,7 +25,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,dask,onnx,blosc,slam]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,dask,onnx,blosc,slam,ros]'
 	touch $@
 
 test: $(STAMP)

@@ -60,13 +60,16 @@ def synth(
 
 
 @cli.command(name="frames")
-@click.argument("root", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("root", type=click.Path(exists=True, path_type=Path))
 @click.option("--kind", type=click.Choice(SOURCE_KINDS), required=True, help="Dataset layout.")
 @click.option("--drive", "drives", multiple=True, help="KITTI drive name or glob (repeatable).")
 @click.option("--cameras", type=CAMERAS, default=None, help="KITTI camera pair, e.g. 02,03.")
 @click.option("--prefer", type=click.Choice(["extract", "sync"]), default=None)
 @click.option("--sequence", "sequences", multiple=True, help="EuRoC sequence name or glob.")
 @click.option("--tolerance-ns", type=click.IntRange(min=0), default=None)
+@click.option("--left-topic", default=None, help="ROS bag: left image topic (default: detected).")
+@click.option("--right-topic", default=None, help="ROS bag: right image topic.")
+@click.option("--every", type=click.IntRange(min=1), default=None, help="ROS bag: every N-th pair.")
 @click.option("--calib", type=click.Path(exists=True, path_type=Path), default=None)
 @click.option("--ratio", default=0.8, show_default=True, type=click.FloatRange(0, 1))
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0))
@@ -78,6 +81,9 @@ def frames_cmd(
     prefer: str | None,
     sequences: tuple[str, ...],
     tolerance_ns: int | None,
+    left_topic: str | None,
+    right_topic: str | None,
+    every: int | None,
     calib: Path | None,
     ratio: float,
     seed: int,
@@ -89,6 +95,9 @@ def frames_cmd(
         "prefer": prefer,
         "sequences": list(sequences) or None,
         "tolerance_ns": tolerance_ns,
+        "left_topic": left_topic,
+        "right_topic": right_topic,
+        "every": every,
         "calibration": calib,
     }
     options = {k: v for k, v in given.items() if v is not None}

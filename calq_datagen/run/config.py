@@ -9,13 +9,17 @@ A pipeline file, with the defaults of the optional keys::
 
     name: kitti_0926                # required
     source:
-      kind: kitti                   # kitti | euroc | folder | synthetic (required)
+      kind: kitti                   # kitti | euroc | folder | rosbag | synthetic (required)
       root: ${DATA_ROOT}            # required
       drives: [2011_09_26_drive_*]  # kitti: names or globs (default: all)
       sequences: [MH_01_easy]       # euroc: sequence folders (default: all)
       cameras: ["02", "03"]         # kitti camera pair
       prefer: extract               # kitti: extract (raw) or sync (rectified)
-      tolerance_ns: 0               # euroc: timestamp pairing tolerance
+      tolerance_ns: 0               # euroc, rosbag: timestamp pairing tolerance
+      bags: [MH_01_easy.bag]        # rosbag: bag names or globs in root (default: all)
+      left_topic: /cam0/image_raw   # rosbag: image topics (default: detected)
+      right_topic: /cam1/image_raw
+      every: 1                      # rosbag: keep every N-th pair
       frames: 60                    # synthetic: frames to render
       seed: 0                       # synthetic: scene seed
       image_size: [1392, 512]       # synthetic: render size; folder: size for the calibration
@@ -56,7 +60,7 @@ import yaml
 
 from calq_common.errors import ConfigError
 
-SOURCE_KINDS = ("kitti", "euroc", "folder", "synthetic")
+SOURCE_KINDS = ("kitti", "euroc", "folder", "rosbag", "synthetic")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LABEL_SETS = (("wode",), ("wode", "e_epi"))
 METHODS = ("fast", "reference")
@@ -65,10 +69,12 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "kitti": ("drives", "cameras", "prefer"),
     "euroc": ("sequences", "tolerance_ns"),
     "folder": ("calibration", "image_size", "name"),
+    "rosbag": ("bags", "left_topic", "right_topic", "tolerance_ns", "every", "calibration"),
     "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
 PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _VAR = re.compile(r"\$\{([^}]*)\}")
+_ROSBAG_KEYS = ("bags", "left_topic", "right_topic", "every")
 
 
 @dataclass(frozen=True)
@@ -91,12 +97,16 @@ class SourceConfig:
     image_size: tuple[int, int] | None = None
     name: str | None = None
     calibration: str | None = None
+    bags: tuple[str, ...] | None = None
+    left_topic: str | None = None
+    right_topic: str | None = None
+    every: int | None = None
 
     def options(self) -> dict[str, Any]:
         """Keyword options for ``open_source(kind, root, **options)``: the keys that are set
         and that the kind takes (``calibration`` of KITTI / EuRoC is applied by the generator)."""
         out = {k: getattr(self, k) for k in KIND_OPTIONS[self.kind] if getattr(self, k) is not None}
-        for k in ("drives", "sequences", "cameras", "image_size"):
+        for k in ("drives", "sequences", "cameras", "image_size", "bags"):
             if k in out:
                 out[k] = list(out[k])
         return out
@@ -143,8 +153,13 @@ class PipelineConfig:
         return "e_epi" in self.labels
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (tuples become lists)."""
-        return json.loads(json.dumps(asdict(self)))
+        """Plain JSON-able dict (tuples become lists); the rosbag source keys only when set, so
+        that the configs of the other kinds (and their hashes) are what they were before."""
+        d = json.loads(json.dumps(asdict(self)))
+        for key in _ROSBAG_KEYS:
+            if d["source"][key] is None:
+                del d["source"][key]
+        return d
 
     def to_json(self) -> str:
         """The canonical JSON: sorted keys, no whitespace; the input of :meth:`config_hash`."""
@@ -256,7 +271,7 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
             )
     root = _substitute(c, "source.root", c.string("source.root", data["root"]), data_root)
     opt: dict[str, Any] = {}
-    for key in ("drives", "sequences"):
+    for key in ("drives", "sequences", "bags"):
         if data.get(key) is not None:
             opt[key] = c.strings(f"source.{key}", data[key])
     if data.get("cameras") is not None:
@@ -278,8 +293,11 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
         opt["seed"] = c.integer("source.seed", data["seed"], 0)
     if data.get("image_size") is not None:
         opt["image_size"] = _size(c, "source.image_size", data["image_size"])
-    if data.get("name") is not None:
-        opt["name"] = c.string("source.name", data["name"])
+    for key in ("name", "left_topic", "right_topic"):
+        if data.get(key) is not None:
+            opt[key] = c.string(f"source.{key}", data[key])
+    if data.get("every") is not None:
+        opt["every"] = c.integer("source.every", data["every"], 1)
     if data.get("calibration") is not None:
         path = c.string("source.calibration", data["calibration"])
         opt["calibration"] = _substitute(c, "source.calibration", path, data_root)
