@@ -89,7 +89,7 @@ def naive_reference(frames: list, calib, config, n: int) -> float:
     """Samples per second of the plain loop: full-resolution maps + remap of both images, crop,
     resize, WODE; frames decoded beforehand (no I/O)."""
     from calq_datagen.geometry.sample import make_sample
-    from calq_datagen.run.generate import disturbance_for
+    from calq_datagen.run.plan import disturbance_for
 
     images = [f.load() for f in frames]
     d_thr = np.asarray(config.d_thr_vector)
@@ -103,12 +103,12 @@ def naive_reference(frames: list, calib, config, n: int) -> float:
 
 
 def generator_rate(config, frames: list, workers: int, tmp: Path) -> tuple[float, Any]:
-    from calq_datagen.run.generate import generate
+    from calq_datagen.run.generate import RunOptions, generate
 
     out = tmp / f"gen-{workers}"
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    result = generate(config, out, workers=workers, progress=False, frames=frames)
+    result = generate(config, out, RunOptions(workers=workers), frames=frames)
     seconds = time.perf_counter() - t0
     shutil.rmtree(out, ignore_errors=True)
     return result.totals["all"] / seconds, result
@@ -129,7 +129,7 @@ def _split_with_train(frames: list, n_train: int) -> dict[str, Any]:
 
 
 def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.run.generate import open_frames
+    from calq_datagen.run.frames import open_frames
 
     rows = []
     sequences = []
@@ -256,7 +256,8 @@ def _compressions() -> list[str]:
 
 
 def bench_reading(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.run.generate import generate, open_frames
+    from calq_datagen.run.frames import open_frames
+    from calq_datagen.run.generate import RunOptions, generate
     from calq_datagen.shards import shard_paths
 
     rows = []
@@ -274,7 +275,7 @@ def bench_reading(quick: bool, tmp: Path) -> dict[str, Any]:
     frames = list(open_frames(base).frames)[:n_frames]
     for comp in _compressions():
         out = tmp / f"read-{comp}"
-        generate(base.replace(compression=comp), out, workers=2, progress=False, frames=frames)
+        generate(base.replace(compression=comp), out, RunOptions(workers=2), frames=frames)
         paths = shard_paths(out, "train")
         raw = max(_raw_h5py_rate(paths) for _ in range(4))
         n = sum(_count(p) for p in paths)
@@ -303,7 +304,7 @@ def _count(path: Path) -> int:
 
 
 def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
-    from calq_datagen.run.generate import open_frames
+    from calq_datagen.run.frames import open_frames
 
     base = _config("synthetic", None, seen_samples_per_frame=0, samples_per_shard=32)
     frames = list(open_frames(base).frames)[:4]

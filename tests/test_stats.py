@@ -21,6 +21,8 @@ from calq_datagen.analysis.stats import (
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards import (
     SCHEMA_VERSION,
+    SampleRecord,
+    ShardLayout,
     ShardWriter,
     shard_name,
     write_manifest,
@@ -56,21 +58,23 @@ def _make_dataset(root, per_shard: int = 4):
                 "pipeline": PIPELINE,
             }
             with ShardWriter(
-                root / rel, image_shape=(H, W, 3), capacity=len(chunk), attrs=attrs
+                root / rel, ShardLayout((H, W, 3)), capacity=len(chunk), attrs=attrs
             ) as w:
                 for j, v in enumerate(chunk):
                     img = np.full((H, W, 3), 10 * (k + j), np.uint8)
                     d = np.full(6, 0.075 * (2 * v / 2.0 - 1.0))
                     w.append(
-                        left=img,
-                        right=img,
-                        wode=v,
-                        delta=v * 0.01,
-                        disturbance=d,
-                        weights=np.ones(6),
-                        crop=(0, 0, W, H),
-                        frame=f"f{k + j}",
-                        sample_index=k + j,
+                        SampleRecord(
+                            left=img,
+                            right=img,
+                            wode=v,
+                            delta=v * 0.01,
+                            disturbance=d,
+                            weights=np.ones(6),
+                            crop=(0, 0, W, H),
+                            frame=f"f{k + j}",
+                            sample_index=k + j,
+                        )
                     )
             entries.append(
                 {

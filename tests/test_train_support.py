@@ -16,7 +16,13 @@ import numpy as np
 
 from calq_datagen import shards
 from calq_datagen.geometry.calibration import StereoCalibration
-from calq_datagen.shards import ShardWriter, shard_name, write_manifest
+from calq_datagen.shards import (
+    SampleRecord,
+    ShardLayout,
+    ShardWriter,
+    shard_name,
+    write_manifest,
+)
 
 MAX_SHIFT = 4
 
@@ -84,24 +90,25 @@ def write_shards(
             path = root / split / shard_name(k)
             with ShardWriter(
                 path,
-                image_shape=(h, w, channels),
+                ShardLayout((h, w, channels), compression),
                 capacity=m,
                 attrs={**attrs, "split": split},
-                compression=compression,
             ) as writer:
                 for i in range(m):
                     shift = int(rng.integers(0, MAX_SHIFT + 1))
                     left, right = shifted_pair(rng, size, channels, shift)
                     writer.append(
-                        left=left,
-                        right=right,
-                        wode=shift / 2.0,
-                        delta=shift / 2.0,
-                        disturbance=np.zeros(6),
-                        weights=np.zeros(6),
-                        crop=(0, 0, w, h),
-                        frame=f"{split}/{s0 + i:04d}",
-                        sample_index=start + i,
+                        SampleRecord(
+                            left=left,
+                            right=right,
+                            wode=shift / 2.0,
+                            delta=shift / 2.0,
+                            disturbance=np.zeros(6),
+                            weights=np.zeros(6),
+                            crop=(0, 0, w, h),
+                            frame=f"{split}/{s0 + i:04d}",
+                            sample_index=start + i,
+                        )
                     )
             entries.append(
                 {
@@ -141,7 +148,7 @@ def trained_run(tmp_path_factory) -> Path:
         base = tmp_path_factory.mktemp("trained")
         root = write_shards(base / "shards", {"train": 8, "test": 6, "seen": 4}, seed=7)
         config = load_config(None, {"epochs": 1, "batch_size": 4, "workers": 0})
-        fit(root, base / "run", config, progress=False, log=lambda s: None)
+        fit(root, base / "run", config, log=lambda s: None)
         _RUNS["tiny"] = base / "run"
     return _RUNS["tiny"]
 
@@ -170,8 +177,8 @@ def kitti_run(tmp_path_factory) -> Path:
             },
             where="test pipeline",
         )
-        generate(pipeline, base / "shards", workers=1, progress=False)
+        generate(pipeline, base / "shards")
         config = load_config(None, {"epochs": 1, "batch_size": 4, "workers": 0})
-        fit(base / "shards", base / "run", config, progress=False, log=lambda s: None)
+        fit(base / "shards", base / "run", config, log=lambda s: None)
         _RUNS["kitti"] = base / "run"
     return _RUNS["kitti"]

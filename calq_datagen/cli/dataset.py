@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import click
 
+from calq_common.progress import Progress, progress_bar
 from calq_datagen.analysis.stats import (
     dataset_stats,
     format_stats,
@@ -17,10 +20,31 @@ from calq_datagen.analysis.stats import (
 )
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import SIZE
-from calq_datagen.run.config import load_config
+from calq_datagen.run.config import PipelineConfig, load_config
 from calq_datagen.shards import SPLITS
 
-BACKENDS = ("loky", "dask")  # calq_datagen.run.generate.BACKENDS, without importing it at start-up
+BACKENDS = ("loky", "dask")  # calq_datagen.run.backends.BACKENDS, without importing it at start-up
+
+
+@contextlib.contextmanager
+def rendering_progress(config: PipelineConfig, enabled: bool) -> Iterator[Progress | None]:
+    """A :data:`Progress` for rendering ``config``'s synthetic sequence: its bar (unit pair) is
+    drawn only once rendering starts, so an already rendered sequence shows none."""
+    if not enabled or config.source.kind != "synthetic":
+        yield None
+        return
+    with contextlib.ExitStack() as stack:
+        bar: list[Progress] = []
+
+        def rendered(n: int) -> None:
+            if not bar:
+                total = config.source.frames
+                bar.append(
+                    stack.enter_context(progress_bar(total=total, desc="rendering", unit="pair"))
+                )
+            bar[0](n)
+
+        yield rendered
 
 
 @cli.command(name="generate")
@@ -83,19 +107,20 @@ def generate_cmd(
         "samples_per_shard": samples_per_shard,
         "output_size": list(output_size) if output_size else None,
     }
-    from calq_datagen.run.generate import generate, result_dict
+    from calq_datagen.run.generate import RunOptions, prepare_run, result_dict, run_prepared
 
     config = load_config(pipeline, data_root=data_root, overrides=overrides)
-    result = generate(
-        config,
-        out,
-        workers=workers,
-        backend=backend,
-        scheduler=scheduler,
-        overwrite=overwrite,
-        skip_bad=skip_bad,
-        progress=not no_progress,
-    )
+    options = RunOptions(workers, backend, scheduler, overwrite=overwrite, skip_bad=skip_bad)
+    with rendering_progress(config, enabled=not no_progress) as rendered:
+        run = prepare_run(config, out, options, progress=rendered)
+    with progress_bar(
+        total=run.total_samples,
+        initial=run.kept_samples,
+        desc=config.name,
+        unit="sample",
+        enabled=not no_progress,
+    ) as advance:
+        result = run_prepared(run, progress=advance)
     if as_json:
         click.echo(json.dumps(result_dict(result), indent=2, sort_keys=True))
     else:

@@ -171,12 +171,14 @@ def odometry_cmd(
     Writes OUT/trials.csv, OUT/summary.json (Spearman of ATE with WODE and e_epi, the 2 sigma
     rule's accuracy and precision) and plots. Re-running the same command resumes.
     """
+    from calq_datagen.cli.dataset import rendering_progress
     from calq_datagen.odometry.trials import evaluate_odometry, sequence_frames
-    from calq_datagen.run.generate import open_frames
+    from calq_datagen.run.frames import open_frames
 
     threshold = _d_thr(d_thr)
     config = load_config(pipeline, data_root=data_root)
-    source = open_frames(config, workers=workers, progress=not no_progress)
+    with rendering_progress(config, enabled=not no_progress) as rendered:
+        source = open_frames(config, workers=workers, progress=rendered)
     frames = sequence_frames(source.frames, sequence)
     if max_frames is not None:
         frames = frames[:max_frames]

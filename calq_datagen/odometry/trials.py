@@ -153,7 +153,7 @@ def trial_disturbance(settings: OdometrySettings, trial: int) -> np.ndarray:
     """(6,) disturbance of ``trial``: zero for trial 0, else drawn as in training."""
     if trial == 0:
         return np.zeros(6)
-    from calq_datagen.run.generate import disturbance_for
+    from calq_datagen.run.plan import disturbance_for
 
     return disturbance_for(settings.seed, trial, settings.d_thr, settings.range_factor)
 

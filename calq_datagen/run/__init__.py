@@ -1,2 +1,4 @@
-"""The generator's run: the pipeline config, the plan, the workers, output and resume, and the
-joblib / Dask backends (:func:`calq_datagen.run.generate.generate` is the entry point)."""
+"""The generator's run: the pipeline config (``config``), the plan and seeding (``plan``), the
+source's frames (``frames``), one shard task (``worker``), output and resume (``output``), the
+joblib / Dask backends (``backends``); :func:`calq_datagen.run.generate.generate` is the entry
+point."""

@@ -31,7 +31,7 @@ def test_e_epi_labels_are_stored_and_reproducible(tmp_path):
         seen_samples_per_frame=0,
         max_frames=2,
     )
-    generate(cfg, tmp_path / "ds", progress=False)
+    generate(cfg, tmp_path / "ds")
     assert verify_dataset(tmp_path / "ds").ok
     for p in shard_paths(tmp_path / "ds"):
         with ShardReader(p) as r:
@@ -52,8 +52,8 @@ def test_compressed_dataset_holds_the_same_samples(tmp_path, compression):
     base = load_config("kitti_0926", data_root=KITTI_ROOT).replace(
         output_size=[64, 24], samples_per_frame=1, seen_samples_per_frame=0, samples_per_shard=3
     )
-    generate(base, tmp_path / "none", progress=False)
-    generate(base.replace(compression=compression), tmp_path / "c", progress=False)
+    generate(base, tmp_path / "none")
+    generate(base.replace(compression=compression), tmp_path / "c")
     assert verify_dataset(tmp_path / "c").ok
     for a, b in zip(shard_paths(tmp_path / "none"), shard_paths(tmp_path / "c"), strict=True):
         with ShardReader(a) as ra, ShardReader(b) as rb:
@@ -67,7 +67,7 @@ def test_euroc_grayscale_pairs_are_stored_with_one_channel(tmp_path):
     cfg = load_config("euroc_v101", data_root=EUROC_ROOT).replace(
         output_size=[94, 60], samples_per_frame=1, seen_samples_per_frame=1
     )
-    result = generate(cfg, tmp_path / "ds", progress=False)
+    result = generate(cfg, tmp_path / "ds")
     assert result.image_shape == (60, 94, 1)
     assert result.totals["train"] + result.totals["test"] == 6
     assert verify_dataset(tmp_path / "ds").ok
@@ -85,8 +85,8 @@ def test_calibration_override_is_used_for_labels(tmp_path):
         output_size=[64, 24], samples_per_frame=1, seen_samples_per_frame=0, max_frames=2
     )
     over = base.replace(source={**base.to_dict()["source"], "calibration": str(copy)})
-    generate(base, tmp_path / "a", progress=False)
-    generate(over, tmp_path / "b", progress=False)
+    generate(base, tmp_path / "a")
+    generate(over, tmp_path / "b")
     np.testing.assert_array_equal(_all(tmp_path / "a", "wode"), _all(tmp_path / "b", "wode"))
     with ShardReader(shard_paths(tmp_path / "b")[0]) as r:
         assert r.calibration.source.startswith(str(copy))

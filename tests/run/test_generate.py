@@ -22,12 +22,9 @@ from calq_datagen.analysis.stats import verify_dataset
 from calq_datagen.geometry.disturbance import sample_disturbance
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.config import load_config
-from calq_datagen.run.generate import (
-    PARTIAL_DIR,
-    disturbance_for,
-    generate,
-    plan_jobs,
-)
+from calq_datagen.run.generate import RunOptions, generate, prepare_run, run_prepared
+from calq_datagen.run.output import PARTIAL_DIR
+from calq_datagen.run.plan import disturbance_for, plan_jobs
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
 
 pytestmark = pytest.mark.usefixtures("shared_data")
@@ -101,7 +98,7 @@ def test_disturbance_depends_on_seed_and_index_only():
 
 def test_kitti_drive_0048_labels_agree_with_disturbances_and_calibration(tmp_path):
     cfg = kitti_config(output_size=[128, 48])
-    result = generate(cfg, tmp_path / "ds", progress=False)
+    result = generate(cfg, tmp_path / "ds")
     # 5 frames -> 4 train / 1 test; 2 samples each, 1 seen sample per training frame
     assert result.totals == {"train": 8, "test": 2, "seen": 4, "all": 14}
     manifest = read_manifest(tmp_path / "ds")
@@ -141,46 +138,52 @@ def test_kitti_drive_0048_labels_agree_with_disturbances_and_calibration(tmp_pat
 
 def test_byte_identical_for_workers_and_backends(tmp_path):
     cfg = kitti_config(samples_per_frame=1, seen_samples_per_frame=1, samples_per_shard=2)
-    generate(cfg, tmp_path / "w1", workers=1, progress=False)
-    generate(cfg, tmp_path / "w2", workers=2, progress=False)
+    generate(cfg, tmp_path / "w1", RunOptions(workers=1))
+    generate(cfg, tmp_path / "w2", RunOptions(workers=2))
     reference = tree_bytes(tmp_path / "w1")
     assert len(reference) == 1 + 5  # manifest + ceil(4/2) + 1 + 2 shards
     assert tree_bytes(tmp_path / "w2") == reference
     pytest.importorskip("distributed")
-    generate(cfg, tmp_path / "dask", workers=2, backend="dask", progress=False)
+    generate(cfg, tmp_path / "dask", RunOptions(workers=2, backend="dask"))
     assert tree_bytes(tmp_path / "dask") == reference
 
 
 def test_rerun_keeps_good_shards_and_remakes_damaged_ones(tmp_path):
     cfg = kitti_config(seen_samples_per_frame=0)
     out = tmp_path / "ds"
-    first = generate(cfg, out, progress=False)
+    first = generate(cfg, out)
     reference = tree_bytes(out)
-    again = generate(cfg, out, progress=False)
+    again = generate(cfg, out)
     assert again.generated_shards == 0 and again.kept_shards == len(first.shards)
     victim = out / first.shards[1].path
     victim.write_bytes(victim.read_bytes()[:-10])
     (out / first.shards[2].path).unlink()
-    repaired = generate(cfg, out, progress=False)
+    run = prepare_run(cfg, out)
+    assert run.total_samples == first.totals["all"]
+    remade = sum(first.shards[i].stop - first.shards[i].start for i in (1, 2))
+    assert run.kept_samples == run.total_samples - remade
+    reported: list[int] = []
+    repaired = run_prepared(run, progress=reported.append)
     assert repaired.generated_shards == 2
+    assert sorted(reported) == sorted(first.shards[i].count for i in (1, 2))
     assert tree_bytes(out) == reference
 
 
 def test_other_config_in_existing_output_is_refused(tmp_path):
     out = tmp_path / "ds"
-    generate(kitti_config(seen_samples_per_frame=0), out, progress=False)
+    generate(kitti_config(seen_samples_per_frame=0), out)
     before = tree_bytes(out)
     with pytest.raises(ConfigError, match="holds a dataset of another config"):
-        generate(kitti_config(seen_samples_per_frame=0, seed=1), out, progress=False)
+        generate(kitti_config(seen_samples_per_frame=0, seed=1), out)
     assert tree_bytes(out) == before
     result = generate(
-        kitti_config(seen_samples_per_frame=0, seed=1), out, overwrite=True, progress=False
+        kitti_config(seen_samples_per_frame=0, seed=1), out, RunOptions(overwrite=True)
     )
     assert result.kept_shards == 0 and verify_dataset(out).ok
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match="not empty and holds no calq dataset"):
-        generate(kitti_config(), tmp_path / "other", progress=False)
+        generate(kitti_config(), tmp_path / "other")
 
 
 def _cli(*args: str) -> list[str]:
@@ -206,13 +209,13 @@ def test_sigkill_halfway_then_resume_is_byte_identical(tmp_path):
         data_root=KITTI_ROOT,
         overrides={"output_size": [64, 24], "samples_per_frame": 4, "samples_per_shard": 1},
     )
-    generate(cfg, tmp_path / "full", progress=False)
+    generate(cfg, tmp_path / "full")
     reference = tree_bytes(tmp_path / "full")
     n_shards = len(read_manifest(tmp_path / "full")["shards"])
     out = tmp_path / "killed"
     proc = subprocess.Popen(
         _cli(*args, "--out", str(out)),
-        cwd=Path(__file__).resolve().parents[1],
+        cwd=Path(__file__).resolve().parents[2],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         start_new_session=True,
@@ -234,7 +237,7 @@ def test_sigkill_halfway_then_resume_is_byte_identical(tmp_path):
     assert 0 < kept_before < n_shards
     rerun = subprocess.run(
         _cli(*args, "--out", str(out)),
-        cwd=Path(__file__).resolve().parents[1],
+        cwd=Path(__file__).resolve().parents[2],
         capture_output=True,
         text=True,
         timeout=300,
@@ -252,7 +255,7 @@ def _peak_rss_mb(samples_per_frame: int, out: Path) -> float:
         f"cfg = load_config('kitti_0926', data_root={str(KITTI_ROOT)!r}).replace("
         f"output_size=None, samples_per_frame={samples_per_frame}, seen_samples_per_frame=0,"
         " samples_per_shard=1000)\n"
-        f"r = generate(cfg, {str(out)!r}, progress=False)\n"
+        f"r = generate(cfg, {str(out)!r})\n"
         "print(r.totals['all'], r.peak_rss_mb)\n"
     )
     proc = subprocess.run(
@@ -288,3 +291,11 @@ def test_wode_of_a_500_sample_synthetic_run_spans_0_to_2():
     assert 0.5 < np.median(wode) < 1.0
     counts, _ = np.histogram(wode, bins=np.arange(0.0, 2.01, 0.25))
     assert counts.sum() == 500 and np.count_nonzero(counts) >= 7  # no gaps from 0 to 1.75
+
+
+def test_run_options_refuse_unknown_backend_and_no_workers():
+    with pytest.raises(ConfigError, match="backend 'spark'"):
+        RunOptions(backend="spark")
+    with pytest.raises(ConfigError, match="workers: expected an integer >= 1"):
+        RunOptions(workers=0)
+    assert RunOptions(workers=2).workers == 2

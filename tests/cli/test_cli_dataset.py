@@ -13,9 +13,10 @@ import pytest
 from conftest import KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT, REPO_ROOT
 
 from calq_datagen.cli import main
+from calq_datagen.cli.dataset import rendering_progress
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.config import load_config
-from calq_datagen.run.generate import disturbance_for
+from calq_datagen.run.plan import disturbance_for
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
 
 pytestmark = pytest.mark.usefixtures("shared_data")
@@ -221,3 +222,18 @@ def test_make_dataset_kitti_0926(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "[train]" in proc.stdout and (out / "stats.png").is_file()
     assert read_manifest(out)["totals"]["all"] == 5 * 8 + 4 * 2
+
+
+def test_rendering_bar_appears_only_once_rendering_starts(capsys):
+    synthetic = load_config(str(REPO_ROOT / "pipelines" / "synthetic.yaml"))
+    with rendering_progress(synthetic, enabled=True) as rendered:
+        assert rendered is not None
+        assert capsys.readouterr().err == ""  # an already rendered sequence shows no bar
+        rendered(3)
+    err = capsys.readouterr().err
+    assert "rendering" in err and f"3/{synthetic.source.frames}" in err and "pair" in err
+    with rendering_progress(synthetic, enabled=False) as rendered:
+        assert rendered is None
+    kitti = load_config("kitti_0926", data_root=KITTI_ROOT)
+    with rendering_progress(kitti, enabled=True) as rendered:
+        assert rendered is None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -15,6 +16,8 @@ from calq_common.errors import ShardError
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards import (
     SCHEMA_VERSION,
+    SampleRecord,
+    ShardLayout,
     ShardReader,
     ShardWriter,
     check_shard,
@@ -70,21 +73,27 @@ def _sample(k: int, channels: int = 3) -> dict:
     }
 
 
-def _write(path: Path, n: int, capacity: int | None = None, **kwargs) -> ShardWriter:
-    channels = kwargs.pop("channels", 3)
-    extra = kwargs.get("extra_labels", ())
+def _record(k: int, channels: int = 3, **extra: float) -> SampleRecord:
+    return SampleRecord(**_sample(k, channels), extra=extra)
+
+
+def _write(
+    path: Path,
+    n: int,
+    capacity: int | None = None,
+    *,
+    channels: int = 3,
+    compression: str | None = None,
+    extra_labels: tuple[str, ...] = (),
+    **kwargs,
+) -> ShardWriter:
+    layout = ShardLayout((H, W, channels), compression, extra_labels)
     with ShardWriter(
-        path,
-        image_shape=(H, W, channels),
-        capacity=n if capacity is None else capacity,
-        attrs=_attrs(),
-        **kwargs,
+        path, layout, capacity=n if capacity is None else capacity, attrs=_attrs(), **kwargs
     ) as writer:
         for k in range(n):
-            s = _sample(k, channels)
-            if extra:
-                s.update(e_epi=0.1 * k if k % 2 else float("nan"), matches=10 + k)
-            writer.append(**s)
+            extra = {"e_epi": 0.1 * k if k % 2 else float("nan"), "matches": 10 + k}
+            writer.append(_record(k, channels, **(extra if extra_labels else {})))
     return writer
 
 
@@ -220,55 +229,45 @@ def test_error_inside_with_leaves_nothing(tmp_path):
     path = tmp_path / shard_name(0)
     with (
         pytest.raises(RuntimeError),
-        ShardWriter(path, image_shape=(H, W, 3), capacity=2, attrs=_attrs()) as w,
+        ShardWriter(path, ShardLayout((H, W, 3)), capacity=2, attrs=_attrs()) as w,
     ):
-        w.append(**_sample(0))
+        w.append(_record(0))
         raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_append_validates_shapes_capacity_and_extras(tmp_path):
     path = tmp_path / shard_name(0)
-    with ShardWriter(path, image_shape=(H, W, 3), capacity=1, attrs=_attrs()) as w:
-        bad = _sample(0)
-        bad["left"] = bad["left"][:-1]
+    with ShardWriter(path, ShardLayout((H, W, 3)), capacity=1, attrs=_attrs()) as w:
+        good = _record(0)
         with pytest.raises(ShardError, match="left image must be uint8"):
-            w.append(**bad)
-        bad = _sample(0)
-        bad["disturbance"] = np.zeros(5)
+            w.append(dataclasses.replace(good, left=good.left[:-1]))
         with pytest.raises(ShardError, match="disturbance must have 6"):
-            w.append(**bad)
+            w.append(dataclasses.replace(good, disturbance=np.zeros(5)))
         with pytest.raises(ShardError, match="extra labels"):
-            w.append(**_sample(0), e_epi=1.0)
-        w.append(**_sample(0))
+            w.append(_record(0, e_epi=1.0))
+        w.append(good)
         with pytest.raises(ShardError, match="full"):
-            w.append(**_sample(1))
+            w.append(_record(1))
     assert check_shard(path) == []
 
 
 def test_writer_rejects_bad_arguments(tmp_path):
     with pytest.raises(ShardError, match="missing shard attribute"):
-        ShardWriter(tmp_path / "x.h5", image_shape=(H, W, 3), capacity=1, attrs={})
+        ShardWriter(tmp_path / "x.h5", ShardLayout((H, W, 3)), capacity=1, attrs={})
     with pytest.raises(ShardError, match="image_shape"):
-        ShardWriter(tmp_path / "x.h5", image_shape=(H, W, 2), capacity=1, attrs=_attrs())
+        ShardWriter(tmp_path / "x.h5", ShardLayout((H, W, 2)), capacity=1, attrs=_attrs())
     with pytest.raises(ShardError, match="unknown compression"):
-        ShardWriter(
-            tmp_path / "x.h5", image_shape=(H, W, 3), capacity=1, attrs=_attrs(), compression="gz"
-        )
+        ShardWriter(tmp_path / "x.h5", ShardLayout((H, W, 3), "gz"), capacity=1, attrs=_attrs())
     with pytest.raises(ShardError, match="unknown extra label"):
-        ShardWriter(
-            tmp_path / "x.h5",
-            image_shape=(H, W, 3),
-            capacity=1,
-            attrs=_attrs(),
-            extra_labels=("foo",),
-        )
+        layout = ShardLayout((H, W, 3), extra_labels=("foo",))
+        ShardWriter(tmp_path / "x.h5", layout, capacity=1, attrs=_attrs())
 
 
 def test_unwritable_folder_is_a_shard_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    w = ShardWriter(blocker / shard_name(0), image_shape=(H, W, 3), capacity=1, attrs=_attrs())
+    w = ShardWriter(blocker / shard_name(0), ShardLayout((H, W, 3)), capacity=1, attrs=_attrs())
     with pytest.raises(ShardError, match="cannot write a shard here"), w:
         pass
 

@@ -1,0 +1,136 @@
+"""The plan of a run (pure, no I/O): frames per split, shard jobs of consecutive global sample
+indices, their fingerprints, and the seeding of each sample's disturbance.
+
+Global sample indices run ``train``, then ``test``, then ``seen``, grouped by frame; each split
+is cut into shards of ``samples_per_shard`` consecutive indices. The disturbance of global
+sample ``k`` is drawn from ``np.random.default_rng([seed, k])`` alone, so the content does not
+depend on the number of workers, the backend or the order in which shards finish.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calq_datagen.geometry.disturbance import sample_disturbance
+from calq_datagen.run.config import PipelineConfig
+from calq_datagen.shards import SPLITS, shard_name
+from calq_datagen.sources import split_by_sequence, split_frames
+
+
+@dataclass(frozen=True)
+class FrameSamples:
+    """One frame and the global sample indices a shard makes from it."""
+
+    frame: Any  # calq_datagen.sources.Frame
+    sample_indices: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    """One task: the shard ``path`` (relative to OUT) holding samples ``start .. stop - 1``."""
+
+    path: str
+    split: str
+    start: int
+    stop: int
+    groups: tuple[FrameSamples, ...]
+    fingerprint: str
+
+    @property
+    def capacity(self) -> int:
+        return self.stop - self.start
+
+    @property
+    def record_name(self) -> str:
+        return f"{self.split}-{Path(self.path).name}.json"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Frames per split and the shard jobs, in global sample order."""
+
+    frames: dict[str, tuple[Any, ...]]
+    jobs: tuple[ShardJob, ...]
+    totals: dict[str, int]
+
+
+def _fingerprint(config_hash: str, path: str, groups: Iterable[FrameSamples]) -> str:
+    items = [
+        [g.frame.frame_id, str(g.frame.left_path), str(g.frame.right_path), list(g.sample_indices)]
+        for g in groups
+    ]
+    text = json.dumps([config_hash, path, items], separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def plan_jobs(
+    frames_by_split: Mapping[str, Sequence[Any]],
+    samples_per_frame: Mapping[str, int],
+    samples_per_shard: int,
+    config_hash: str,
+) -> Plan:
+    """Cut every split into shard jobs of consecutive global sample indices.
+
+    Args:
+        frames_by_split: frames of ``train``, ``test`` and ``seen`` (``seen`` = train frames).
+        samples_per_frame: samples per frame of each split.
+        samples_per_shard: shard capacity.
+        config_hash: enters each job's fingerprint.
+    """
+    jobs: list[ShardJob] = []
+    totals: dict[str, int] = {}
+    offset = 0
+    for split in SPLITS:
+        frames = tuple(frames_by_split.get(split, ()))
+        K = samples_per_frame.get(split, 0)
+        n = len(frames) * K
+        totals[split] = n
+        for shard, a in enumerate(range(0, n, samples_per_shard)):
+            b = min(a + samples_per_shard, n)
+            groups = tuple(
+                FrameSamples(
+                    frames[f],
+                    tuple(offset + j for j in range(max(a, f * K), min(b, (f + 1) * K))),
+                )
+                for f in range(a // K, (b - 1) // K + 1)
+            )
+            path = f"{split}/{shard_name(shard)}"
+            fp = _fingerprint(config_hash, path, groups)
+            jobs.append(ShardJob(path, split, offset + a, offset + b, groups, fp))
+        offset += n
+    totals["all"] = offset
+    return Plan({s: tuple(frames_by_split.get(s, ())) for s in SPLITS}, tuple(jobs), totals)
+
+
+def disturbance_for(seed: int, k: int, d_thr: Sequence[float], range_factor: float) -> np.ndarray:
+    """The disturbance (6,) of global sample ``k``: from ``default_rng([seed, k])`` alone."""
+    rng = np.random.default_rng([int(seed), int(k)])
+    return sample_disturbance(rng, np.asarray(d_thr, dtype=np.float64), range_factor)
+
+
+def split_frames_for(config: PipelineConfig, frames: Sequence[Any]) -> dict[str, list[Any]]:
+    """``{"train", "test", "seen"}`` frame lists: the configured split; seen = train frames."""
+    sp = config.split
+    if sp.test_sequences is not None:
+        parts = split_by_sequence(list(frames), list(sp.test_sequences))
+    else:
+        parts = split_frames(list(frames), ratio=sp.ratio, seed=sp.seed)
+    train, test = list(parts["train"]), list(parts["test"])
+    return {"train": train, "test": test, "seen": train}
+
+
+def samples_per_frame_of(config: PipelineConfig) -> dict[str, int]:
+    """Samples per frame of each split: ``samples_per_frame`` for train and test,
+    ``seen_samples_per_frame`` for seen."""
+    return {
+        "train": config.samples_per_frame,
+        "test": config.samples_per_frame,
+        "seen": config.seen_samples_per_frame,
+    }

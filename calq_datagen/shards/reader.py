@@ -1,0 +1,324 @@
+"""The shard reader, the schema check of one shard, and the shard files of a dataset folder."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from calq_common.errors import ShardError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.shards.manifest import manifest_path, read_manifest
+from calq_datagen.shards.schema import (
+    EXTRA_LABEL_DTYPES,
+    IMAGE_DATASETS,
+    LABEL_DTYPES,
+    LABEL_WIDTHS,
+    REQUIRED_ATTRS,
+    SCHEMA_VERSION,
+    SPLITS,
+)
+
+_SHARD_RE = re.compile(r"^shard-\d{5}\.h5$")
+
+
+def _decode_attr(value: Any) -> Any:
+    if isinstance(value, bytes):
+        return value.decode("utf-8")
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class ShardReader:
+    """Read one shard; opens the file lazily and reopens it in a forked or spawned worker.
+
+    Safe to hand to ``torch.utils.data.DataLoader`` workers: the HDF5 handle is never pickled,
+    and a handle inherited across ``fork`` is dropped and reopened in the child.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._file: h5py.File | None = None
+        self._pid: int | None = None
+        self._attrs: dict[str, Any] | None = None
+        self._len: int | None = None
+        self._offsets: dict[str, np.ndarray] | None = None  # byte offset of each raw chunk
+        self._direct: bool | None = None  # whether images can be read without HDF5
+        self._fd: int | None = None
+
+    # -- handle ---------------------------------------------------------------------------
+
+    def _h5(self) -> h5py.File:
+        if self._file is not None and self._pid == os.getpid():
+            return self._file
+        self._file, self._fd, self._offsets, self._direct = None, None, None, None
+        if not self.path.is_file():
+            raise ShardError(f"{self.path}: shard not found")
+        with contextlib.suppress(ImportError):
+            import hdf5plugin  # noqa: F401  (Blosc-compressed shards)
+        try:
+            f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise ShardError(f"{self.path}: not a readable HDF5 shard ({exc})") from exc
+        version = _decode_attr(f.attrs.get("schema_version"))
+        if version != SCHEMA_VERSION:
+            f.close()
+            raise ShardError(f"{self.path}: schema_version {version!r}, expected {SCHEMA_VERSION}")
+        missing = [n for n in (*IMAGE_DATASETS, *LABEL_DTYPES, "frame") if n not in f]
+        if missing:
+            f.close()
+            raise ShardError(f"{self.path}: missing dataset(s) {', '.join(missing)}")
+        self._file, self._pid = f, os.getpid()
+        return f
+
+    def close(self) -> None:
+        if self._pid == os.getpid():
+            if self._file is not None:
+                with contextlib.suppress(Exception):
+                    self._file.close()
+            if self._fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(self._fd)
+        self._file, self._fd, self._offsets, self._direct = None, None, None, None
+
+    def __enter__(self) -> ShardReader:
+        self._h5()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"path": self.path, "_attrs": self._attrs, "_len": self._len}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        ShardReader.__init__(self, state["path"])
+        self._attrs, self._len = state["_attrs"], state["_len"]
+
+    # -- content --------------------------------------------------------------------------
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """Root attributes: JSON strings stay ``str``, arrays become lists, scalars Python."""
+        if self._attrs is None:
+            f = self._h5()
+            self._attrs = {k: _decode_attr(f.attrs[k]) for k in sorted(f.attrs)}
+        return self._attrs
+
+    @property
+    def split(self) -> str:
+        return str(self.attrs.get("split", ""))
+
+    @property
+    def calibration(self) -> StereoCalibration:
+        """The true calibration the shard's samples were labelled with."""
+        return StereoCalibration.from_json(self.attrs["calibration"], source=str(self.path))
+
+    @property
+    def pipeline(self) -> dict[str, Any]:
+        """The resolved pipeline config the shard was made with."""
+        return json.loads(self.attrs["pipeline"])
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """``(H, W, C)`` of the stored images."""
+        return tuple(self._h5()["left"].shape[1:])  # type: ignore[return-value]
+
+    def __len__(self) -> int:
+        if self._len is None:
+            self._len = int(self._h5()["left"].shape[0])
+        return self._len
+
+    def _check_index(self, i: int) -> int:
+        n = len(self)
+        j = int(i) + n if int(i) < 0 else int(i)
+        if not 0 <= j < n:
+            raise IndexError(f"{self.path}: sample {i} out of range (0..{n - 1})")
+        return j
+
+    def pair(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sample ``i``: ``(left, right)``, each ``(H, W, C)`` uint8."""
+        shape = self.image_shape
+        left, right = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+        self.read_pair_into(i, left, right)
+        return left, right
+
+    def read_pair_into(self, i: int, left: np.ndarray, right: np.ndarray) -> None:
+        """Read sample ``i`` into ``left`` and ``right`` (C-contiguous ``(H, W, C)`` uint8).
+
+        Uncompressed shards store each image as one contiguous chunk: it is read straight from
+        the file into the destination (one ``preadv``, no intermediate buffer, the GIL
+        released); compressed ones are decoded by HDF5 into the destination.
+        """
+        j = self._check_index(i)
+        offsets = self._chunk_offsets()
+        if offsets is None:
+            f = self._h5()
+            for name, out in (("left", left), ("right", right)):
+                f[name].read_direct(out, source_sel=np.s_[j])
+            return
+        assert self._fd is not None
+        for name, out in (("left", left), ("right", right)):
+            view = memoryview(out).cast("B")  # type: ignore[arg-type]
+            got = os.preadv(self._fd, [view], int(offsets[name][j]))
+            if got != view.nbytes:
+                raise ShardError(f"{self.path}: sample {j} {name} image is truncated")
+
+    def _chunk_offsets(self) -> dict[str, np.ndarray] | None:
+        """File offsets of the one-sample chunks of ``left`` and ``right`` (``None`` when a
+        filter or another chunk layout needs HDF5 to read them)."""
+        f = self._h5()
+        if self._direct is not None:
+            return self._offsets
+        self._direct = False
+        n, shape = len(self), f["left"].shape[1:]
+        nbytes = int(np.prod(shape))
+        offsets = {}
+        for name in IMAGE_DATASETS:
+            d = f[name]
+            plist = d.id.get_create_plist()
+            if plist.get_nfilters() or d.chunks != (1, *shape) or d.id.get_num_chunks() != n:
+                return None
+            o = np.full(n, -1, dtype=np.int64)
+            for k in range(n):
+                info = d.id.get_chunk_info(k)
+                if info.size != nbytes:
+                    return None
+                o[info.chunk_offset[0]] = info.byte_offset
+            if (o < 0).any():
+                return None
+            offsets[name] = o
+        self._fd = os.open(self.path, os.O_RDONLY)
+        self._offsets, self._direct = offsets, True
+        return offsets
+
+    def pairs(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """Samples ``start:stop``: ``(left, right)``, each ``(n, H, W, C)`` uint8."""
+        f = self._h5()
+        return f["left"][start:stop], f["right"][start:stop]
+
+    def labels(self) -> dict[str, np.ndarray]:
+        """Every label array: wode (N,), delta (N,), disturbance (N, 6), weights (N, 6),
+        crop (N, 4), frame (N,) str, sample_index (N,), and e_epi / matches when stored."""
+        f = self._h5()
+        out: dict[str, np.ndarray] = {}
+        for key in (*LABEL_DTYPES, *EXTRA_LABEL_DTYPES):
+            if key in f:
+                out[key] = f[key][()]
+        frames = f["frame"].asstr()[()]
+        out["frame"] = np.array(list(frames), dtype=str) if len(frames) else np.zeros(0, str)
+        return out
+
+
+# -- schema check ---------------------------------------------------------------------------
+
+
+def check_shard(path: str | Path) -> list[str]:
+    """Schema problems of one shard file (empty list: it conforms). Never raises."""
+    p = Path(path)
+    try:
+        reader = ShardReader(p)
+        f = reader._h5()
+    except ShardError as exc:
+        return [str(exc)]
+    problems: list[str] = []
+    try:
+        attrs = reader.attrs
+        for key in (*REQUIRED_ATTRS, "calq_version"):
+            if key not in attrs:
+                problems.append(f"missing attribute {key}")
+        if "d_thr" in attrs and np.shape(attrs["d_thr"]) != (6,):
+            problems.append("attribute d_thr must hold 6 numbers")
+        if "output_size" in attrs and np.shape(attrs["output_size"]) != (2,):
+            problems.append("attribute output_size must be [w, h]")
+        left, right = f["left"], f["right"]
+        n = left.shape[0]
+        if left.dtype != np.uint8 or left.ndim != 4 or left.shape[3] not in (1, 3):
+            problems.append(f"left must be uint8 (N, H, W, 1|3), got {left.dtype} {left.shape}")
+        if right.shape != left.shape or right.dtype != left.dtype:
+            problems.append(f"right {right.shape} differs from left {left.shape}")
+        if left.ndim == 4 and left.chunks != (1, *left.shape[1:]):
+            problems.append(f"left must have one chunk per sample, got chunks {left.chunks}")
+        if "output_size" in attrs and left.ndim == 4:
+            w, h = attrs["output_size"]
+            if (left.shape[2], left.shape[1]) != (w, h):
+                problems.append(
+                    f"images are {left.shape[2]}x{left.shape[1]}, attribute says {w}x{h}"
+                )
+        for key, dtype in {**LABEL_DTYPES, **EXTRA_LABEL_DTYPES}.items():
+            if key not in f:
+                continue
+            d = f[key]
+            width = LABEL_WIDTHS.get(key)
+            shape = (n,) if width is None else (n, width)
+            if d.shape != shape or d.dtype != dtype:
+                problems.append(f"{key} must be {dtype} {shape}, got {d.dtype} {d.shape}")
+        if f["frame"].shape != (n,) or h5py.check_string_dtype(f["frame"].dtype) is None:
+            problems.append(f"frame must be UTF-8 strings ({n},)")
+        if ("e_epi" in f) != ("matches" in f):
+            problems.append("e_epi and matches must be stored together")
+        if not problems and n:
+            reader.pair(n - 1)
+            labels = reader.labels()
+            if not np.all(np.isfinite(labels["wode"])):
+                problems.append("wode holds NaN or inf")
+    except Exception as exc:  # a damaged file can fail anywhere inside HDF5
+        problems.append(f"unreadable content ({type(exc).__name__}: {exc})")
+    finally:
+        reader.close()
+    return [f"{p}: {m}" for m in problems]
+
+
+def _split_of(path: Path) -> str:
+    return path.parent.name
+
+
+def shard_paths(root_or_shard: str | Path, split: str | None = None) -> list[Path]:
+    """The shard files of a dataset folder (in manifest order) or ``[path]`` for one shard.
+
+    Without a manifest, the folder's ``<split>/shard-NNNNN.h5`` files are listed in name order.
+    ``split`` keeps only that split's shards.
+    """
+    p = Path(root_or_shard)
+    if split is not None and split not in SPLITS:
+        raise ShardError(f"unknown split {split!r}, expected one of {', '.join(SPLITS)}")
+    if p.is_file():
+        return [p]
+    if not p.is_dir():
+        raise ShardError(f"{p}: no such shard file or dataset folder")
+    if manifest_path(p).is_file():
+        entries = read_manifest(p)["shards"]
+        return [p / e["path"] for e in entries if split is None or e["split"] == split]
+    splits = SPLITS if split is None else (split,)
+    found = [
+        f
+        for s in splits
+        if (p / s).is_dir()
+        for f in sorted((p / s).iterdir())
+        if _SHARD_RE.match(f.name)
+    ]
+    if not found and _SHARD_RE.match(p.name) is None:
+        found = [f for f in sorted(p.iterdir()) if _SHARD_RE.match(f.name)]
+        if split is not None:
+            found = [f for f in found if _split_of(f) == split]
+    return found
+
+
+def iter_readers(root_or_shard: str | Path, split: str | None = None) -> Iterator[ShardReader]:
+    """A :class:`ShardReader` for each shard of :func:`shard_paths`."""
+    for path in shard_paths(root_or_shard, split):
+        yield ShardReader(path)

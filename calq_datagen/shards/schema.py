@@ -1,0 +1,37 @@
+"""The format's constants: schema version, splits, dataset names, dtypes and root attributes
+(the table is in :mod:`calq_datagen.shards`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+SPLITS = ("train", "test", "seen")
+COMPRESSIONS = ("none", "lzf", "blosc-lz4")
+LIBVER = ("v110", "v110")
+
+IMAGE_DATASETS = ("left", "right")
+LABEL_DTYPES: dict[str, np.dtype] = {
+    "wode": np.dtype(np.float32),
+    "delta": np.dtype(np.float64),
+    "disturbance": np.dtype(np.float64),
+    "weights": np.dtype(np.float64),
+    "crop": np.dtype(np.int32),
+    "sample_index": np.dtype(np.int64),
+}
+LABEL_WIDTHS = {"disturbance": 6, "weights": 6, "crop": 4}
+EXTRA_LABEL_DTYPES: dict[str, np.dtype] = {
+    "e_epi": np.dtype(np.float64),
+    "matches": np.dtype(np.int32),
+}
+REQUIRED_ATTRS = (
+    "calibration",
+    "d_thr",
+    "delta_thr",
+    "range_factor",
+    "seed",
+    "split",
+    "output_size",
+    "pipeline",
+)
