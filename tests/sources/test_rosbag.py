@@ -21,7 +21,8 @@ from calq_common.errors import CalibrationError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
 from calq_datagen.run.config import from_dict, load_config
-from calq_datagen.run.generate import generate, open_frames
+from calq_datagen.run.frames import open_frames
+from calq_datagen.run.generate import RunOptions, generate
 from calq_datagen.sources import EurocSource, KittiSource, open_source
 from calq_datagen.sources.bags import decode_image
 from calq_datagen.sources.kitti import read_timestamps
@@ -292,8 +293,8 @@ def test_dataset_from_bag_is_the_dataset_from_the_folder(tmp_path):
         "calibration": str(MAV0),
     }
     bag_cfg = from_dict(data)
-    generate(ref, tmp_path / "folder", progress=False)
-    generate(bag_cfg, tmp_path / "bag", workers=2, progress=False)
+    generate(ref, tmp_path / "folder")
+    generate(bag_cfg, tmp_path / "bag", RunOptions(workers=2))
     assert_same_shards(tmp_path / "folder", tmp_path / "bag")
 
 
@@ -316,8 +317,8 @@ def test_kitti_dataset_from_mcap_bag_is_the_one_from_the_files(tmp_path):
         dataclasses.replace(g, frame_id=f.frame_id, sequence=f.sequence)
         for f, g in zip(bag_frames, KittiSource(KITTI_ROOT, drives=["0048"]).frames(), strict=True)
     ]
-    generate(cfg, tmp_path / "bag", progress=False)
-    generate(cfg, tmp_path / "files", progress=False, frames=files)
+    generate(cfg, tmp_path / "bag")
+    generate(cfg, tmp_path / "files", frames=files)
     assert_same_shards(tmp_path / "bag", tmp_path / "files")
 
 
