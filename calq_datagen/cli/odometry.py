@@ -1,34 +1,108 @@
 """calq-datagen verbs (odometry): ``odometry``.
 
-A thin layer over :func:`calq_datagen.odometry.trials.evaluate_odometry`: load the pipeline's
-frames, call, print the summary. ORB-SLAM3 (``pyorbslam3``) is the optional extra ``slam``;
-without it the verb exits 2 with one line saying so.
+A thin layer over :func:`calq_datagen.odometry.evaluate.evaluate_odometry`: load the pipeline's
+frames, build the :class:`~calq_datagen.odometry.settings.OdometryConfig` and (with
+``--checkpoint``) the predictor, call, print the summary. ORB-SLAM3 (``pyorbslam3``) is the
+optional extra ``slam``; without it the verb exits 2 with one line saying so.
 """
 
 from __future__ import annotations
 
 import json
+from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
+import numpy as np
 
 from calq_common.errors import ConfigError
+from calq_common.progress import Progress, progress_bar
 from calq_datagen.cli import cli
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import d_thr_vector
+from calq_datagen.odometry.evaluate import evaluate_odometry, sequence_frames
+from calq_datagen.odometry.settings import OdometryConfig, OdometryError
+from calq_datagen.odometry.vocabulary import MAX_TRAINING_FRAMES
 from calq_datagen.run.config import load_config
+from calq_datagen.run.generate import open_frames
+
+if TYPE_CHECKING:
+    from calq_train.check import Predictor
 
 
-def _d_thr(value: str) -> float | tuple[float, ...]:
+def _d_thr(value: str) -> tuple[float, ...]:
+    """(6,) threshold of ``--d-thr`` (one number for every DoF, or six)."""
     try:
         parts = [float(v) for v in str(value).split(",")]
-        d_thr_vector(parts)  # the generator's own check: one or six finite positive numbers
+        vector = d_thr_vector(parts)  # the generator's own check: one or six positive numbers
     except (ValueError, ConfigError):
         raise click.BadParameter(
             f"expected a positive number or 6 comma-separated positive numbers, got {value!r}",
             param_hint="--d-thr",
         ) from None
-    return parts[0] if len(parts) == 1 else tuple(parts)
+    return tuple(float(v) for v in vector)
+
+
+@dataclass(frozen=True)
+class CheckpointPredictor:
+    """``calq_train``'s :class:`~calq_train.check.Predictor` as the odometry's
+    :class:`~calq_datagen.odometry.settings.WodePredictor`.
+
+    It pickles as its checkpoint path: each trial's process loads the checkpoint again.
+    """
+
+    predictor: Predictor
+
+    @classmethod
+    def load(cls, checkpoint: Path) -> CheckpointPredictor:
+        """OdometryError for a missing file; CheckpointError for one ``check`` cannot use."""
+        from calq_train.check import Predictor  # torch is heavy: only with --checkpoint
+
+        if not Path(checkpoint).is_file():
+            raise OdometryError(f"{checkpoint}: checkpoint file not found")
+        return cls(Predictor.load(checkpoint))
+
+    def __reduce__(self) -> tuple[Any, tuple[Path]]:
+        return (CheckpointPredictor.load, (self.checkpoint.resolve(),))
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.predictor.checkpoint
+
+    @property
+    def delta_thr(self) -> float | None:
+        return self.predictor.delta_thr
+
+    @property
+    def sigma(self) -> float:
+        return self.predictor.sigma
+
+    def predict_pair(
+        self, left: np.ndarray, right: np.ndarray, believed: StereoCalibration
+    ) -> float:
+        """WODE of a raw pair rectified with ``believed``, prepared as ``calq-train check``
+        prepares it (the checkpoint's output size, alpha and method)."""
+        p = self.predictor
+        x_l, x_r = p.prepare(left, right, p.resolve_calibration(believed))
+        return float(p.predict([x_l], [x_r])[0])
+
+
+class _BarOnFirstCall:
+    """A :data:`Progress` whose bar opens on its first call, so that a step that does not run
+    (a cached vocabulary) draws none; the bar closes with ``stack``."""
+
+    def __init__(self, stack: ExitStack, total: int, desc: str, unit: str, enabled: bool):
+        self._open = lambda: stack.enter_context(
+            progress_bar(total=total, desc=desc, unit=unit, enabled=enabled)
+        )
+        self._advance: Progress | None = None
+
+    def __call__(self, n: int) -> None:
+        if self._advance is None:
+            self._advance = self._open()
+        self._advance(n)
 
 
 def _fmt(v: Any, spec: str = ".3g") -> str:
@@ -171,18 +245,9 @@ def odometry_cmd(
     Writes OUT/trials.csv, OUT/summary.json (Spearman of ATE with WODE and e_epi, the 2 sigma
     rule's accuracy and precision) and plots. Re-running the same command resumes.
     """
-    from calq_datagen.odometry.trials import evaluate_odometry, sequence_frames
-    from calq_datagen.run.generate import open_frames
-
     threshold = _d_thr(d_thr)
     config = load_config(pipeline, data_root=data_root)
-    source = open_frames(config, workers=workers, progress=not no_progress)
-    frames = sequence_frames(source.frames, sequence)
-    if max_frames is not None:
-        frames = frames[:max_frames]
-    result = evaluate_odometry(
-        frames,
-        out,
+    odometry = OdometryConfig(
         trials=trials,
         d_thr=threshold,
         range_factor=range_factor,
@@ -190,13 +255,23 @@ def odometry_cmd(
         alpha=config.alpha,
         method=config.method,
         vocabulary=vocabulary,
-        checkpoint=checkpoint,
         workers=workers,
         ate_limit_m=ate_limit,
         sigma=sigma,
         e_epi_frames=e_epi_frames,
-        progress=not no_progress,
     )
+    source = open_frames(config, workers=workers, progress=not no_progress)
+    frames = sequence_frames(source.frames, sequence)
+    if max_frames is not None:
+        frames = frames[:max_frames]
+    predictor = CheckpointPredictor.load(checkpoint) if checkpoint is not None else None
+    show = not no_progress
+    with ExitStack() as bars:
+        vocabulary_bar = _BarOnFirstCall(
+            bars, min(MAX_TRAINING_FRAMES, len(frames)), "vocabulary", "frame", show
+        )
+        trials_bar = _BarOnFirstCall(bars, trials + 1, "odometry", "trial", show)
+        result = evaluate_odometry(frames, out, odometry, predictor, trials_bar, vocabulary_bar)
     if as_json:
         click.echo(json.dumps(result.summary, indent=2, sort_keys=True))
     else:

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+import yaml
 
 from calq_common.errors import SourceError
 
@@ -63,7 +64,7 @@ class GroundTruth:
     max_diff: float
 
 
-def _kitti_drive(left_path: Path) -> Path | None:
+def kitti_drive(left_path: Path) -> Path | None:
     """``<drive>`` of ``<drive>/image_XX/data/<n>.png``, or None for another layout."""
     p = Path(left_path)
     if p.parent.name == "data" and p.parents[1].name.startswith("image_"):
@@ -71,7 +72,7 @@ def _kitti_drive(left_path: Path) -> Path | None:
     return None
 
 
-def _euroc_mav0(left_path: Path) -> Path | None:
+def euroc_mav0(left_path: Path) -> Path | None:
     """``<sequence>/mav0`` of ``mav0/camX/data/<t_ns>.png``, or None for another layout."""
     p = Path(left_path)
     if p.parent.name == "data" and len(p.parents) > 3 and p.parents[2].name == "mav0":
@@ -272,8 +273,6 @@ def _quat_wxyz_to_R(q: np.ndarray) -> np.ndarray:
 
 
 def _euroc_T_BS(sensor_yaml: Path) -> np.ndarray:
-    import yaml
-
     if not sensor_yaml.is_file():
         raise SourceError(f"{sensor_yaml}: missing (T_BS of the camera is needed)")
     text = "\n".join(ln for ln in sensor_yaml.read_text().splitlines() if not ln.startswith("%"))
@@ -330,7 +329,7 @@ def load_ground_truth(frames: Sequence[_FrameLike]) -> GroundTruth:
     if not frames:
         raise SourceError("no frames given, expected at least one to find ground truth")
     first = Path(frames[0].left_path)
-    drive = _kitti_drive(first)
+    drive = kitti_drive(first)
     if drive is not None:
         if (drive / "poses.txt").is_file():
             return _from_poses_txt(frames, drive)
@@ -339,7 +338,7 @@ def load_ground_truth(frames: Sequence[_FrameLike]) -> GroundTruth:
         where = drive
         expected = "poses.txt or oxts/data/*.txt"
     else:
-        mav0 = _euroc_mav0(first)
+        mav0 = euroc_mav0(first)
         if mav0 is not None and (mav0 / "state_groundtruth_estimate0" / "data.csv").is_file():
             return _from_euroc(frames, mav0)
         where = mav0 if mav0 is not None else first.parent

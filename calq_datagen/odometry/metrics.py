@@ -33,7 +33,7 @@ class TrajectoryErrors:
 
 
 def _trajectory(times: np.ndarray, poses: np.ndarray):
-    from evo.core.trajectory import PoseTrajectory3D
+    from evo.core.trajectory import PoseTrajectory3D  # evo is heavy: imported when used
 
     return PoseTrajectory3D(poses_se3=list(poses), timestamps=np.asarray(times, dtype=np.float64))
 
@@ -61,7 +61,7 @@ def trajectory_errors(
         gt: the ground truth.
         rpe_delta: frame distance of the relative pose error.
     """
-    from evo.core import geometry, metrics, sync
+    from evo.core import geometry, metrics, sync  # evo is heavy: imported when used
 
     valid = np.all(np.isfinite(T_world_cam_est.reshape(len(T_world_cam_est), -1)), axis=1)
     nan = TrajectoryErrors(float("nan"), float("nan"), float("nan"), int(valid.sum()))

@@ -23,7 +23,7 @@ N_BINS = 6
 
 def _save(fig, path: Path) -> Path:
     """Save a figure as PNG through a temporary name, then close it."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib is heavy: imported when plotting
 
     path = Path(path)
     try:
@@ -65,7 +65,7 @@ def _scatter(ax, x: np.ndarray, results: Sequence, ate_limit_m: float, xlabel: s
 
 def plot_ate(results: Sequence, ate_limit_m: float, metric: str, path: Path) -> Path:
     """ATE RMSE of each trial against ``metric`` (``wode``, ``e_epi``, ``predicted_wode``)."""
-    import matplotlib
+    import matplotlib  # matplotlib is heavy: imported when plotting
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -88,7 +88,7 @@ def plot_ate(results: Sequence, ate_limit_m: float, metric: str, path: Path) -> 
 
 def plot_success(results: Sequence, ate_limit_m: float, path: Path, n_bins: int = N_BINS) -> Path:
     """Fraction of trials where odometry still works, per WODE bin (counts on the bars)."""
-    import matplotlib
+    import matplotlib  # matplotlib is heavy: imported when plotting
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

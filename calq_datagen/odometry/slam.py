@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -204,7 +205,7 @@ class SlamRun:
 def slam_available() -> tuple[bool, str]:
     """Whether ``pyorbslam3`` imports here, and why not (for a clear skip or error)."""
     try:
-        import pyorbslam3  # noqa: F401
+        import pyorbslam3  # noqa: F401  (optional extra, GPL: imported only when asked)
     except Exception as exc:  # an ImportError, or a missing system library (OSError)
         return False, (
             f"pyorbslam3 (ORB-SLAM3, the optional extra 'slam', Linux x86-64 wheels only) "
@@ -223,8 +224,6 @@ def redirect_output_fds(path: str | os.PathLike | None) -> Iterator[None]:
     if path is None:
         yield
         return
-    import sys
-
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
@@ -261,7 +260,7 @@ def run_stereo_slam(
         workdir: where the settings file is written.
         log_path: where ORB-SLAM3's own output goes (None: this process's stdout/stderr).
     """
-    import pyorbslam3
+    import pyorbslam3  # the optional extra ``slam``: lazy, so the package imports without it
 
     settings = Path(workdir) / "orbslam3_settings.yaml"
     settings.write_text(settings_text(rig, orb), encoding="ascii")

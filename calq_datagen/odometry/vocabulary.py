@@ -25,18 +25,18 @@ import hashlib
 import json
 import math
 import os
-import sys
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalqError
 from calq_common.images import to_gray
+from calq_common.progress import Progress
 
 DESCRIPTOR_BYTES = 32
 SCORING_L1 = 0
@@ -250,7 +250,7 @@ def _with_idf(vocab: Vocabulary, arrays: Sequence[np.ndarray]) -> Vocabulary:
 
 def orb_descriptors(image: np.ndarray, n_features: int = DEFAULT_FEATURES) -> np.ndarray:
     """ORB descriptors (n, 32) uint8 of one image with ORB-SLAM's pyramid (8 levels, 1.2)."""
-    orb = cv2.ORB_create(nfeatures=n_features, scaleFactor=1.2, nlevels=8, fastThreshold=20)
+    orb = cv2.ORB.create(nfeatures=n_features, scaleFactor=1.2, nlevels=8, fastThreshold=20)
     _, desc = orb.detectAndCompute(to_gray(image), None)
     return np.zeros((0, DESCRIPTOR_BYTES), np.uint8) if desc is None else desc
 
@@ -381,29 +381,40 @@ def _writable(folder: Path) -> bool:
     return folder.is_dir() and os.access(folder, os.W_OK) and bool(mode & 0o222)
 
 
+@dataclass(frozen=True)
+class TreeParams:
+    """The vocabulary tree built from a sequence: branching ``k``, depth ``L``, ORB features
+    per image ``n_features`` and at most ``max_frames`` training frames."""
+
+    k: int = DEFAULT_K
+    L: int = DEFAULT_LEVELS
+    n_features: int = DEFAULT_FEATURES
+    max_frames: int = MAX_TRAINING_FRAMES
+
+
 def ensure_vocabulary(
     frames: Sequence,
-    rectify: Callable[[object], tuple[np.ndarray, np.ndarray]],
+    rectify: Callable[[Any], tuple[np.ndarray, np.ndarray]],
     key: str,
     folders: Sequence[Path],
-    k: int = DEFAULT_K,
-    L: int = DEFAULT_LEVELS,
-    n_features: int = DEFAULT_FEATURES,
-    max_frames: int = MAX_TRAINING_FRAMES,
-    progress: bool = True,
+    tree: TreeParams = TreeParams(),
+    progress: Progress | None = None,
 ) -> Path:
     """A vocabulary built from ``frames``, cached as ``<folder>/calq-orbvoc-<hash>.txt``.
 
     Args:
-        frames: the sequence's frames (objects with ``frame_id``); at most ``max_frames``
-            evenly spaced ones are used, left and right image each a document.
+        frames: the sequence's frames (objects with ``frame_id``); at most
+            ``tree.max_frames`` evenly spaced ones are used, left and right image each a
+            document.
         rectify: frame -> the rectified (left, right) images ORB-SLAM3 will see.
         key: text that, with the frame ids and the tree parameters, identifies the result
             (for example the calibration's JSON and the rectification alpha).
         folders: where to look for and write the cache, first choice first (next to the
             sequence, then the output folder); read-only folders are skipped for writing.
+        progress: called with 1 per training frame when the vocabulary is built.
     """
-    idx = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round())
+    k, L, n_features = tree.k, tree.L, tree.n_features
+    idx = np.unique(np.linspace(0, len(frames) - 1, min(tree.max_frames, len(frames))).round())
     chosen = [frames[int(i)] for i in idx]
     ident = json.dumps(
         {"key": key, "frames": [f.frame_id for f in chosen], "k": k, "L": L, "n": n_features}
@@ -423,8 +434,10 @@ def ensure_vocabulary(
             f"no writable folder for the vocabulary cache among {', '.join(map(str, folders))}"
         )
     docs = []
-    for f in tqdm(chosen, desc="vocabulary", unit="frame", disable=not progress, file=sys.stderr):
+    for f in chosen:
         left, right = rectify(f)
         docs += [orb_descriptors(left, n_features), orb_descriptors(right, n_features)]
+        if progress is not None:
+            progress(1)
     vocab = build_vocabulary(docs, k=k, L=L, seed=0)
     return write_vocabulary(target / name, vocab)

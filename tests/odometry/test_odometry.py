@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +20,7 @@ from calq_common.images import read_image
 from calq_datagen.odometry import groundtruth as gtm
 from calq_datagen.odometry import vocabulary as voc
 from calq_datagen.odometry.metrics import trajectory_errors
+from calq_datagen.odometry.settings import OdometryError, OdometryRun, OdometrySettings
 from calq_datagen.odometry.slam import (
     STATE_LOST,
     STATE_OK,
@@ -27,13 +29,8 @@ from calq_datagen.odometry.slam import (
     StereoRig,
     settings_text,
 )
-from calq_datagen.odometry.trials import (
-    CSV_COLUMNS,
-    TrialResult,
-    csv_text,
-    sequence_path_length,
-    summarize,
-)
+from calq_datagen.odometry.store import read_result, trial_path
+from calq_datagen.odometry.trial import sequence_path_length
 
 # -- vocabulary ----------------------------------------------------------------------------
 
@@ -156,17 +153,18 @@ def test_ensure_vocabulary_caches_and_skips_read_only(tmp_path, shared_data):
         img = read_image(f.path)
         return img, img
 
+    tree = voc.TreeParams(k=6, L=3)
     read_only = tmp_path / "ro"
     read_only.mkdir()
     read_only.chmod(0o555)
     out = tmp_path / "out"
     out.mkdir()
-    p1 = voc.ensure_vocabulary(frames, rectify, "key", (read_only, out), k=6, L=3, progress=False)
+    p1 = voc.ensure_vocabulary(frames, rectify, "key", (read_only, out), tree)
     assert p1.parent == out and p1.name.startswith("calq-orbvoc-k6L3-")
     n = len(calls)
-    p2 = voc.ensure_vocabulary(frames, rectify, "key", (read_only, out), k=6, L=3, progress=False)
+    p2 = voc.ensure_vocabulary(frames, rectify, "key", (read_only, out), tree)
     assert p2 == p1 and len(calls) == n  # cached: nothing recomputed
-    p3 = voc.ensure_vocabulary(frames, rectify, "other", (read_only, out), k=6, L=3, progress=False)
+    p3 = voc.ensure_vocabulary(frames, rectify, "other", (read_only, out), tree)
     assert p3 != p1
 
 
@@ -331,120 +329,6 @@ def test_trajectory_errors_scale_error_and_gaps():
     assert math.isnan(none.ate_rmse) and none.matched == 0
 
 
-# -- summary and table --------------------------------------------------------------------
-
-
-def _result(
-    trial: int,
-    wode: float,
-    e_epi: float,
-    ate: float,
-    tracked: bool = True,
-    disturbance: tuple[float, ...] = (0.0,) * 6,
-):
-    return TrialResult(
-        trial=trial,
-        disturbance=disturbance,
-        wode=wode,
-        delta=wode * 0.1,
-        e_epi=e_epi,
-        e_epi_matches=100.0,
-        predicted_wode=float("nan"),
-        tracked=tracked,
-        tracked_fraction=1.0 if tracked else 0.4,
-        first_lost=50 if tracked else 20,
-        ate_rmse=ate,
-        rpe=0.1,
-        path_length=100.0,
-        status="ok",
-        slam_seconds=3.0,
-    )
-
-
-def test_summarize_spearman_and_rule():
-    results = [_result(0, 0.0, 0.1, 0.2)]
-    results += [
-        _result(i, 0.1 * i, [0.5, 0.2, 0.9, 0.4, 0.3][i - 1], 0.2 + 0.3 * i) for i in range(1, 6)
-    ]
-    results.append(_result(6, 1.5, float("nan"), float("nan"), tracked=False))
-    s = summarize(results)
-    assert s["ate_limit_m"] == 1.0 and "1 % of the path length" in s["ate_limit_source"]
-    assert s["spearman"]["wode"] == {
-        "r": 1.0,
-        "p": pytest.approx(0.0, abs=1e-6),
-        "n": 6,
-        "ci95": None,  # too few runs for a bootstrap interval
-    }
-    assert s["spearman"]["e_epi"]["n"] == 6 and s["spearman"]["e_epi"]["r"] < 0.7
-    assert s["spearman_all_runs"]["wode"]["n"] == 7 and s["spearman_all_runs"]["wode"]["r"] == 1.0
-    rule = s["rule"]  # valid when wode <= 2 * 0.13: trials 0, 1, 2; works: ATE < 1 m: 0, 1, 2
-    assert rule["score"] == "wode" and rule["threshold"] == pytest.approx(0.26)
-    assert (rule["tp"], rule["fp"], rule["tn"], rule["fn"]) == (3, 0, 4, 0)
-    assert rule["accuracy"] == 1.0 and rule["precision"] == 1.0
-    s2 = summarize(results, ate_limit_m=0.6, sigma=1.0, sigma_source="--sigma")
-    assert s2["works"] == 2 and s2["rule"]["fp"] == 5 and s2["rule"]["sigma_source"] == "--sigma"
-    json.dumps(s, allow_nan=False)
-
-
-def test_summarize_relates_ate_to_each_dof():
-    """ATE driven by |beta| alone: its per-DoF Spearman is 1, the others' are not."""
-    rng = np.random.default_rng(3)
-    d = rng.uniform(-1, 1, (12, 6)) * 0.003
-    d[0] = 0.0
-    ate = 0.05 + 2000.0 * np.abs(d[:, 4])
-    results = [
-        _result(i, float(np.abs(d[i]).sum()), 0.5, float(ate[i]), disturbance=tuple(d[i]))
-        for i in range(12)
-    ]
-    by_dof = summarize(results)["spearman_by_dof"]
-    assert list(by_dof) == ["x", "y", "z", "alpha", "beta", "gamma"]
-    assert by_dof["beta"]["r"] == pytest.approx(1.0) and by_dof["beta"]["n"] == 12
-    assert all(abs(by_dof[k]["r"]) < 0.9 for k in ("x", "y", "z", "alpha", "gamma"))
-    # the runs with the largest |alpha| lost track: ranked worst, alpha leads the all-runs table
-    lost = np.argsort(np.abs(d[:, 3]))[-4:]
-    results = [replace(r, tracked=False) if r.trial in lost else r for r in results]
-    s = summarize(results)
-    assert s["spearman_by_dof"]["beta"]["n"] == 8
-    every = s["spearman_by_dof_all_runs"]
-    assert every["alpha"]["n"] == 12 and max(every, key=lambda k: every[k]["r"]) == "alpha"
-
-
-def test_spearman_bootstrap_interval_and_comparison():
-    """The interval holds r, is [1, 1] for a monotone relation, is reproducible, and the
-    paired comparison says which metric ranks ATE better."""
-    rng = np.random.default_rng(5)
-    n = 60
-    good = rng.uniform(0, 2, n)
-    noise = rng.uniform(0, 2, n)
-    ate = np.exp(good) + 0.5 * rng.normal(size=n)
-    results = [_result(i, float(good[i]), float(noise[i]), float(ate[i]) + 10.0) for i in range(n)]
-    s = summarize(results)
-    w, e = s["spearman"]["wode"], s["spearman"]["e_epi"]
-    assert w["ci95"][0] < w["r"] < w["ci95"][1] and w["ci95"][0] > 0.5
-    assert e["ci95"][0] < 0.0 < e["ci95"][1]  # unrelated: the interval holds 0
-    assert summarize(results)["spearman"] == s["spearman"]  # seeded
-    ok = s["wode_vs_e_epi"]["successful_runs"]
-    assert ok["r_difference"] == pytest.approx(w["r"] - e["r"]) and ok["n"] == n
-    assert ok["ci95"][0] > 0.0  # WODE ranks the ATE better than e_epi, clearly
-    monotone = [_result(i, float(i), 1.0, float(i) ** 2) for i in range(10)]
-    assert summarize(monotone)["spearman"]["wode"]["ci95"] == [1.0, 1.0]
-    assert summarize(monotone)["spearman"]["e_epi"]["r"] is None  # constant e_epi
-    json.dumps(s, allow_nan=False)
-
-
-def test_csv_rows_in_trial_order():
-    results = [_result(0, 0.0, 0.1, 0.2), _result(1, 0.7, float("nan"), 0.4, tracked=False)]
-    text = csv_text(results, ate_limit_m=1.0)
-    rows = [r.split(",") for r in text.splitlines()]
-    assert tuple(rows[0]) == CSV_COLUMNS
-    col = {c: i for i, c in enumerate(rows[0])}
-    assert rows[1][col["trial"]] == "0" and rows[2][col["trial"]] == "1"
-    assert rows[1][col["tracked"]] == "1" and rows[2][col["tracked"]] == "0"
-    assert rows[2][col["e_epi"]] == "" and rows[1][col["works"]] == "1"
-    with_pred = [replace(results[0], predicted_wode=0.05)]
-    assert csv_text(with_pred, 1.0).splitlines()[0].split(",")[3] == "predicted_wode"
-
-
 def test_trajectory_errors_of_a_frozen_estimate_is_nan():
     gt = _circle_gt()
     est = np.tile(np.eye(4), (40, 1, 1))  # ORB-SLAM3 predicting a pose it cannot update
@@ -520,18 +404,17 @@ def test_cli_bad_d_thr(tmp_path, capsys, kitti_with_poses):
 @pytest.fixture
 def fake_worker(tmp_path, monkeypatch):
     """Replace the trial worker by a module that behaves as told (segfault, stop, error)."""
-    from calq_datagen.odometry import trials
+    from calq_datagen.odometry import runner
 
     def install(body: str) -> None:
         (tmp_path / "fake_calq_worker.py").write_text(body)
         monkeypatch.setenv("PYTHONPATH", str(tmp_path))
-        monkeypatch.setattr(trials, "_WORKER", "fake_calq_worker")
+        monkeypatch.setattr(runner, "_WORKER", "fake_calq_worker")
 
     return install
 
 
-def _settings_and_gt(out: Path):
-    from calq_datagen.odometry.trials import OdometrySettings, trial_path
+def _crashing_run(out: Path) -> OdometryRun:
     from calq_datagen.synthetic import default_calibration
 
     settings = OdometrySettings(
@@ -547,37 +430,37 @@ def _settings_and_gt(out: Path):
     (out / "trials").mkdir(parents=True)
     labels = {"wode": 0.8, "delta": 1e-5, "e_epi": 2.5, "e_epi_matches": 300.0}
     trial_path(out, 1, ".labels.json").write_text(json.dumps({**labels, "predicted_wode": None}))
-    return settings, _circle_gt()
+    return OdometryRun(settings, _circle_gt())
 
 
 def test_crashed_trial_is_a_failed_run(tmp_path, fake_worker):
-    from calq_datagen.odometry.trials import _run_in_process, read_result
+    from calq_datagen.odometry.runner import run_in_process
 
     fake_worker("import os, signal\nos.kill(os.getpid(), signal.SIGSEGV)\n")
-    settings, gt = _settings_and_gt(tmp_path)
-    r = _run_in_process(tmp_path, 1, settings, gt, timeout_s=60)
+    run = _crashing_run(tmp_path)
+    r = run_in_process(run, tmp_path, 1, timeout_s=60)
     assert r.status == "crashed" and not r.tracked and math.isnan(r.ate_rmse)
     assert r.wode == 0.8 and r.e_epi == 2.5 and math.isnan(r.predicted_wode)
-    assert r.path_length == pytest.approx(sequence_path_length(gt))
-    back = read_result(tmp_path, 1, settings.key())  # recorded: a resume keeps it
+    assert r.path_length == pytest.approx(sequence_path_length(run.gt))
+    back = read_result(tmp_path, 1, run.settings.key())  # recorded: a resume keeps it
     assert back is not None and back.to_dict() == r.to_dict()
 
 
 def test_stopped_or_failing_trial_is_an_error(tmp_path, fake_worker):
-    from calq_datagen.odometry.trials import OdometryError, _run_in_process, read_result
+    from calq_datagen.odometry.runner import run_in_process
 
-    settings, gt = _settings_and_gt(tmp_path)
+    run = _crashing_run(tmp_path)
     fake_worker("import os, signal\nos.kill(os.getpid(), signal.SIGTERM)\n")
     with pytest.raises(OdometryError, match="stopped"):
-        _run_in_process(tmp_path, 1, settings, gt, timeout_s=60)
-    assert read_result(tmp_path, 1, settings.key()) is None  # not recorded: tried again later
+        run_in_process(run, tmp_path, 1, timeout_s=60)
+    assert read_result(tmp_path, 1, run.settings.key()) is None  # not recorded: tried again later
     fake_worker(
         "import sys\nfrom pathlib import Path\n"
         "p = Path(sys.argv[1]) / 'trials' / 'trial-0001.error.json'\n"
         'p.write_text(\'{"message": "left.png: image not found"}\')\nsys.exit(3)\n'
     )
     with pytest.raises(OdometryError, match=r"trial 1: left\.png: image not found"):
-        _run_in_process(tmp_path, 1, settings, gt, timeout_s=60)
+        run_in_process(run, tmp_path, 1, timeout_s=60)
 
 
 # -- predicted WODE with a checkpoint -------------------------------------------------------
@@ -585,20 +468,18 @@ def test_stopped_or_failing_trial_is_an_error(tmp_path, fake_worker):
 
 def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
     """``--checkpoint``: CalQNet sees each evaluation frame prepared as ``calq-train check``
-    does; its median is the trial's ``predicted_wode``, equal to the predictor's own median."""
+    does; its median is the trial's ``predicted_wode``, equal to the predictor's own median.
+    The CLI's predictor pickles as its checkpoint (each trial's process loads it again)."""
     from conftest import KITTI_CALIB, KITTI_EXTRACT
     from test_train_support import kitti_run
 
+    from calq_datagen.cli.odometry import CheckpointPredictor
     from calq_datagen.formats import load_calibration
     from calq_datagen.geometry.disturbance import apply_disturbance
     from calq_datagen.geometry.wode import wode_threshold
-    from calq_datagen.odometry.trials import (
-        FrameRef,
-        OdometrySettings,
-        _checkpoint_sigma,
-        prediction_scale,
-        trial_labels,
-    )
+    from calq_datagen.odometry.evaluate import checkpoint_sigma
+    from calq_datagen.odometry.settings import FrameRef
+    from calq_datagen.odometry.trial import prediction_scale, trial_labels
     from calq_train.check import Predictor
 
     ckpt = kitti_run(tmp_path_factory) / "best.pt"
@@ -621,7 +502,8 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
         checkpoint=str(ckpt),
     )
     d = np.array([0.01, -0.02, 0.0, 0.02, 0.0, -0.01])
-    labels = trial_labels(settings, d)
+    wrapped = CheckpointPredictor.load(ckpt)
+    labels = trial_labels(settings, d, wrapped)
     predictor = Predictor.load(ckpt)
     believed = predictor.resolve_calibration(apply_disturbance(calib, d))
     expected = []
@@ -630,17 +512,30 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
         expected.append(float(predictor.predict([x_l], [x_r])[0]))
     assert labels["predicted_wode"] == pytest.approx(float(np.median(expected)), abs=1e-6)
     assert labels["wode"] > 0 and labels["e_epi_matches"] > 0
+    # what a trial's process gets: the same predictor, loaded again from the checkpoint
+    again = pickle.loads(pickle.dumps(wrapped))
+    assert isinstance(again, CheckpointPredictor) and again.checkpoint == ckpt.resolve()
+    assert len(pickle.dumps(wrapped)) < 1000  # the path, not the weights
+    assert trial_labels(settings, d, again) == labels
     # a run with a smaller d_thr than the network's: the prediction in this run's units
-    assert predictor.delta_thr is not None
+    assert wrapped.delta_thr is not None
     smaller = replace(settings, d_thr=(0.01,) * 6)
-    scale = prediction_scale(predictor, wode_threshold(calib, np.full(6, 0.01))[0])
+    scale = prediction_scale(wrapped, wode_threshold(calib, np.full(6, 0.01))[0])
     assert (
-        scale == pytest.approx(predictor.delta_thr / wode_threshold(calib, np.full(6, 0.01))[0])
+        scale == pytest.approx(wrapped.delta_thr / wode_threshold(calib, np.full(6, 0.01))[0])
         and scale > 5.0
     )  # delta grows about with d^2
-    small = trial_labels(smaller, d)
+    small = trial_labels(smaller, d, wrapped)
     assert small["predicted_wode"] == pytest.approx(scale * labels["predicted_wode"], rel=1e-6)
     assert small["wode"] == pytest.approx(scale * labels["wode"], rel=1e-6)  # the same units
-    sigma, source = _checkpoint_sigma(smaller)
-    assert sigma == pytest.approx(scale * predictor.sigma) and "from its d_thr" in source
-    assert math.isnan(trial_labels(replace(settings, checkpoint=None), d)["predicted_wode"])
+    sigma, source = checkpoint_sigma(OdometryRun(smaller, _circle_gt(), wrapped), wrapped)
+    assert sigma == pytest.approx(scale * wrapped.sigma) and "from its d_thr" in source
+    assert math.isnan(trial_labels(settings, d)["predicted_wode"])
+
+
+def test_missing_checkpoint_is_one_line(tmp_path, capsys, kitti_with_poses):
+    pipeline = _pipeline(tmp_path, kitti_with_poses, "sync")
+    args = ["odometry", str(pipeline), "--trials", "1", "--d-thr", "0.003"]
+    missing = str(tmp_path / "none.pt")
+    code, err = _cli([*args, "--checkpoint", missing, "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "none.pt: checkpoint file not found" in err and err.count("\n") == 1
