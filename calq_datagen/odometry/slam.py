@@ -12,7 +12,7 @@ distortion (the images are already rectified). The settings use the legacy ORB-S
 
 ORB-SLAM3 prints a lot on stdout and stderr, and ends the process (``exit``) on a vocabulary it
 cannot read; check a vocabulary first (:func:`calq_datagen.odometry.vocabulary.check_vocabulary`)
-and run the SLAM in a process of its own (see :mod:`calq_datagen.odometry.trials`).
+and run the SLAM in a process of its own (see :mod:`calq_datagen.odometry.runner`).
 """
 
 from __future__ import annotations
