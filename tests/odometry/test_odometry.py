@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import pickle
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -539,3 +540,22 @@ def test_missing_checkpoint_is_one_line(tmp_path, capsys, kitti_with_poses):
     missing = str(tmp_path / "none.pt")
     code, err = _cli([*args, "--checkpoint", missing, "--out", str(tmp_path / "o")], capsys)
     assert code == 2 and "none.pt: checkpoint file not found" in err and err.count("\n") == 1
+
+
+def test_odometry_package_imports_nothing_from_calq_train():
+    """The CLI hands the predictor in: importing every odometry module loads no calq_train
+    (nor torch), and no module names it."""
+    import subprocess
+    import sys
+
+    package = Path(__file__).resolve().parents[2] / "calq_datagen" / "odometry"
+    names = sorted(p.stem for p in package.glob("*.py") if p.stem != "__init__")
+    code = (
+        "import importlib, sys\n"
+        f"for n in {names!r}: importlib.import_module('calq_datagen.odometry.' + n)\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('calq_train', 'torch')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    imports = re.compile(r"^\s*(from|import)\s+calq_train\b", re.M)
+    assert not [p.name for p in package.glob("*.py") if imports.search(p.read_text())]
