@@ -108,6 +108,7 @@ def sweep_cmd(
     cameras: tuple[str, str] | None,
     rectified: bool,
     image_size: tuple[int, int] | None,
+    units: str,
     output_size: tuple[int, int] | None,
 ) -> None:
     """Sweep each degree of freedom alone and record WODE, e_epi and the SIFT match count.
@@ -118,7 +119,7 @@ def sweep_cmd(
     OUT/wode.png, OUT/e_epi.png, OUT/matches.png.
     """
     total = 1 + len(DOF_NAMES) * (len(sweep_grid(steps, range_factor)) - 1)  # checks first
-    calib = open_calibration(calib_path, fmt, cameras, rectified, image_size)
+    calib = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
     left = read_image(left_path)
     right = read_image(right_path)
     n_workers = workers or _default_workers()

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import click
 
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import calibration_options, open_calibration
+from calq_datagen.formats import list_cameras
 from calq_datagen.geometry.calibration import StereoCalibration
 
 
@@ -16,14 +18,24 @@ def calib() -> None:
     """Stereo calibrations: read KITTI, EuRoC, Kalibr, OpenCV and calq JSON files."""
 
 
-def describe(calib: StereoCalibration) -> list[str]:
-    """Human-readable summary lines of ``calib``: size, model, focal lengths, baseline, angle."""
+def _distortion(calib: StereoCalibration) -> str:
+    """The distortion line: the model and counts, or none when every coefficient is zero."""
+    if not (calib.D_left.any() or calib.D_right.any()):
+        rectified = "rectified" in calib.source
+        return "none (rectified)" if rectified else "none (all coefficients zero)"
+    return f"{calib.distortion_model} ({calib.D_left.size} + {calib.D_right.size} coefficients)"
+
+
+def describe(calib: StereoCalibration, cameras: Sequence[str] = ()) -> list[str]:
+    """Human-readable summary lines of ``calib``: the source (pair, transform used, unit), the
+    rig's ``cameras`` when given, size, model, focal lengths, baseline, angle."""
     T = calib.T_right_left
+    rig = [f"cameras:          {', '.join(cameras)}"] if cameras else []
     return [
         f"source:           {calib.source}",
+        *rig,
         f"image size:       {calib.width}x{calib.height} px",
-        f"distortion model: {calib.distortion_model} "
-        f"({calib.D_left.size} + {calib.D_right.size} coefficients)",
+        f"distortion model: {_distortion(calib)}",
         f"focal lengths:    left fx={calib.K_left[0, 0]:.3f} fy={calib.K_left[1, 1]:.3f}, "
         f"right fx={calib.K_right[0, 0]:.3f} fy={calib.K_right[1, 1]:.3f} px",
         f"baseline:         {calib.baseline_m:.4f} m",
@@ -44,6 +56,7 @@ def show(
     cameras: tuple[str, str] | None,
     rectified: bool,
     image_size: tuple[int, int] | None,
+    units: str,
     as_json: bool,
 ) -> None:
     """Print a stereo calibration: PATH is a file or folder; two PATHs are an OpenCV pair
@@ -51,9 +64,9 @@ def show(
     if len(paths) > 2:
         raise click.UsageError(f"expected one PATH or two (an OpenCV pair), got {len(paths)}")
     path = paths[0] if len(paths) == 1 else paths
-    calibration = open_calibration(path, fmt, cameras, rectified, image_size)
+    calibration = open_calibration(path, fmt, cameras, rectified, image_size, units)
     if as_json:
         click.echo(calibration.to_json(indent=2))
         return
-    for line in describe(calibration):
+    for line in describe(calibration, list_cameras(path, fmt)):
         click.echo(line)

@@ -54,12 +54,13 @@ def wode(
     cameras: tuple[str, str] | None,
     rectified: bool,
     image_size: tuple[int, int] | None,
+    units: str,
     d_thr: float,
     disturbance: np.ndarray | None,
     as_json: bool,
 ) -> None:
     """WODE normalisation of a calibration, and the label of a disturbance."""
-    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
     d = disturbance if disturbance is not None else np.zeros(6)
     label = wode_label(calibration, d, d_thr)
     result: dict[str, Any] = {
@@ -135,6 +136,7 @@ def rectify(
     cameras: tuple[str, str] | None,
     rectified: bool,
     image_size: tuple[int, int] | None,
+    units: str,
     left_path: Path,
     right_path: Path,
     disturbance: np.ndarray | None,
@@ -148,7 +150,7 @@ def rectify(
     """Rectify a raw pair with the (disturbed) calibration, exactly as a training sample is
     made: writes DIR/left.png, DIR/right.png and DIR/rectify.json (crop, disturbance, delta;
     wode with --d-thr)."""
-    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
     left, right = (_read_for(calibration, p) for p in (left_path, right_path))
     d = disturbance if disturbance is not None else np.zeros(6)
     believed = apply_disturbance(calibration, d)

@@ -3,6 +3,7 @@ the calibration options."""
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -10,8 +11,7 @@ from typing import Any, TypeVar
 import click
 import numpy as np
 
-from calq_datagen.formats import FORMATS, load_calibration
-from calq_datagen.formats.kitti import DEFAULT_CAMERAS
+from calq_datagen.formats import FORMATS, UNITS, CalibrationWarning, load_calibration
 from calq_datagen.geometry.calibration import StereoCalibration
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -54,17 +54,23 @@ class VectorType(click.ParamType):
 
 
 class CameraPairType(click.ParamType):
-    """Two KITTI camera numbers, e.g. ``02,03``; returns ``("02", "03")``."""
+    """Two camera numbers or Kalibr names, e.g. ``02,03`` or ``cam1,cam2``; returns
+    ``("02", "03")`` (numbers zero-padded) or ``("cam1", "cam2")``."""
 
-    name = "NN,NN"
+    name = "A,B"
 
     def convert(self, value, param, ctx):  # type: ignore[override]
         if isinstance(value, tuple):
             return value
         parts = [p.strip() for p in str(value).split(",")]
-        if len(parts) != 2 or not all(p.isdigit() for p in parts):
-            self.fail(f"expected two camera numbers like 02,03, got {value!r}", param, ctx)
-        return tuple(p.zfill(2) for p in parts)
+        ok = all(p.isdigit() or (p.startswith("cam") and p[3:].isdigit()) for p in parts)
+        if len(parts) != 2 or not ok:
+            self.fail(
+                f"expected two camera numbers like 02,03 or names like cam0,cam2, got {value!r}",
+                param,
+                ctx,
+            )
+        return tuple(p.zfill(2) if p.isdigit() else p for p in parts)
 
 
 SIZE = SizeType()
@@ -73,10 +79,18 @@ CAMERAS = CameraPairType()
 
 
 def calibration_options(calib_help: str | None = None) -> Callable[[F], F]:
-    """Decorator adding ``--format --cameras --rectified --image-size`` (the arguments of
-    :func:`open_calibration`), and ``--calib`` (parameter ``calib_path``) with ``calib_help``."""
+    """Decorator adding ``--format --cameras --rectified --image-size --units`` (the arguments
+    of :func:`open_calibration`), and ``--calib`` (parameter ``calib_path``) with
+    ``calib_help``."""
 
     def decorate(f: F) -> F:
+        f = click.option(
+            "--units",
+            type=click.Choice(list(UNITS)),
+            default="m",
+            show_default=True,
+            help="Length unit of the file's translations (OpenCV: the board's square size).",
+        )(f)
         f = click.option(
             "--image-size",
             type=SIZE,
@@ -87,7 +101,10 @@ def calibration_options(calib_help: str | None = None) -> Callable[[F], F]:
             "--rectified", is_flag=True, help="KITTI: the calibration of rectified images."
         )(f)
         f = click.option(
-            "--cameras", type=CAMERAS, default=None, help="KITTI camera pair (default 02,03)."
+            "--cameras",
+            type=CAMERAS,
+            default=None,
+            help="Camera pair: KITTI numbers (default 02,03) or Kalibr names (default cam0,cam1).",
         )(f)
         f = click.option(
             "--format",
@@ -116,12 +133,23 @@ def open_calibration(
     cameras: tuple[str, str] | None,
     rectified: bool,
     image_size: tuple[int, int] | None,
+    units: str = "m",
 ) -> StereoCalibration:
-    """``load_calibration`` with the values of :func:`calibration_options`."""
-    return load_calibration(
-        path,
-        format=fmt,
-        cameras=cameras or DEFAULT_CAMERAS,
-        rectified=rectified,
-        image_size=image_size,
-    )
+    """``load_calibration`` with the values of :func:`calibration_options`; its warnings
+    (implausible baseline, inconsistent chain) are printed as one line each on stderr."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CalibrationWarning)
+        calib = load_calibration(
+            path,
+            format=fmt,
+            cameras=cameras,
+            rectified=rectified,
+            image_size=image_size,
+            units=units,
+        )
+    for w in caught:
+        if issubclass(w.category, CalibrationWarning):
+            click.echo(f"warning: {' '.join(str(w.message).split())}", err=True)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    return calib

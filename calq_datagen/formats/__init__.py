@@ -16,24 +16,32 @@ the key.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
 from calq_common.errors import CalibrationError
-from calq_datagen.formats._common import as_float_array, atomic_write, read_text
+from calq_datagen.formats._common import (
+    UNITS,
+    CalibrationWarning,
+    as_float_array,
+    atomic_write,
+    read_text,
+)
 from calq_datagen.formats.euroc import read_euroc
-from calq_datagen.formats.kalibr import read_kalibr
+from calq_datagen.formats.kalibr import list_kalibr_cameras, read_kalibr
 from calq_datagen.formats.kitti import (
     DEFAULT_CAMERAS,
-    check_cameras,
     read_kitti_cam_to_cam,
     write_kitti_cam_to_cam,
 )
 from calq_datagen.formats.kitti import FILE_NAME as KITTI_FILE_NAME
-from calq_datagen.formats.opencv import read_opencv
+from calq_datagen.formats.opencv import INTRINSICS as OPENCV_INTRINSICS
+from calq_datagen.formats.opencv import OPENCV_KEYS, read_opencv
 from calq_datagen.geometry.calibration import StereoCalibration
 
 FORMATS = ("kitti", "euroc", "kalibr", "opencv", "json")
@@ -42,7 +50,11 @@ CalibrationPath = PathLike | Sequence[PathLike]
 
 __all__ = [
     "FORMATS",
+    "UNITS",
+    "CalibrationWarning",
     "detect_format",
+    "in_metres",
+    "list_cameras",
     "load_calibration",
     "read_euroc",
     "read_json",
@@ -54,7 +66,48 @@ __all__ = [
 ]
 
 _KITTI_LINE = re.compile(r"^\s*(K|P_rect|S)_\d\d\s*:", re.MULTILINE)
-_KALIBR_CAM = re.compile(r"^cam0\s*:", re.MULTILINE)
+_KALIBR_CAM = re.compile(r"^cam\d+\s*:", re.MULTILINE)
+_KALIBR_KEYS = re.compile(r"^\s+(intrinsics|distortion_coeffs|resolution)\s*:", re.MULTILINE)
+_OPENCV_KEY = "|".join(OPENCV_KEYS)
+_OPENCV_YAML = re.compile(rf"^({_OPENCV_KEY})\s*:", re.MULTILINE)
+_OPENCV_OTHER = re.compile(rf"<({_OPENCV_KEY})[\s>]|\"({_OPENCV_KEY})\"\s*:")
+_CHAIN_SUFFIXES = (".yaml", ".yml")
+_OPENCV_SUFFIXES = (".yml", ".yaml", ".xml", ".json")
+PLAUSIBLE_BASELINE_M = (0.005, 3.0)
+
+
+def _detect_text(text: str) -> str | None:
+    """The format of a calibration file's text by its keys, or None; names do not matter."""
+    head = text.lstrip()
+    if head.startswith(("{", "<")):
+        if _OPENCV_OTHER.search(text):
+            return "opencv"  # OpenCV FileStorage JSON or XML
+        return "json" if head.startswith("{") else None
+    if "T_BS" in text:
+        return "euroc"
+    if _KALIBR_CAM.search(text) and _KALIBR_KEYS.search(text):
+        return "kalibr"
+    if _OPENCV_YAML.search(text) or "!!opencv-matrix" in text:
+        return "opencv"
+    if _KITTI_LINE.search(text):
+        return "kitti"
+    return None
+
+
+def _content_format(path: Path) -> str | None:
+    """:func:`_detect_text` of a readable text file, None for any other path."""
+    try:
+        text = read_text(path, "a calibration file")
+    except CalibrationError:
+        return None
+    return _detect_text(text)
+
+
+def _kalibr_chains(folder: Path) -> list[Path]:
+    """The Kalibr chains of a folder: YAML files with Kalibr content, else ``*camchain*.yaml``."""
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in _CHAIN_SUFFIXES)
+    chains = [p for p in files if p.is_file() and _content_format(p) == "kalibr"]
+    return chains or sorted(folder.glob("*camchain*.yaml"))
 
 
 def _detect_folder(path: Path) -> str:
@@ -62,52 +115,55 @@ def _detect_folder(path: Path) -> str:
         return "euroc"
     if (path / KITTI_FILE_NAME).is_file():
         return "kitti"
-    if any((path / n).is_file() for n in ("intrinsics.yml", "intrinsics.yaml")):
+    if any((path / n).is_file() for n in OPENCV_INTRINSICS):
         return "opencv"
-    if any(path.glob("*camchain*.yaml")):
+    if _kalibr_chains(path):
         return "kalibr"
     raise CalibrationError(
         "folder holds no known calibration (expected mav0/, calib_cam_to_cam.txt, "
-        "intrinsics.yml + extrinsics.yml or *camchain*.yaml)",
+        "intrinsics.yml + extrinsics.yml or a Kalibr camchain .yaml)",
         path,
     )
 
 
+def _detect_name(name: str) -> str | None:
+    """The format a file name implies (used when the content says nothing, e.g. empty)."""
+    if name == KITTI_FILE_NAME:
+        return "kitti"
+    if name == "sensor.yaml":
+        return "euroc"
+    if name.startswith(("intrinsics.", "extrinsics.")) and name.endswith(_OPENCV_SUFFIXES):
+        return "opencv"
+    if "camchain" in name and name.endswith(_CHAIN_SUFFIXES):
+        return "kalibr"
+    if name.endswith(".json"):
+        return "json"
+    return None
+
+
 def detect_format(path: CalibrationPath) -> str:
-    """The format of ``path``: from the folder layout, the file name, then the content."""
+    """The format of ``path``: a folder by its layout, a file by its content (keys ``cam0``
+    with ``intrinsics``: Kalibr; ``M1``/``K1``/``cameraMatrix1``/``R``/``T``: OpenCV; ``T_BS``:
+    EuRoC; ``K_00`` lines: KITTI; a JSON object: calq), whatever its name and ``%YAML`` line;
+    the name decides only for a file whose content says nothing (empty, binary)."""
     if isinstance(path, list | tuple):
         return "opencv"
     path = Path(path)
     if path.is_dir():
         return _detect_folder(path)
-    name = path.name.lower()
-    if name == KITTI_FILE_NAME:
-        return "kitti"
-    if name == "sensor.yaml":
-        return "euroc"
-    if name in ("intrinsics.yml", "intrinsics.yaml", "extrinsics.yml", "extrinsics.yaml"):
-        return "opencv"
-    if "camchain" in name and name.endswith((".yaml", ".yml")):
-        return "kalibr"
-    if name.endswith(".json"):
-        return "json"
+    fmt = _content_format(path) if path.is_file() else None
+    fmt = fmt or _detect_name(path.name.lower())
+    if fmt is not None:
+        return fmt
     if not path.exists():
         raise CalibrationError("path does not exist, expected a calibration file or folder", path)
     text = read_text(path, "a calibration file")
-    head = text.lstrip()
-    if head.startswith("{"):
-        return "json"
-    if "T_BS" in text:
-        return "euroc"
-    if head.startswith("%YAML") or "!!opencv-matrix" in text:
+    if text.lstrip().startswith("%YAML"):
         return "opencv"
-    if "T_cn_cnm1" in text or _KALIBR_CAM.search(text):
-        return "kalibr"
-    if _KITTI_LINE.search(text):
-        return "kitti"
     raise CalibrationError(
         "unrecognised calibration file, expected KITTI calib_cam_to_cam.txt, EuRoC sensor.yaml, "
-        "Kalibr camchain.yaml, OpenCV FileStorage YAML or calq JSON (or pass --format)",
+        "Kalibr camchain.yaml, OpenCV FileStorage (YAML, XML, JSON) or calq JSON "
+        "(or pass --format)",
         path,
     )
 
@@ -115,51 +171,36 @@ def detect_format(path: CalibrationPath) -> str:
 def load_calibration(
     path: CalibrationPath,
     format: str = "auto",
-    cameras: tuple[str, str] = DEFAULT_CAMERAS,
+    cameras: tuple[str, str] | None = None,
     rectified: bool = False,
     image_size: tuple[int, int] | None = None,
+    units: str = "m",
 ) -> StereoCalibration:
     """Load a stereo calibration from any supported format.
 
     Args:
         path: a file, a folder (EuRoC sequence or ``mav0``, a folder with
-            ``calib_cam_to_cam.txt``, an OpenCV ``intrinsics.yml`` + ``extrinsics.yml`` pair),
-            or two paths (the OpenCV pair).
+            ``calib_cam_to_cam.txt``, an OpenCV ``intrinsics.yml`` + ``extrinsics.yml`` pair,
+            a folder with one Kalibr chain), or two paths (the OpenCV pair).
         format: ``"auto"`` or one of :data:`FORMATS`.
-        cameras: the KITTI camera pair (left, right); other formats take cam0/cam1 and refuse
-            another pair.
+        cameras: the camera pair (left, right): KITTI numbers (default ``("02", "03")``) or
+            Kalibr names / numbers (default ``("cam0", "cam1")``); other formats have one pair.
         rectified: KITTI only: the calibration of the rectified ("sync") images.
         image_size: ``(width, height)`` for formats whose file may lack it (OpenCV).
+        units: the length unit of the file's translations, ``m``, ``cm`` or ``mm`` (OpenCV
+            files are in the unit of the target's square size); the result is in metres.
 
     Returns:
-        The calibration; its ``source`` names the path (and the camera pair / mode).
+        The calibration, ``T_right_left`` in metres; its ``source`` names the path (and the
+        camera pair / mode, the transform used, the unit when not metres). A
+        :class:`CalibrationWarning` reports a baseline outside 5 mm .. 3 m.
     """
     fmt = detect_format(path) if format == "auto" else format
-    if fmt not in FORMATS:
-        raise CalibrationError(
-            f"unknown format {format!r}, expected auto or one of {', '.join(FORMATS)}",
-            None,
-            "format",
-        )
-    if isinstance(path, list | tuple) and fmt != "opencv":
-        raise CalibrationError(
-            f"two paths are only meaningful for the OpenCV pair, not format {fmt!r}", None, "path"
-        )
-    if fmt != "kitti":
-        where = path if not isinstance(path, list | tuple) else None
-        if rectified:
-            raise CalibrationError(
-                f"rectified mode is defined for KITTI only, not format {fmt!r}", where, "rectified"
-            )
-        if check_cameras(cameras) != DEFAULT_CAMERAS:
-            raise CalibrationError(
-                f"a camera pair is selectable for KITTI only; format {fmt!r} uses cam0,cam1",
-                where,
-                "cameras",
-            )
+    _check_options(path, fmt, format, cameras, rectified, units)
     if fmt == "opencv":
-        return read_opencv(path, image_size=image_size)
-    calib = _load(Path(path), fmt, cameras, rectified)  # type: ignore[arg-type]
+        calib = read_opencv(path, image_size=image_size)
+    else:
+        calib = _load(Path(path), fmt, cameras, rectified)  # type: ignore[arg-type]
     if image_size is not None and tuple(image_size) != calib.image_size:
         raise CalibrationError(
             f"the file records image size {calib.width}x{calib.height}, but "
@@ -167,28 +208,119 @@ def load_calibration(
             path,
             "image_size",
         )
+    calib = in_metres(calib, units)
+    _warn_implausible(calib, units)
     return calib
 
 
-def _load(path: Path, fmt: str, cameras: tuple[str, str], rectified: bool) -> StereoCalibration:
+def _check_options(
+    path: CalibrationPath,
+    fmt: str,
+    format: str,
+    cameras: tuple[str, str] | None,
+    rectified: bool,
+    units: str,
+) -> None:
+    """Refuse options that do not fit ``fmt`` (one line naming the option)."""
+    if fmt not in FORMATS:
+        raise CalibrationError(
+            f"unknown format {format!r}, expected auto or one of {', '.join(FORMATS)}",
+            None,
+            "format",
+        )
+    where = path if not isinstance(path, list | tuple) else None
+    if units not in UNITS:
+        raise CalibrationError(
+            f"unknown unit {units!r}, expected one of {', '.join(UNITS)}", where, "units"
+        )
+    if fmt == "json" and units != "m":
+        raise CalibrationError("a calq JSON is always in metres, expected units m", where, "units")
+    if isinstance(path, list | tuple) and fmt != "opencv":
+        raise CalibrationError(
+            f"two paths are only meaningful for the OpenCV pair, not format {fmt!r}", None, "path"
+        )
+    if fmt != "kitti" and rectified:
+        raise CalibrationError(
+            f"rectified mode is defined for KITTI only, not format {fmt!r}", where, "rectified"
+        )
+    if fmt not in ("kitti", "kalibr") and cameras is not None:
+        raise CalibrationError(
+            f"a camera pair is selectable for KITTI and Kalibr only; format {fmt!r} has one pair",
+            where,
+            "cameras",
+        )
+
+
+def in_metres(calib: StereoCalibration, units: str) -> StereoCalibration:
+    """``calib`` with ``T_right_left`` read in ``units`` (m, cm, mm) converted to metres; the
+    source records the unit. Metres return ``calib`` itself."""
+    if units == "m":
+        return calib
+    return dataclasses.replace(
+        calib,
+        T_right_left=calib.T_right_left * UNITS[units],
+        source=f"{calib.source} [units {units}, converted to m]",
+    )
+
+
+def _warn_implausible(calib: StereoCalibration, units: str) -> None:
+    """A one-line :class:`CalibrationWarning` for a baseline outside 5 mm .. 3 m."""
+    lo, hi = PLAUSIBLE_BASELINE_M
+    if lo <= calib.baseline_m <= hi:
+        return
+    small = calib.baseline_m < lo
+    others = [u for u in UNITS if (UNITS[u] > UNITS[units]) == small and u != units]
+    hint = f"pass --units {' or '.join(others)}" if others else "check the file and --units"
+    warnings.warn(
+        f"{calib.source}: baseline {calib.baseline_m:.4f} m (read in {units}) is implausible "
+        f"for a stereo rig (expected 5 mm to 3 m); if the file is in another unit, {hint} "
+        "(pipeline: source.units)",
+        CalibrationWarning,
+        stacklevel=3,
+    )
+
+
+def list_cameras(path: CalibrationPath, format: str = "auto") -> tuple[str, ...]:
+    """The cameras a calibration holds (Kalibr ``cam0 .. camN``, KITTI ``00 .. 03``); for
+    formats with a single pair, ``()``."""
+    fmt = detect_format(path) if format == "auto" else format
+    if isinstance(path, list | tuple) or fmt not in ("kalibr", "kitti"):
+        return ()
+    path = Path(path)
+    if fmt == "kalibr":
+        return tuple(list_kalibr_cameras(_kalibr_file(path)))
+    if path.is_dir():
+        path = path / KITTI_FILE_NAME
+    text = read_text(path, "a KITTI calib_cam_to_cam.txt", "K_00")
+    return tuple(sorted(set(re.findall(r"^\s*K_(\d\d)\s*:", text, re.MULTILINE))))
+
+
+def _kalibr_file(path: Path) -> Path:
+    if not path.is_dir():
+        return path
+    chains = _kalibr_chains(path)
+    if len(chains) != 1:
+        raise CalibrationError(
+            f"expected one Kalibr camchain (a .yaml with cam0, cam1) in the folder, found "
+            f"{len(chains)}",
+            path,
+            "cam0",
+        )
+    return chains[0]
+
+
+def _load(
+    path: Path, fmt: str, cameras: tuple[str, str] | None, rectified: bool
+) -> StereoCalibration:
     """Dispatch one path to the reader of ``fmt`` (all but the OpenCV pair)."""
     if fmt == "kitti":
         if path.is_dir():
             path = path / KITTI_FILE_NAME
-        return read_kitti_cam_to_cam(path, cameras=cameras, rectified=rectified)
+        return read_kitti_cam_to_cam(path, cameras=cameras or DEFAULT_CAMERAS, rectified=rectified)
     if fmt == "euroc":
         return read_euroc(path)
     if fmt == "kalibr":
-        if path.is_dir():
-            chains = sorted(path.glob("*camchain*.yaml"))
-            if len(chains) != 1:
-                raise CalibrationError(
-                    f"expected one *camchain*.yaml in the folder, found {len(chains)}",
-                    path,
-                    "cam0",
-                )
-            path = chains[0]
-        return read_kalibr(path)
+        return read_kalibr(_kalibr_file(path), cameras=cameras)
     return read_json(path)
 
 

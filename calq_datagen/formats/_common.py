@@ -20,6 +20,27 @@ from calq_datagen.geometry.calibration import StereoCalibration
 
 _ORTHO_LIMIT = 1e-3  # the repair limit of StereoCalibration: larger errors are not rounding
 
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}  # the length unit of a file's translations, in metres
+
+
+class CalibrationWarning(UserWarning):
+    """A calibration that loads but looks wrong (implausible baseline, inconsistent chain)."""
+
+
+class CalqLoader(yaml.SafeLoader):
+    """SafeLoader that also reads ``4.6e2`` and ``-11006339056724425e-17`` as floats.
+
+    YAML 1.1 (PyYAML) resolves a float only with a dot and a signed exponent, so numbers that
+    C and Python print (and that OpenCV, Kalibr and OpenVINS files hold) would be strings.
+    """
+
+
+CalqLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
 
 def read_text(path: Path, what: str, first_key: str | None = None) -> str:
     """The UTF-8 text of ``path``; CalibrationError for a missing, empty or binary file.
@@ -145,6 +166,15 @@ def build_calibration(
         raise CalibrationError(message, file_path, key) from exc
 
 
+def rigid_inverse(M: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform ``[R t; 0 1]``: ``[R^T, -R^T t; 0 1]``."""
+    R, t = M[:3, :3], M[:3, 3]
+    inv = np.eye(4)
+    inv[:3, :3] = R.T
+    inv[:3, 3] = -R.T @ t
+    return inv
+
+
 def intrinsic_matrix(fu: float, fv: float, cu: float, cv: float) -> np.ndarray:
     """Pinhole ``K`` (3, 3), pixels, from focal lengths and principal point (zero skew)."""
     return np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]], dtype=np.float64)
@@ -191,7 +221,7 @@ def load_yaml(
     path: Path,
     what: str,
     first_key: str | None = None,
-    loader: type[yaml.SafeLoader] = yaml.SafeLoader,
+    loader: type[yaml.SafeLoader] = CalqLoader,
 ) -> dict[str, Any]:
     """Parse a YAML mapping from ``path``; CalibrationError naming the file and the nearest key.
 
@@ -243,21 +273,27 @@ def image_size_from(value: Any, path: Path, key: str) -> tuple[int, int]:
 
 
 def check_same_camera_kind(
-    left: Mapping[str, Any], right: Mapping[str, Any], path: Path, key_prefix: str = ""
+    left: Mapping[str, Any],
+    right: Mapping[str, Any],
+    path: Path,
+    key_prefix: str = "",
+    left_name: str = "cam0",
 ) -> None:
-    """The right camera has the left's distortion ``model`` and image ``size`` (cam0, cam1).
+    """The right camera has the left's distortion ``model`` and image ``size``.
 
-    ``key_prefix`` names where the right camera's keys live (``"cam1."`` in a camchain).
+    ``key_prefix`` names where the right camera's keys live (``"cam1."`` in a camchain);
+    ``left_name`` names the left camera in messages.
     """
     if right["model"] != left["model"]:
         raise CalibrationError(
-            f"expected the distortion model of cam0 ({left['model']}), got {right['model']}",
+            f"expected the distortion model of {left_name} ({left['model']}), got {right['model']}",
             path,
             f"{key_prefix}distortion_model",
         )
     if right["size"] != left["size"]:
         raise CalibrationError(
-            f"expected the resolution of cam0 {list(left['size'])}, got {list(right['size'])}",
+            f"expected the resolution of {left_name} {list(left['size'])}, got "
+            f"{list(right['size'])}",
             path,
             f"{key_prefix}resolution",
         )

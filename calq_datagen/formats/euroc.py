@@ -19,8 +19,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     as_float_array,
@@ -31,6 +29,7 @@ from calq_datagen.formats._common import (
     intrinsic_matrix,
     load_yaml,
     require,
+    rigid_inverse,
     stereo_fields,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -55,14 +54,6 @@ def find_mav0(path: str | Path) -> Path:
     else:
         candidate = path
     return candidate
-
-
-def _rigid_inverse(M: np.ndarray) -> np.ndarray:
-    R, t = M[:3, :3], M[:3, 3]
-    inv = np.eye(4)
-    inv[:3, :3] = R.T
-    inv[:3, 3] = -R.T @ t
-    return inv
 
 
 def read_sensor_yaml(path: Path) -> dict[str, Any]:
@@ -120,7 +111,7 @@ def read_euroc(path: str | Path) -> StereoCalibration:
             )
     left, right = read_sensor_yaml(left_path), read_sensor_yaml(right_path)
     check_same_camera_kind(left, right, right_path)
-    T_right_left = _rigid_inverse(right["T_BS"]) @ left["T_BS"]
+    T_right_left = rigid_inverse(right["T_BS"]) @ left["T_BS"]
     fields = stereo_fields(left, right, T_right_left)
     keys: dict[str, str | tuple[Path, str]] = {
         "K_left": (left_path, "intrinsics"),

@@ -1,6 +1,8 @@
-"""Kalibr ``camchain.yaml``: the stereo pair cam0 (left) / cam1 (right).
+"""Kalibr ``camchain.yaml`` / ``camchain-imucam.yaml`` (and OpenVINS's copies of them): any
+pair of the rig's cameras.
 
-Layout (keys that Kalibr tools add, such as ``rostopic`` or ``flip_camera``, are ignored)::
+Layout (keys that Kalibr tools add, such as ``rostopic``, ``cam_overlaps`` or
+``timeshift_cam_imu``, are ignored; the file name and a ``%YAML:1.0`` line do not matter)::
 
     cam0:
       camera_model: pinhole
@@ -8,15 +10,30 @@ Layout (keys that Kalibr tools add, such as ``rostopic`` or ``flip_camera``, are
       distortion_model: radtan | equidistant | none
       distortion_coeffs: [k1, k2, p1, p2] | [k1, k2, k3, k4]
       resolution: [w, h]
+      T_cam_imu: 4x4          camchain-imucam: maps IMU points into cam0 (x_c = T @ x_imu)
+      T_imu_cam: 4x4          OpenVINS instead: maps cam0 points into the IMU frame
     cam1:
-      T_cn_cnm1: 4x4 nested list, maps cam0 points into cam1 (``x_1 = T @ x_0``)
+      T_cn_cnm1: 4x4          maps cam0 points into cam1 (``x_1 = T @ x_0``)
       ... as cam0
+    cam2: ...                 a rig may have any number of cameras cam0 .. camN
 
-``T_cn_cnm1`` of cam1 is directly ``T_right_left`` (``../shared/docs/method.md``, section 2).
+The extrinsics of the pair (a, b), left a, right b (``../shared/docs/method.md``, section 2):
+
+- from the chain: ``T_b_a = T_cn_cnm1(b) @ ... @ T_cn_cnm1(a + 1)`` for ``a < b``, its inverse
+  for ``a > b``; for cam0, cam1 this is ``cam1.T_cn_cnm1`` itself;
+- else from the camera-IMU transforms: ``T_b_a = T_b_imu @ inv(T_a_imu)`` with ``T_cam_imu``,
+  or ``inv(T_imu_b) @ T_imu_a`` with ``T_imu_cam``.
+
+The chain is used when it is complete; when the IMU transforms are also present and give
+another answer (over 1 mm or 0.01 deg), a :class:`CalibrationWarning` says so. The source of
+the calibration names the transform that was used.
 """
 
 from __future__ import annotations
 
+import re
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +41,7 @@ import numpy as np
 
 from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
+    CalibrationWarning,
     as_float_array,
     build_calibration,
     check_same_camera_kind,
@@ -32,12 +50,58 @@ from calq_datagen.formats._common import (
     intrinsic_matrix,
     load_yaml,
     require,
+    rigid_inverse,
     stereo_fields,
 )
-from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.calibration import StereoCalibration, rotation_angle_rad
 
 _WHAT = "a Kalibr camchain.yaml"
 _MODELS = {"radtan": "radtan", "equidistant": "equidistant", "none": "radtan"}
+_CAMERA_MODELS = ("pinhole",)
+_NAME = re.compile(r"^cam(\d+)$")
+_NUMBER = re.compile(r"^(?:cam)?(\d+)$")
+AGREE_M = 1e-3  # chain and camera-IMU extrinsics that differ more than this are reported
+AGREE_DEG = 0.01
+DEFAULT_PAIR = ("cam0", "cam1")
+
+
+@dataclass(frozen=True)
+class Extrinsics:
+    """The transform ``T_b_a`` (4, 4), metres, of a camera pair and how it was obtained."""
+
+    T: np.ndarray
+    used: str  # e.g. "cam1.T_cn_cnm1" or "cam1.T_cam_imu @ inv(cam0.T_cam_imu)"
+    key: str  # the file key that validation errors name
+
+
+def camera_names(chain: dict[str, Any]) -> list[str]:
+    """The ``camN`` keys of a parsed chain, by number (``cam0, cam1, cam2, ...``)."""
+    found = [(int(m.group(1)), k) for k in chain if (m := _NAME.match(str(k)))]
+    return [k for _, k in sorted(found)]
+
+
+def _pair(cameras: tuple[str, str] | None, names: list[str], path: Path) -> tuple[str, str]:
+    """``cameras`` (``("cam1", "cam2")``, ``("1", "2")`` or ``("01", "02")``) as two names."""
+    if cameras is None:
+        cameras = DEFAULT_PAIR
+    picked = []
+    for c in cameras:
+        m = _NUMBER.match(str(c).strip())
+        name = f"cam{int(m.group(1))}" if m else str(c)
+        if name not in names:
+            raise CalibrationError(
+                f"unknown camera {c!r}, expected one of {', '.join(names) or 'none (no camN key)'}",
+                path,
+                "cameras",
+            )
+        picked.append(name)
+    if len(picked) != 2 or picked[0] == picked[1]:
+        raise CalibrationError(
+            f"expected two different cameras like cam0,cam1, got {','.join(map(str, cameras))}",
+            path,
+            "cameras",
+        )
+    return picked[0], picked[1]
 
 
 def _camera(chain: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
@@ -45,8 +109,13 @@ def _camera(chain: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
     if not isinstance(cam, dict):
         raise CalibrationError(f"expected a mapping of camera keys, got {cam!r}", path, name)
     model = cam.get("camera_model", "pinhole")
-    if model != "pinhole":
-        raise CalibrationError(f"expected 'pinhole', got {model!r}", path, f"{name}.camera_model")
+    if model not in _CAMERA_MODELS:
+        raise CalibrationError(
+            f"unsupported camera model {model!r} (calq reads pinhole with radtan, equidistant "
+            "or none distortion; omni / MEI and ds / eucm are not supported)",
+            path,
+            f"{name}.camera_model",
+        )
     key = f"{name}.distortion_model"
     dist_model = require(cam, "distortion_model", path, key)
     if not isinstance(dist_model, str) or dist_model not in _MODELS:
@@ -72,22 +141,102 @@ def _camera(chain: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
     }
 
 
-def read_kalibr(path: str | Path) -> StereoCalibration:
-    """Read cam0 (left) and cam1 (right) of a Kalibr ``camchain.yaml``."""
+def _transform(chain: dict[str, Any], name: str, field: str, path: Path) -> np.ndarray | None:
+    """``chain[name][field]`` as a checked (4, 4) transform, or None when absent."""
+    cam = chain.get(name)
+    if not isinstance(cam, dict) or cam.get(field) is None:
+        return None
+    key = f"{name}.{field}"
+    return check_transform(as_float_array(cam[field], path, key, 16).reshape(4, 4), path, key)
+
+
+def _from_chain(chain: dict[str, Any], a: str, b: str, path: Path) -> Extrinsics | None:
+    """``T_b_a`` composed from the ``T_cn_cnm1`` links between a and b, or None if one lacks."""
+    lo, hi = sorted((int(a[3:]), int(b[3:])))
+    T, used = np.eye(4), []
+    for n in range(lo + 1, hi + 1):
+        link = _transform(chain, f"cam{n}", "T_cn_cnm1", path)
+        if link is None:
+            return None
+        T = link @ T
+        used.insert(0, f"cam{n}.T_cn_cnm1")
+    text = " @ ".join(used)
+    if int(a[3:]) > int(b[3:]):
+        return Extrinsics(rigid_inverse(T), f"inv({text})", used[0])
+    return Extrinsics(T, text, used[0])
+
+
+def _from_imu(chain: dict[str, Any], a: str, b: str, path: Path) -> Extrinsics | None:
+    """``T_b_a`` from both cameras' ``T_cam_imu`` (or OpenVINS ``T_imu_cam``), or None."""
+    Ta, Tb = _transform(chain, a, "T_cam_imu", path), _transform(chain, b, "T_cam_imu", path)
+    if Ta is not None and Tb is not None:
+        used = f"{b}.T_cam_imu @ inv({a}.T_cam_imu)"
+        return Extrinsics(Tb @ rigid_inverse(Ta), used, f"{b}.T_cam_imu")
+    Ia, Ib = _transform(chain, a, "T_imu_cam", path), _transform(chain, b, "T_imu_cam", path)
+    if Ia is not None and Ib is not None:
+        used = f"inv({b}.T_imu_cam) @ {a}.T_imu_cam"
+        return Extrinsics(rigid_inverse(Ib) @ Ia, used, f"{b}.T_imu_cam")
+    return None
+
+
+def pair_extrinsics(chain: dict[str, Any], a: str, b: str, path: Path) -> Extrinsics:
+    """The extrinsics of cameras a (left) and b (right): the chain, else the IMU transforms.
+
+    Warns (:class:`CalibrationWarning`) when both exist and differ by over 1 mm or 0.01 deg.
+    """
+    direct, imu = _from_chain(chain, a, b, path), _from_imu(chain, a, b, path)
+    if direct is None and imu is None:
+        hi = max((a, b), key=lambda n: int(n[3:]))
+        raise CalibrationError(
+            f"missing key (and no T_cam_imu or T_imu_cam for both {a} and {b} to derive the "
+            "extrinsics from)",
+            path,
+            f"{hi}.T_cn_cnm1",
+        )
+    if direct is not None and imu is not None:
+        diff = direct.T @ rigid_inverse(imu.T)
+        dt_m = float(np.linalg.norm(direct.T[:3, 3] - imu.T[:3, 3]))
+        dr_deg = float(np.degrees(rotation_angle_rad(diff[:3, :3])))
+        if dt_m > AGREE_M or dr_deg > AGREE_DEG:
+            warnings.warn(
+                f"{path}: {direct.used} and {imu.used} disagree by {dt_m * 1e3:.3f} mm and "
+                f"{dr_deg:.4f} deg; using {direct.used}",
+                CalibrationWarning,
+                stacklevel=3,
+            )
+    return direct if direct is not None else imu  # type: ignore[return-value]
+
+
+def list_kalibr_cameras(path: str | Path) -> list[str]:
+    """The camera names (``cam0 .. camN``) of a Kalibr chain file."""
+    return camera_names(load_yaml(Path(path), _WHAT, "cam0"))
+
+
+def read_kalibr(path: str | Path, cameras: tuple[str, str] | None = None) -> StereoCalibration:
+    """Read a camera pair of a Kalibr chain.
+
+    Args:
+        path: the chain file (any name; ``%YAML:1.0`` allowed).
+        cameras: ``(left, right)`` as ``("cam1", "cam2")`` or numbers ``("1", "2")``; default
+            cam0, cam1. A name that the file lacks is an error listing the cameras it has.
+    """
     path = Path(path)
     chain = load_yaml(path, _WHAT, "cam0")
-    left, right = _camera(chain, "cam0", path), _camera(chain, "cam1", path)
-    check_same_camera_kind(left, right, path, "cam1.")
-    key = "cam1.T_cn_cnm1"
-    T = as_float_array(require(right["raw"], "T_cn_cnm1", path, key), path, key, 16)
-    T_right_left = check_transform(T.reshape(4, 4), path, key)
-    fields = stereo_fields(left, right, T_right_left)
+    names = camera_names(chain)
+    if not names:
+        require(chain, "cam0", path)
+    a, b = _pair(cameras, names, path)
+    left, right = _camera(chain, a, path), _camera(chain, b, path)
+    check_same_camera_kind(left, right, path, f"{b}.", a)
+    ext = pair_extrinsics(chain, a, b, path)
+    fields = stereo_fields(left, right, ext.T)
     keys = {
-        "K_left": "cam0.intrinsics",
-        "D_left": "cam0.distortion_coeffs",
-        "K_right": "cam1.intrinsics",
-        "D_right": "cam1.distortion_coeffs",
-        "R_right_left": key,
-        "T_right_left": key,
+        "K_left": f"{a}.intrinsics",
+        "D_left": f"{a}.distortion_coeffs",
+        "K_right": f"{b}.intrinsics",
+        "D_right": f"{b}.distortion_coeffs",
+        "R_right_left": ext.key,
+        "T_right_left": ext.key,
     }
-    return build_calibration(fields, path, f"{path} (Kalibr cam0,cam1)", keys)
+    source = f"{path} (Kalibr {a},{b}; T_right_left from {ext.used})"
+    return build_calibration(fields, path, source, keys)

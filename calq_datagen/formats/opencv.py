@@ -1,4 +1,4 @@
-"""OpenCV FileStorage YAML stereo calibration (``%YAML:1.0``, ``!!opencv-matrix``).
+"""OpenCV FileStorage stereo calibration: YAML (``%YAML:1.0``, ``!!opencv-matrix``), XML or JSON.
 
 Either one file with ``M1 D1 M2 D2 R T``, or the split that OpenCV's ``stereo_calib`` sample
 writes::
@@ -7,14 +7,18 @@ writes::
       intrinsics.yml   M1 D1 M2 D2           (3x3, 1xn, 3x3, 1xn)
       extrinsics.yml   R T [R1 R2 P1 P2 Q ...] (3x3 or a 3x1 Rodrigues vector, 3x1)
 
+(``.yaml``, ``.xml`` and ``.json`` alike). The camera matrices and distortion vectors may also
+be named ``K1 K2`` or ``cameraMatrix1 cameraMatrix2`` and ``distCoeffs1 distCoeffs2``.
 ``R, T`` are already ``x_right = R @ x_left + T`` (``stereoCalibrate``). ``T`` is in the unit
 of the calibration target's square size, which the file does not record; calq takes it as
-metres. ``D`` may have 4, 5, 8, 12 or 14 coefficients (rational / thin-prism / tilted models).
-An optional ``distortion_model`` string key (``radtan``/``plumb_bob`` or
-``equidistant``/``fisheye``) selects the model, default radial-tangential. The image size comes
-from ``image_width`` + ``image_height``, or ``imageSize``/``image_size``/``size`` (``[w, h]``),
-else from the ``image_size`` argument; without either it is an error, not a guess. The files are
-parsed as YAML (PyYAML) so that every error names the file, the key and the line.
+metres unless told otherwise (``load_calibration(units=...)``, CLI ``--units``). ``D`` may have
+4, 5, 8, 12 or 14 coefficients (rational / thin-prism / tilted models). An optional
+``distortion_model`` string key (``radtan``/``plumb_bob`` or ``equidistant``/``fisheye``)
+selects the model, default radial-tangential. The image size comes from ``image_width`` +
+``image_height``, or ``imageSize``/``image_size``/``size`` (``[w, h]``), else from the
+``image_size`` argument; without either it is an error, not a guess. YAML files are parsed
+with PyYAML so that every error names the file, the key and the line; XML and JSON storages
+are read with ``cv2.FileStorage`` into the same values, and checked by the same code.
 """
 
 from __future__ import annotations
@@ -30,17 +34,21 @@ import yaml
 
 from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
+    CalqLoader,
     as_float_array,
     build_calibration,
     check_rotation,
     image_size_from,
     load_yaml,
+    read_text,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
 
 _WHAT = "an OpenCV FileStorage YAML stereo calibration"
-_INTRINSICS = ("intrinsics.yml", "intrinsics.yaml")
-_EXTRINSICS = ("extrinsics.yml", "extrinsics.yaml")
+_SUFFIXES = (".yml", ".yaml", ".xml", ".json")
+INTRINSICS = tuple(f"intrinsics{s}" for s in _SUFFIXES)
+_EXTRINSICS = tuple(f"extrinsics{s}" for s in _SUFFIXES)
+_INTRINSICS = INTRINSICS
 _MODELS = {
     "radtan": "radtan",
     "radial-tangential": "radtan",
@@ -48,6 +56,16 @@ _MODELS = {
     "equidistant": "equidistant",
     "fisheye": "equidistant",
 }
+_Finder = Callable[..., "tuple[Path, str, Any] | None"]
+_KEYS = {  # StereoCalibration field: the accepted keys, the first named in errors
+    "K_left": ("M1", "K1", "cameraMatrix1"),
+    "K_right": ("M2", "K2", "cameraMatrix2"),
+    "D_left": ("D1", "distCoeffs1"),
+    "D_right": ("D2", "distCoeffs2"),
+    "R_right_left": ("R",),
+    "T_right_left": ("T",),
+}
+OPENCV_KEYS = tuple(k for names in _KEYS.values() for k in names)
 _SPECIAL = re.compile(r"^[-+]?\.(nan|inf)$", re.IGNORECASE)
 
 
@@ -55,7 +73,7 @@ class _OpenCVMatrix(dict):
     """The mapping of a ``!!opencv-matrix`` node (rows, cols, dt, data)."""
 
 
-class _OpenCVLoader(yaml.SafeLoader):
+class _OpenCVLoader(CalqLoader):
     """SafeLoader that understands OpenCV's ``!!opencv-matrix`` tag."""
 
 
@@ -144,7 +162,7 @@ def opencv_files(path: str | Path | Sequence[str | Path]) -> list[Path]:
                     "R" if missing.startswith("extr") else "M1",
                 )
             return [intr[0], extr[0]]
-        ymls = sorted(p for p in path.iterdir() if p.suffix in (".yml", ".yaml") and p.is_file())
+        ymls = sorted(p for p in path.iterdir() if p.suffix in _SUFFIXES[:3] and p.is_file())
         if len(ymls) != 1:
             raise CalibrationError(
                 f"expected intrinsics.yml + extrinsics.yml or one .yml file, found {len(ymls)}",
@@ -162,6 +180,54 @@ def opencv_files(path: str | Path | Sequence[str | Path]) -> list[Path]:
     return [path]
 
 
+def _storage_value(node: Any) -> Any:
+    """A ``cv2.FileNode`` as the value PyYAML gives for the same YAML node."""
+    if node.isMap():
+        keys = node.keys()  # a FileNode, not a dict
+        value = {k: _storage_value(node.getNode(k)) for k in keys}
+        if "type_id" in keys and node.getNode("type_id").string() == "opencv-matrix":
+            return _OpenCVMatrix(value)
+        return value
+    if node.isSeq():
+        return [_storage_value(node.at(i)) for i in range(node.size())]
+    if node.isInt():
+        return int(node.real())
+    if node.isReal():
+        return float(node.real())
+    if node.isString():
+        return node.string()
+    return None
+
+
+def _load_storage(path: Path, first_key: str) -> dict[str, Any]:
+    """An OpenCV FileStorage XML or JSON file (``cv2.FileStorage``) as a mapping of keys."""
+    read_text(path, _WHAT, first_key)  # missing, empty or binary: the messages of every reader
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        root = fs.root()
+        data = {k: _storage_value(root.getNode(k)) for k in root.keys()}  # noqa: SIM118 (a FileNode)
+        fs.release()
+    except cv2.error as exc:
+        reason = " ".join(str(exc).split()).split(" error: ")[-1][:160]
+        raise CalibrationError(
+            f"not a readable OpenCV FileStorage ({reason}), expected {_WHAT}", path, first_key
+        ) from exc
+    if not data:
+        raise CalibrationError(f"expected {_WHAT}, found no keys", path, first_key)
+    return data
+
+
+def _load_doc(path: Path) -> dict[str, Any]:
+    """One file of the calibration: YAML through PyYAML (errors name the line), XML and JSON
+    through ``cv2.FileStorage``."""
+    first_key = "R" if path.name in _EXTRINSICS else "M1"
+    if path.suffix.lower() in (".xml", ".json") and path.is_file():
+        head = path.read_bytes().lstrip()[:1]
+        if head in (b"<", b"{"):
+            return _load_storage(path, first_key)
+    return load_yaml(path, _WHAT, first_key, loader=_OpenCVLoader)
+
+
 def read_opencv(
     path: str | Path | Sequence[str | Path],
     image_size: tuple[int, int] | None = None,
@@ -169,17 +235,12 @@ def read_opencv(
     """Read an OpenCV FileStorage stereo calibration.
 
     Args:
-        path: one YAML file, a folder, or ``(intrinsics.yml, extrinsics.yml)``.
+        path: one YAML, XML or JSON file, a folder, or ``(intrinsics.yml, extrinsics.yml)``.
         image_size: ``(width, height)`` in pixels when the files do not record it; when they
             do, it must agree.
     """
     files = opencv_files(path)
-    docs = [
-        (p, load_yaml(p, _WHAT, "R" if p.name in _EXTRINSICS else "M1", loader=_OpenCVLoader))
-        for p in files
-    ]
-    home = {k: files[0] for k in ("M1", "D1", "M2", "D2")}
-    home.update({k: files[-1] for k in ("R", "T")})
+    docs = [(p, _load_doc(p)) for p in files]
 
     def find(*names: str) -> tuple[Path, str, Any] | None:
         for name in names:
@@ -188,24 +249,28 @@ def read_opencv(
                     return p, name, doc[name]
         return None
 
-    def get(name: str, alias: str | None = None) -> tuple[Path, str, np.ndarray]:
-        hit = find(name, *(alias,) if alias else ())
-        if hit is None:
-            raise CalibrationError("missing key", home[name], name)
-        p, key, value = hit
-        return p, key, _matrix(value, p, key)
+    values, where = _stereo_matrices(find, files)
+    final_size = _final_size(find, files, image_size)
+    label = ", ".join(str(p) for p in files)
+    fields = {**values, "image_size": final_size, "distortion_model": _model(find)}
+    return build_calibration(fields, files[0], f"{label} (OpenCV FileStorage)", where)
 
+
+def _stereo_matrices(
+    find: _Finder, files: list[Path]
+) -> tuple[dict[str, np.ndarray], dict[str, tuple[Path, str]]]:
+    """The six StereoCalibration arrays found under any accepted key, checked for shape, and
+    the ``(file, key)`` each came from."""
     where: dict[str, tuple[Path, str]] = {}
     values: dict[str, np.ndarray] = {}
-    for field, name, alias in (
-        ("K_left", "M1", "K1"),
-        ("K_right", "M2", "K2"),
-        ("D_left", "D1", None),
-        ("D_right", "D2", None),
-        ("R_right_left", "R", None),
-        ("T_right_left", "T", None),
-    ):
-        p, key, M = get(name, alias)
+    for field, names in _KEYS.items():
+        hit = find(*names)
+        if hit is None:
+            home = files[-1] if field in ("R_right_left", "T_right_left") else files[0]
+            accepted = f" (accepted names: {', '.join(names)})" if len(names) > 1 else ""
+            raise CalibrationError(f"missing key{accepted}", home, names[0])
+        p, key, value = hit
+        M = _matrix(value, p, key)
         where[field] = (p, key)
         if field.startswith("K"):
             M = _shaped(M, [(3, 3)], p, key)
@@ -218,19 +283,26 @@ def read_opencv(
         else:
             M = _vector(_shaped(M, [(3, 1), (1, 3)], p, key), p, key)
         values[field] = M
+    return values, where
 
-    model = "radtan"
+
+def _model(find: _Finder) -> str:
+    """The ``distortion_model`` key's model, default radial-tangential."""
     hit = find("distortion_model")
-    if hit is not None:
-        p, key, name = hit
-        if not isinstance(name, str) or name not in _MODELS:
-            raise CalibrationError(
-                f"unknown distortion model {name!r}, expected one of {', '.join(_MODELS)}",
-                p,
-                key,
-            )
-        model = _MODELS[name]
+    if hit is None:
+        return "radtan"
+    p, key, name = hit
+    if not isinstance(name, str) or name not in _MODELS:
+        raise CalibrationError(
+            f"unknown distortion model {name!r}, expected one of {', '.join(_MODELS)}", p, key
+        )
+    return _MODELS[name]
 
+
+def _final_size(
+    find: _Finder, files: list[Path], image_size: tuple[int, int] | None
+) -> tuple[int, int]:
+    """The recorded image size, checked against ``image_size``; else ``image_size``."""
     size = _file_image_size(find)
     if size is not None and image_size is not None and tuple(image_size) != size[1]:
         raise CalibrationError(
@@ -239,20 +311,16 @@ def read_opencv(
             size[0],
             size[2],
         )
-    if size is None and image_size is None:
+    if size is not None:
+        return size[1]
+    if image_size is None:
         raise CalibrationError(
             "missing image size: the file has no image_width/image_height or imageSize; "
             "pass image_size (CLI: --image-size WxH)",
             files[0],
             "image_size",
         )
-    final_size = size[1] if size is not None else (int(image_size[0]), int(image_size[1]))
-    label = ", ".join(str(p) for p in files)
-    fields = {**values, "image_size": final_size, "distortion_model": model}
-    return build_calibration(fields, files[0], f"{label} (OpenCV FileStorage)", where)
-
-
-_Finder = Callable[..., "tuple[Path, str, Any] | None"]
+    return int(image_size[0]), int(image_size[1])
 
 
 def _file_image_size(find: _Finder) -> tuple[Path, tuple[int, int], str] | None:

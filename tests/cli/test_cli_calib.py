@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_DATE, OPENCV_STEREO, REPO_ROOT
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "formats"))  # the shared corpus
 from test_formats_malformed import CORPUS, build_case
 
 import calq_datagen.cli.calib  # noqa: F401  (registers the calib group on cli)

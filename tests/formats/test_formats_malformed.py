@@ -1,7 +1,7 @@
 """The malformed-input corpus: tmp copies of the real files, each with one defect introduced.
 
 Every case must raise CalibrationError with one line that names the damaged file and the key.
-The corpus (:data:`CORPUS`, :func:`build_case`) is shared with tests/test_cli_calib.py.
+The corpus (:data:`CORPUS`, :func:`build_case`) is shared with tests/cli/test_cli_calib.py.
 """
 
 from __future__ import annotations
@@ -90,6 +90,14 @@ def _delete_lines(start: str, count: int = 1) -> Callable[[Path], None]:
     return damage
 
 
+def _both(first: Callable[[Path], None], second: Callable[[Path], None]) -> Callable[[Path], None]:
+    def damage(path: Path) -> None:
+        first(path)
+        second(path)
+
+    return damage
+
+
 def _edit_json(key: str, value: object = None, delete: bool = False) -> Callable[[Path], None]:
     def damage(path: Path) -> None:
         d = json.loads(path.read_text())
@@ -156,7 +164,13 @@ CORPUS: list[Case] = [
     # a missing key
     Case("missing_key", "kitti", "kitti", _delete_lines("T_03:"), "T_03"),
     Case("missing_key", "euroc", "euroc", _delete_lines("intrinsics:"), "intrinsics"),
-    Case("missing_key", "kalibr", "kalibr", _delete_lines("  T_cn_cnm1:", 5), "cam1.T_cn_cnm1"),
+    Case(
+        "missing_key",
+        "kalibr",
+        "kalibr",
+        _both(_delete_lines("  T_cn_cnm1:", 5), _delete_lines("  T_cam_imu:", 5)),  # no fallback
+        "cam1.T_cn_cnm1",
+    ),
     Case("missing_key", "opencv", "opencv_extr", _delete_lines("T: !!opencv-matrix", 6), "T"),
     Case("missing_key", "json", "json", _edit_json("R_right_left", delete=True), "R_right_left"),
     # a non-numeric value
