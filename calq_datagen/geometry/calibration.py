@@ -28,6 +28,7 @@ DISTORTION_MODELS = ("radtan", "equidistant")
 _RADTAN_LENGTHS = (0, 4, 5, 8, 12, 14)
 _ORTHO_REPAIR_LIMIT = 1e-3  # larger deviations from orthonormality are an error, not noise
 _ORTHO_TOL = 1e-6
+_MIN_BASELINE_M = 1e-6  # a micrometre: below it the cameras coincide and nothing is defined
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -152,8 +153,13 @@ class StereoCalibration:
         if abs(np.linalg.det(R) - 1.0) > _ORTHO_TOL:
             raise CalibrationError("expected det(R) = +1", src or None, "R_right_left")
         T = _check_matrix("T_right_left", np.asarray(self.T_right_left).reshape(-1), (3,), src)
-        if np.linalg.norm(T) <= 1e-9:
-            raise CalibrationError("expected a non-zero baseline", src or None, "T_right_left")
+        if np.linalg.norm(T) < _MIN_BASELINE_M:
+            raise CalibrationError(
+                f"expected a non-zero baseline, got |T_right_left| = {np.linalg.norm(T):.3g} m "
+                "(the two cameras coincide)",
+                src or None,
+                "T_right_left",
+            )
         model = self.distortion_model
         values = {
             "K_left": _check_intrinsics("K_left", self.K_left, src),

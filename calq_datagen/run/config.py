@@ -22,6 +22,7 @@ A pipeline file, with the defaults of the optional keys::
       name: my_rig                  # folder: the sequence name (frame id prefix)
       calibration: null             # a calibration file (folder, synthetic: required / the
                                     # rig; kitti, euroc: replaces the one next to the images)
+      units: m                      # folder, synthetic: unit of the calibration's T (m|cm|mm)
     d_thr: 0.05                     # scalar or 6 numbers (x, y, z, alpha, beta, gamma), m / rad
     range_factor: 1.5
     samples_per_frame: 8            # train and test samples per frame (required)
@@ -61,11 +62,12 @@ COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LABEL_SETS = (("wode",), ("wode", "e_epi"))
 METHODS = ("fast", "reference")
 PREFER = ("extract", "sync")
+CALIBRATION_UNITS = ("m", "cm", "mm")
 KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "kitti": ("drives", "cameras", "prefer"),
     "euroc": ("sequences", "tolerance_ns"),
-    "folder": ("calibration", "image_size", "name"),
-    "synthetic": ("frames", "seed", "image_size", "calibration"),
+    "folder": ("calibration", "image_size", "name", "units"),
+    "synthetic": ("frames", "seed", "image_size", "calibration", "units"),
 }
 PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _VAR = re.compile(r"\$\{([^}]*)\}")
@@ -91,6 +93,7 @@ class SourceConfig:
     image_size: tuple[int, int] | None = None
     name: str | None = None
     calibration: str | None = None
+    units: str | None = None
 
     def options(self) -> dict[str, Any]:
         """Keyword options for ``open_source(kind, root, **options)``: the keys that are set
@@ -143,8 +146,12 @@ class PipelineConfig:
         return "e_epi" in self.labels
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (tuples become lists)."""
-        return json.loads(json.dumps(asdict(self)))
+        """Plain JSON-able dict (tuples become lists); an unset ``source.units`` is left out, so
+        that configs without it keep their hash."""
+        d = json.loads(json.dumps(asdict(self)))
+        if d["source"].get("units") is None:
+            del d["source"]["units"]
+        return d
 
     def to_json(self) -> str:
         """The canonical JSON: sorted keys, no whitespace; the input of :meth:`config_hash`."""
@@ -283,6 +290,8 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
     if data.get("calibration") is not None:
         path = c.string("source.calibration", data["calibration"])
         opt["calibration"] = _substitute(c, "source.calibration", path, data_root)
+    if data.get("units") is not None:
+        opt["units"] = c.choice("source.units", data["units"], CALIBRATION_UNITS)
     return SourceConfig(kind=kind, root=root, **opt)
 
 

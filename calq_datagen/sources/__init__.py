@@ -67,10 +67,10 @@ def open_source(kind: str, root: str | Path, **options: Any) -> SequenceSource:
     - ``"kitti"``: ``drives`` (names or globs), ``cameras`` (``("02", "03")``), ``prefer``
       (``"extract"`` raw or ``"sync"`` rectified).
     - ``"euroc"``: ``sequences`` (names or globs), ``tolerance_ns`` (default 0).
-    - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``.
+    - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``, ``units``.
     - ``"synthetic"``: ``frames``, ``seed``, ``image_size``, ``calibration`` (path or
-      StereoCalibration), ``workers``, ``progress``: renders into ``root`` when missing or
-      different, reuses it when current, and returns the KITTI source over it.
+      StereoCalibration), ``units``, ``workers``, ``progress``: renders into ``root`` when
+      missing or different, reuses it when current, and returns the KITTI source over it.
 
     Raises:
         ConfigError: unknown kind or option.

@@ -40,6 +40,7 @@ class FolderSource(SequenceSource):
         image_size: ``(width, height)`` for calibrations that do not record it.
         rate_hz: frames per second used for the timestamps.
         name: the sequence name (default: the folder's name).
+        units: the length unit of the calibration file's translations (m, cm, mm).
     """
 
     kind = "folder"
@@ -51,8 +52,10 @@ class FolderSource(SequenceSource):
         image_size: tuple[int, int] | None = None,
         rate_hz: float = 10.0,
         name: str | None = None,
+        units: str = "m",
     ):
         super().__init__(root)
+        self.units = units
         if not float(rate_hz) > 0:
             raise ConfigError(f"rate_hz: expected a positive number, got {rate_hz!r}")
         self.calibration = calibration
@@ -89,7 +92,8 @@ class FolderSource(SequenceSource):
         if size is None and fmt == "opencv":
             first = read_image(list_images(left_dir, "left")[0])
             size = (first.shape[1], first.shape[0])
-        return load_calibration(path, format=fmt, image_size=size if fmt == "opencv" else None)
+        size = size if fmt == "opencv" else None
+        return load_calibration(path, format=fmt, image_size=size, units=self.units)
 
     def _layouts(self) -> list[SequenceLayout]:
         left, right = self.root / "left", self.root / "right"
