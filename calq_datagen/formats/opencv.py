@@ -185,7 +185,7 @@ def _storage_value(node: Any) -> Any:
     if node.isMap():
         keys = node.keys()  # a FileNode, not a dict
         value = {k: _storage_value(node.getNode(k)) for k in keys}
-        if "type_id" in keys and node.getNode("type_id").string() == "opencv-matrix":
+        if {"rows", "cols", "data"} <= set(keys):  # XML keeps type_id as an attribute
             return _OpenCVMatrix(value)
         return value
     if node.isSeq():
