@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_DATE, OPENCV_STEREO, REPO_ROOT
 
@@ -141,3 +142,58 @@ def test_console_script_prints_a_summary():
     )
     assert proc.returncode == 0, proc.stderr
     assert "baseline:         0.5327 m" in proc.stdout
+
+
+# -- issue 17: rigs, units, zero baseline --------------------------------------------------------
+
+
+def _four_camera_chain(tmp_path: Path) -> tuple[Path, list[np.ndarray]]:
+    links = []
+    text = ""
+    for n in range(4):
+        text += (
+            f"cam{n}:\n  camera_model: pinhole\n  distortion_model: equidistant\n"
+            "  distortion_coeffs: [0.01, -0.002, 0.0003, -0.00004]\n"
+            "  intrinsics: [460.0, 459.0, 370.0, 250.0]\n  resolution: [752, 480]\n"
+        )
+        if n:
+            T = np.eye(4)
+            T[:3, 3] = (-0.1 * n, 0.001 * n, 0.0)
+            links.append(T)
+            text += f"  T_cn_cnm1: {T.tolist()}\n"
+    path = tmp_path / "rig.yaml"
+    path.write_text(text)
+    return path, links
+
+
+def test_show_lists_all_cameras_and_the_transform_of_any_pair(tmp_path, capsys):
+    path, links = _four_camera_chain(tmp_path)
+    code, out, err = _run(["calib", "show", str(path), "--cameras", "cam0,cam2"], capsys)
+    T = links[1] @ links[0]  # cam0 -> cam2, composed independently
+    assert code == 0, err
+    assert "cameras:          cam0, cam1, cam2, cam3" in out
+    assert "T_right_left from cam2.T_cn_cnm1 @ cam1.T_cn_cnm1" in out
+    assert f"baseline:         {np.linalg.norm(T[:3, 3]):.4f} m" in out
+    code, _, err = _run(["calib", "show", str(path), "--cameras", "cam0,cam7"], capsys)
+    _assert_one_line_error(code, err, "unknown camera 'cam7'", "cam0, cam1, cam2, cam3")
+
+
+def test_show_rectified_says_none_and_units_convert_with_a_one_line_warning(tmp_path, capsys):
+    code, out, _ = _run(["calib", "show", str(KITTI_DATE), "--rectified"], capsys)
+    assert code == 0 and "distortion model: none (rectified)" in out
+    calib = load_calibration(KITTI_CALIB)
+    code, out, err = _run(["calib", "show", str(KITTI_CALIB), "--units", "mm"], capsys)
+    assert code == 0
+    assert f"baseline:         {calib.baseline_m / 1000:.4f} m" in out
+    assert len(err.splitlines()) == 1 and err.startswith("warning: ")
+    assert "implausible" in err and "--units m or cm" in err
+    code, out, _ = _run(["calib", "show", str(KITTI_CALIB), "--units", "mm", "--json"], capsys)
+    assert "units mm" in json.loads(out)["source"]
+
+
+def test_zero_baseline_is_one_line_error(tmp_path, capsys):
+    d = load_calibration(KITTI_CALIB).to_dict()
+    d["T_right_left"] = [1e-8, 0.0, 0.0]
+    (tmp_path / "zero.json").write_text(json.dumps(d))
+    code, _, err = _run(["calib", "show", str(tmp_path / "zero.json")], capsys)
+    _assert_one_line_error(code, err, "[T_right_left]", "expected a non-zero baseline")

@@ -433,3 +433,22 @@ def test_numbers_without_a_dot_or_exponent_sign(tmp_path):
 def test_zero_baseline_is_refused_at_construction(t):
     with pytest.raises(CalibrationError, match=r"\[T_right_left\]: expected a non-zero baseline"):
         StereoCalibration(M1, DIST.ravel(), M2, DIST.ravel(), np.eye(3), np.array(t), (640, 480))
+
+
+# -- the pipeline key ------------------------------------------------------------------------
+
+
+def test_pipeline_units_key(tmp_path):
+    from calq_common.errors import ConfigError
+    from calq_datagen.run.config import from_dict
+
+    base = {"name": "rig", "d_thr": 0.05, "samples_per_frame": 2}
+    plain = from_dict({**base, "source": {"kind": "folder", "root": "x"}})
+    assert "units" not in plain.to_json()  # configs without it keep their hash
+    cfg = from_dict({**base, "source": {"kind": "folder", "root": "x", "units": "mm"}})
+    assert cfg.source.units == "mm" and cfg.source.options()["units"] == "mm"
+    assert cfg.config_hash() != plain.config_hash()
+    with pytest.raises(ConfigError, match=r"source\.units: expected one of m, cm, mm"):
+        from_dict({**base, "source": {"kind": "folder", "root": "x", "units": "in"}})
+    with pytest.raises(ConfigError, match=r"source\.units: not an option of a kitti source"):
+        from_dict({**base, "source": {"kind": "kitti", "root": "x", "units": "mm"}})
