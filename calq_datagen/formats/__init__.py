@@ -146,7 +146,7 @@ def detect_format(path: CalibrationPath) -> str:
     with ``intrinsics``: Kalibr; ``M1``/``K1``/``cameraMatrix1``/``R``/``T``: OpenCV; ``T_BS``:
     EuRoC; ``K_00`` lines: KITTI; a JSON object: calq), whatever its name and ``%YAML`` line;
     the name decides only for a file whose content says nothing (empty, binary)."""
-    if isinstance(path, list | tuple):
+    if not isinstance(path, str | Path):
         return "opencv"
     path = Path(path)
     if path.is_dir():
@@ -284,7 +284,7 @@ def list_cameras(path: CalibrationPath, format: str = "auto") -> tuple[str, ...]
     """The cameras a calibration holds (Kalibr ``cam0 .. camN``, KITTI ``00 .. 03``); for
     formats with a single pair, ``()``."""
     fmt = detect_format(path) if format == "auto" else format
-    if isinstance(path, list | tuple) or fmt not in ("kalibr", "kitti"):
+    if not isinstance(path, str | Path) or fmt not in ("kalibr", "kitti"):
         return ()
     path = Path(path)
     if fmt == "kalibr":

@@ -153,7 +153,7 @@ def _transform(chain: dict[str, Any], name: str, field: str, path: Path) -> np.n
 def _from_chain(chain: dict[str, Any], a: str, b: str, path: Path) -> Extrinsics | None:
     """``T_b_a`` composed from the ``T_cn_cnm1`` links between a and b, or None if one lacks."""
     lo, hi = sorted((int(a[3:]), int(b[3:])))
-    T, used = np.eye(4), []
+    T, used = np.eye(4), list[str]()
     for n in range(lo + 1, hi + 1):
         link = _transform(chain, f"cam{n}", "T_cn_cnm1", path)
         if link is None:

@@ -143,7 +143,7 @@ def opencv_files(path: str | Path | Sequence[str | Path]) -> list[Path]:
     A folder must hold ``intrinsics.yml`` + ``extrinsics.yml`` (or ``.yaml``) or exactly one
     ``.yml``/``.yaml`` file. A lone ``intrinsics.yml`` brings its ``extrinsics.yml`` sibling.
     """
-    if isinstance(path, list | tuple):
+    if not isinstance(path, str | Path):
         if len(path) != 2:
             raise CalibrationError(
                 f"expected two paths (intrinsics, extrinsics), got {len(path)}", None, "path"
@@ -328,7 +328,7 @@ def _file_image_size(find: _Finder) -> tuple[Path, tuple[int, int], str] | None:
     width, height = find("image_width"), find("image_height")
     if width is not None or height is not None:
         if width is None or height is None:
-            p, key, _ = width or height
+            p, key, _ = next(hit for hit in (width, height) if hit is not None)
             other = "image_height" if key == "image_width" else "image_width"
             raise CalibrationError(f"expected {other} next to {key}", p, other)
         p, _, w = width

@@ -22,7 +22,7 @@ A pipeline file, with the defaults of the optional keys::
       name: my_rig                  # folder: the sequence name (frame id prefix)
       calibration: null             # a calibration file (folder, synthetic: required / the
                                     # rig; kitti, euroc: replaces the one next to the images)
-      units: m                      # folder, synthetic: unit of the calibration's T (m|cm|mm)
+      units: m                      # folder: the unit of the calibration file's T (m|cm|mm)
     d_thr: 0.05                     # scalar or 6 numbers (x, y, z, alpha, beta, gamma), m / rad
     range_factor: 1.5
     samples_per_frame: 8            # train and test samples per frame (required)
@@ -67,7 +67,7 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "kitti": ("drives", "cameras", "prefer"),
     "euroc": ("sequences", "tolerance_ns"),
     "folder": ("calibration", "image_size", "name", "units"),
-    "synthetic": ("frames", "seed", "image_size", "calibration", "units"),
+    "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
 PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _VAR = re.compile(r"\$\{([^}]*)\}")

@@ -69,8 +69,8 @@ def open_source(kind: str, root: str | Path, **options: Any) -> SequenceSource:
     - ``"euroc"``: ``sequences`` (names or globs), ``tolerance_ns`` (default 0).
     - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``, ``units``.
     - ``"synthetic"``: ``frames``, ``seed``, ``image_size``, ``calibration`` (path or
-      StereoCalibration), ``units``, ``workers``, ``progress``: renders into ``root`` when
-      missing or different, reuses it when current, and returns the KITTI source over it.
+      StereoCalibration), ``workers``, ``progress``: renders into ``root`` when missing or
+      different, reuses it when current, and returns the KITTI source over it.
 
     Raises:
         ConfigError: unknown kind or option.

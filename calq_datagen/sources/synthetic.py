@@ -18,18 +18,16 @@ def synthetic_source(
     calibration: str | Path | StereoCalibration | None = None,
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
-    units: str = "m",
 ):
     """The KITTI source over the synthetic sequence in ``root``, rendered first if needed.
 
-    ``calibration`` may be a calibration file (any supported format, its translations in
-    ``units``) or a StereoCalibration.
+    ``calibration`` may be a calibration file (any supported format) or a StereoCalibration.
     """
     from calq_datagen.formats import load_calibration
     from calq_datagen.sources.kitti import KittiSource
 
     calib = calibration
     if calib is not None and not isinstance(calib, StereoCalibration):
-        calib = load_calibration(calib, units=units)
+        calib = load_calibration(calib)
     ensure_synthetic(root, frames, seed, calib, image_size, workers, progress)
     return KittiSource(root, drives=[DRIVE], cameras=CAMERAS)
