@@ -5,13 +5,15 @@ Formats (see each module for its layout and conventions):
 - ``kitti``: KITTI raw ``calib_cam_to_cam.txt`` (:mod:`calq_datagen.formats.kitti`), raw or
   rectified mode, camera pair selectable.
 - ``euroc``: EuRoC ``mav0/camX/sensor.yaml`` (:mod:`calq_datagen.formats.euroc`).
-- ``kalibr``: Kalibr ``camchain.yaml`` (:mod:`calq_datagen.formats.kalibr`).
-- ``opencv``: OpenCV FileStorage YAML, one file or ``intrinsics.yml`` + ``extrinsics.yml``
-  (:mod:`calq_datagen.formats.opencv`).
+- ``kalibr``: Kalibr ``camchain.yaml`` / ``camchain-imucam.yaml`` and OpenVINS copies, any
+  camera pair (:mod:`calq_datagen.formats.kalibr`).
+- ``opencv``: OpenCV FileStorage YAML, XML or JSON, one file or ``intrinsics.*`` +
+  ``extrinsics.*`` (:mod:`calq_datagen.formats.opencv`).
 - ``json``: the JSON that calq writes (:meth:`StereoCalibration.to_json`).
 
-Every malformed input raises :class:`~calq_common.errors.CalibrationError` naming the file and
-the key.
+Files are recognised by their content (``docs/calibration-formats.md``). Every malformed input
+raises :class:`~calq_common.errors.CalibrationError` naming the file and the key; a calibration
+that loads but looks wrong warns with :class:`CalibrationWarning`.
 """
 
 from __future__ import annotations
