@@ -26,6 +26,7 @@ A pipeline file, with the defaults of the optional keys::
       name: my_rig                  # folder: the sequence name (frame id prefix)
       calibration: null             # a calibration file (folder, synthetic: required / the
                                     # rig; kitti, euroc: replaces the one next to the images)
+      units: m                      # folder: the unit of the calibration file's T (m|cm|mm)
     d_thr: 0.05                     # scalar or 6 numbers (x, y, z, alpha, beta, gamma), m / rad
     range_factor: 1.5
     samples_per_frame: 8            # train and test samples per frame (required)
@@ -65,16 +66,17 @@ COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LABEL_SETS = (("wode",), ("wode", "e_epi"))
 METHODS = ("fast", "reference")
 PREFER = ("extract", "sync")
+CALIBRATION_UNITS = ("m", "cm", "mm")
 KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "kitti": ("drives", "cameras", "prefer"),
     "euroc": ("sequences", "tolerance_ns"),
-    "folder": ("calibration", "image_size", "name"),
+    "folder": ("calibration", "image_size", "name", "units"),
     "rosbag": ("bags", "left_topic", "right_topic", "tolerance_ns", "every", "calibration"),
     "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
 PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _VAR = re.compile(r"\$\{([^}]*)\}")
-_ROSBAG_KEYS = ("bags", "left_topic", "right_topic", "every")
+_OPTIONAL_SOURCE_KEYS = ("bags", "left_topic", "right_topic", "every", "units")
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,7 @@ class SourceConfig:
     left_topic: str | None = None
     right_topic: str | None = None
     every: int | None = None
+    units: str | None = None
 
     def options(self) -> dict[str, Any]:
         """Keyword options for ``open_source(kind, root, **options)``: the keys that are set
@@ -153,10 +156,11 @@ class PipelineConfig:
         return "e_epi" in self.labels
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (tuples become lists); the rosbag source keys only when set, so
-        that the configs of the other kinds (and their hashes) are what they were before."""
+        """Plain JSON-able dict (tuples become lists); source keys added after the first
+        release (the rosbag keys, ``units``) only when set, so that older configs (and their
+        hashes) are what they were."""
         d = json.loads(json.dumps(asdict(self)))
-        for key in _ROSBAG_KEYS:
+        for key in _OPTIONAL_SOURCE_KEYS:
             if d["source"][key] is None:
                 del d["source"][key]
         return d
@@ -301,6 +305,8 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
     if data.get("calibration") is not None:
         path = c.string("source.calibration", data["calibration"])
         opt["calibration"] = _substitute(c, "source.calibration", path, data_root)
+    if data.get("units") is not None:
+        opt["units"] = c.choice("source.units", data["units"], CALIBRATION_UNITS)
     return SourceConfig(kind=kind, root=root, **opt)
 
 

@@ -74,7 +74,7 @@ def open_source(kind: str, root: str | Path, **options: Any) -> SequenceSource:
     - ``"kitti"``: ``drives`` (names or globs), ``cameras`` (``("02", "03")``), ``prefer``
       (``"extract"`` raw or ``"sync"`` rectified).
     - ``"euroc"``: ``sequences`` (names or globs), ``tolerance_ns`` (default 0).
-    - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``.
+    - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``, ``units``.
     - ``"rosbag"``: ``bags`` (names or globs), ``left_topic``, ``right_topic``,
       ``tolerance_ns`` (default: frame period / 4), ``every``, ``calibration`` (default: the
       bag's CameraInfo); ``root`` may be the bag itself.
