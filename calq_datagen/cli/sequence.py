@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -40,15 +41,15 @@ def synth(
     force: bool,
 ) -> None:
     """Render the synthetic stereo street with exact ground truth (calibration and poses)."""
-    from tqdm import tqdm
-
+    from calq_common.progress import progress_bar
     from calq_datagen.formats import load_calibration
     from calq_datagen.synthetic import ensure_synthetic, render_sequence
 
     calibration = load_calibration(calib) if calib is not None else None
-    with tqdm(total=frames, unit="pair", disable=None, leave=False) as bar:
-        args: tuple[Any, ...] = (out, frames, seed, calibration, image_size, workers, bar.update)
-        seq = render_sequence(*args) if force else ensure_synthetic(*args)
+    render = render_sequence if force else ensure_synthetic
+    shown = sys.stderr.isatty()
+    with progress_bar(total=frames, desc="synth", unit="pair", leave=False, enabled=shown) as bar:
+        seq = render(out, frames, seed, calibration, image_size, workers, bar)
     c = seq.calibration
     if seq.seconds == 0.0:
         click.echo(f"reused {frames} pairs ({c.width}x{c.height}, seed {seed}) in {seq.drive_dir}")

@@ -3,9 +3,9 @@ when missing; see :mod:`calq_datagen.synthetic`)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
+from calq_common.progress import Progress
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.synthetic.sequence import CAMERAS, DRIVE, ensure_synthetic
 
@@ -17,7 +17,7 @@ def synthetic_source(
     image_size: tuple[int, int] | None = None,
     calibration: str | Path | StereoCalibration | None = None,
     workers: int = 1,
-    progress: Callable[[int], None] | None = None,
+    progress: Progress | None = None,
 ):
     """The KITTI source over the synthetic sequence in ``root``, rendered first if needed.
 

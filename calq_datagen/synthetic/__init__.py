@@ -1,7 +1,8 @@
 """The embedded synthetic sequence: a procedural street rendered through a known rig.
 
-:mod:`.street` (the world), :mod:`.shading` (textures), :mod:`.raycast` (rays and hits) and
-:mod:`.render` (the pure renderer) compute; :mod:`.sequence` writes the KITTI-layout folder."""
+:mod:`.street` (the world), :mod:`.texture` (noise and patterns), :mod:`.shading` (materials),
+:mod:`.environment` (ground, sky, light), :mod:`.raycast` (rays and hits) and :mod:`.render`
+(the pure renderer) compute; :mod:`.sequence` writes the KITTI-layout folder."""
 
 from calq_datagen.synthetic.render import (
     FRAME_RATE_HZ,

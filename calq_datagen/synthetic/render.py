@@ -2,7 +2,8 @@
 per-pixel ray caster that renders a stereo pair through a distorted calibration.
 
 See :mod:`calq_datagen.synthetic.sequence` for the scene, the rig and the on-disk layout;
-:mod:`.street` builds the world, :mod:`.shading` its textures, :mod:`.raycast` the rays.
+:mod:`.street` builds the world, :mod:`.shading` and :mod:`.environment` its textures (from the
+primitives of :mod:`.texture`), :mod:`.raycast` the rays.
 """
 
 from __future__ import annotations
@@ -11,9 +12,11 @@ import cv2
 import numpy as np
 
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.synthetic import environment as env
 from calq_datagen.synthetic import shading as sh
 from calq_datagen.synthetic import street as st
 from calq_datagen.synthetic.raycast import CORNER_BITS, CameraRays, camera_rays, trace
+from calq_datagen.synthetic.texture import hash2
 
 RENDERER_VERSION = 1
 FRAME_RATE_HZ = 10.0
@@ -143,7 +146,7 @@ class StereoRenderer:
             "left": camera_rays(calib.K_left, calib.D_left, model, calib.image_size),
             "right": camera_rays(calib.K_right, calib.D_right, model, calib.image_size),
         }
-        self._light = sh.face_light(self.street.sun_dir_w)
+        self._light = env.face_light(self.street.sun_dir_w)
         self._pixel_ids = np.arange(calib.width * calib.height, dtype=np.uint32).reshape(
             calib.height, calib.width
         )
@@ -198,7 +201,7 @@ class StereoRenderer:
     def _sensor_noise(self, index: int, cam: int) -> np.ndarray:
         """(H, W, 3) float32 uniform noise in [-NOISE_DN, NOISE_DN], fixed per frame and camera."""
         key = np.uint32((self.seed * 0x9E3779B1 + index * 2 + cam) & 0xFFFFFFFF)
-        h = sh.hash2(self._pixel_ids, np.uint32(cam + 1), key)
+        h = hash2(self._pixel_ids, np.uint32(cam + 1), key)
         b = np.stack([(h >> np.uint32(s)) & np.uint32(255) for s in (0, 8, 16)], axis=-1)
         return (b.astype(np.float32) * np.float32(2.0 / 255.0) - 1.0) * np.float32(NOISE_DN)
 
@@ -216,7 +219,7 @@ class StereoRenderer:
         kind = np.where(pid >= 0, prims.kind[np.maximum(pid, 0)], -1)
         sky = np.flatnonzero(valid & (pid < 0))
         if sky.size:
-            out[sky] = sh.sky(d[:, sky], ang[sky], np.uint32(self.seed & 0xFFFFFFFF))
+            out[sky] = env.sky(d[:, sky], ang[sky], np.uint32(self.seed & 0xFFFFFFFF))
         g = np.flatnonzero(kind == st.GROUND)
         if g.size:
             anchor = int(np.floor(C[0] / 64.0))
@@ -227,7 +230,7 @@ class StereoRenderer:
             base = tg * ang[g]
             fpx = base * np.sqrt(1 + (dg[0] / dz) ** 2)
             fpy = base * np.sqrt(1 + (dg[1] / dz) ** 2)
-            albedo = sh.ground(x, y, fpx, fpy, anchor, prims.params[0], prims.seed[0])
+            albedo = env.ground(x, y, fpx, fpy, anchor, prims.params[0], prims.seed[0])
             out[g] = albedo * self._light[st.FACE_POS_Z]
         rel = (C[None] - prims.bmin).astype(F32)  # camera relative to each box's min corner
         box = np.flatnonzero(kind > st.GROUND)
@@ -265,6 +268,6 @@ class StereoRenderer:
                 table=prims,
             )
             out[idx] = sh.MATERIALS[int(k)](surf) * self._light[f][:, None]
-        haze = np.where(pid >= 0, sh.fog(np.where(pid >= 0, t, F32(0)), MAX_DISTANCE_M), F32(0))
-        out += (sh.HAZE[None] - out) * haze[:, None]
+        haze = np.where(pid >= 0, env.fog(np.where(pid >= 0, t, F32(0)), MAX_DISTANCE_M), F32(0))
+        out += (env.HAZE[None] - out) * haze[:, None]
         return out

@@ -2,12 +2,12 @@
 
 A new user has no KITTI or EuRoC data, so calq renders its own: an endless textured street
 (road with markings, pavements and kerbs, building facades with windows, shops, signs and doors,
-parked cars, trees, lamps, traffic signs, sky with clouds; see :mod:`._street` and
-:mod:`._shading`) driven through at 10 Hz on a smooth path with gentle turns. One static world
+parked cars, trees, lamps, traffic signs, sky with clouds; see :mod:`.street` and
+:mod:`.shading`) driven through at 10 Hz on a smooth path with gentle turns. One static world
 per seed, so stereo odometry can track hundreds of frames.
 
 Every raw pixel is rendered by casting the ray of its *distorted* pixel coordinate (undistorted
-once per camera, :mod:`._raycast`) into the scene, so the images carry the calibration's true
+once per camera, :mod:`.raycast`) into the scene, so the images carry the calibration's true
 lens distortion and extrinsics; the right camera sits at ``x_right = R_right_left @ x_left +
 T_right_left``. Ground truth is exact: the calibration written next to the images is the one
 rendered, and ``poses.txt`` holds the left camera's true poses.
@@ -37,7 +37,6 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
@@ -46,6 +45,7 @@ import numpy as np
 
 from calq_common.errors import SourceError
 from calq_common.images import write_image
+from calq_common.progress import Progress
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.synthetic.render import (
     FRAME_RATE_HZ,
@@ -193,7 +193,7 @@ def render_sequence(
     calibration: StereoCalibration | None = None,
     image_size: tuple[int, int] | None = None,
     workers: int = 1,
-    progress: Callable[[int], None] | None = None,
+    progress: Progress | None = None,
 ) -> SyntheticSequence:
     """Render ``frames`` stereo pairs into ``out_dir`` in KITTI raw layout (atomic).
 
@@ -268,7 +268,7 @@ def _render_all(
     frames: int,
     drive: Path,
     workers: int,
-    progress: Callable[[int], None] | None,
+    progress: Progress | None,
 ) -> None:
     chunk = max(1, min(8, -(-frames // (4 * workers))))
     starts = list(range(0, frames, chunk))
@@ -318,7 +318,7 @@ def ensure_synthetic(
     calibration: StereoCalibration | None = None,
     image_size: tuple[int, int] | None = None,
     workers: int = 1,
-    progress: Callable[[int], None] | None = None,
+    progress: Progress | None = None,
 ) -> SyntheticSequence:
     """The synthetic sequence under ``root``: reused when it matches, else rendered (atomic)."""
     from calq_datagen.formats import load_calibration
