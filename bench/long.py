@@ -168,7 +168,7 @@ def _ci(ci: list[float] | None) -> str:
 def _first_trials(record: dict[str, Any]) -> str:
     """The Spearman of the first ``FIRST_TRIALS`` disturbances alone (successful runs), so that
     a run extended with more trials still shows what its first 30 said."""
-    from calq_datagen.analysis.sweep import correlate
+    from calq_datagen.analysis.correlation import correlate
 
     header, *rows = record["trials_csv"]
     tracked = header.split(",").index("tracked")

@@ -383,7 +383,7 @@ def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
     out: dict[str, Any] = {"crop_ms": crop_ms, "render_pair_s": render_s}
     if KITTI_ROOT.is_dir() and not quick:
         from calq_common.images import read_image
-        from calq_datagen.analysis.sweep import sweep
+        from calq_datagen.analysis.sweep import SweepSpec, sweep
         from calq_datagen.formats import load_calibration
 
         date = KITTI_ROOT / "2011_09_26"
@@ -391,7 +391,7 @@ def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
         kc = load_calibration(date / "calib_cam_to_cam.txt")
         left = read_image(drive / "image_02" / "data" / "0000000005.png")
         right = read_image(drive / "image_03" / "data" / "0000000005.png")
-        result = sweep(left, right, kc, 0.05, steps=31, range_factor=1.5, workers=2)
+        result = sweep(left, right, kc, 0.05, SweepSpec(steps=31, range_factor=1.5), workers=2)
         out["sweep31_kitti_s"] = result.seconds
         out["sweep31_kitti_cpu_s"] = result.cpu_seconds
     print(f"  misc: {out}", file=sys.stderr)

@@ -10,19 +10,16 @@ from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 from scipy.stats import spearmanr
 
 from calq_common.errors import ConfigError, ImageError
+from calq_datagen.analysis.correlation import TableError, correlate, read_table
 from calq_datagen.analysis.sweep import (
     CSV_COLUMNS,
     DOF_NAMES,
     SweepResult,
-    TableError,
-    correlate,
-    read_table,
-    save_sweep,
+    SweepSpec,
     sweep,
-    sweep_figures,
     sweep_grid,
-    write_sweep_csv,
 )
+from calq_datagen.analysis.sweep_io import save_sweep, sweep_figures, write_sweep_csv
 
 STEPS = 7  # a reduced sweep: +-1.5, +-1, +-0.5, 0 times d_thr
 
@@ -259,13 +256,13 @@ def _euroc_pair():
 def kitti_sweep(shared_data) -> SweepResult:
     left, right, calib = _kitti_pair()
     # Half size keeps SIFT fast; two workers exercise the parallel path.
-    return sweep(left, right, calib, 0.05, steps=STEPS, output_size=(696, 256), workers=2)
+    return sweep(left, right, calib, 0.05, SweepSpec(STEPS, output_size=(696, 256)), workers=2)
 
 
 @pytest.fixture(scope="module")
 def euroc_sweep(shared_data) -> SweepResult:
     left, right, calib = _euroc_pair()
-    return sweep(left, right, calib, 0.025, steps=STEPS, workers=1)
+    return sweep(left, right, calib, 0.025, SweepSpec(STEPS), workers=1)
 
 
 @pytest.fixture(params=["kitti", "euroc"])
@@ -366,9 +363,11 @@ def test_rotation_about_x_dominates_e_epi(real_sweep):
 
 def test_workers_do_not_change_results(shared_data):
     left, right, calib = _kitti_pair()
-    kw = dict(steps=3, range_factor=1.0, output_size=(464, 171))
-    a = sweep(left, right, calib, 0.05, workers=1, **kw)
-    b = sweep(left, right, calib, 0.05, workers=2, **kw)
+    spec = SweepSpec(steps=3, range_factor=1.0, output_size=(464, 171))
+    done: list[int] = []
+    a = sweep(left, right, calib, 0.05, spec, workers=1, progress=done.append)
+    b = sweep(left, right, calib, 0.05, spec, workers=2)
+    assert done == [1] * spec.evaluations == [1] * 13
     np.testing.assert_array_equal(a.wode, b.wode)
     np.testing.assert_array_equal(a.e_epi, b.e_epi)
     np.testing.assert_array_equal(a.matches, b.matches)
@@ -377,7 +376,7 @@ def test_workers_do_not_change_results(shared_data):
 def test_blank_images_give_nan_not_a_crash(shared_data):
     _, _, calib = _kitti_pair()
     blank = np.full((512, 1392, 3), 90, np.uint8)
-    r = sweep(blank, blank, calib, 0.05, steps=3, output_size=(348, 128))
+    r = sweep(blank, blank, calib, 0.05, SweepSpec(3, output_size=(348, 128)))
     assert np.all(np.isnan(r.e_epi)) and np.all(r.matches == 0)
     assert np.all(np.isfinite(r.wode))
     sweep_figures(r)  # still plots
@@ -386,12 +385,12 @@ def test_blank_images_give_nan_not_a_crash(shared_data):
 def test_sweep_input_errors(shared_data):
     left, right, calib = _kitti_pair()
     with pytest.raises(ImageError, match="right image: size 696x256 differs"):
-        sweep(left, right[::2, ::2], calib, 0.05, steps=3)
+        sweep(left, right[::2, ::2], calib, 0.05, SweepSpec(3))
     with pytest.raises(ConfigError, match="steps"):
-        sweep(left, right, calib, 0.05, steps=4)
+        sweep(left, right, calib, 0.05, SweepSpec(4))
     with pytest.raises(ConfigError, match="workers"):
-        sweep(left, right, calib, 0.05, steps=3, workers=0)
+        sweep(left, right, calib, 0.05, SweepSpec(3), workers=0)
     with pytest.raises(ConfigError, match="d_thr"):
-        sweep(left, right, calib, -0.05, steps=3)
+        sweep(left, right, calib, -0.05, SweepSpec(3))
     with pytest.raises(ConfigError, match="output_size"):
-        sweep(left, right, calib, 0.05, steps=3, output_size=(0, 10))
+        sweep(left, right, calib, 0.05, SweepSpec(3, output_size=(0, 10)))

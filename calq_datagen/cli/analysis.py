@@ -1,13 +1,12 @@
 """calq-datagen verbs (analysis): ``sweep`` and ``correlate``.
 
 Thin layers over :func:`calq_datagen.analysis.sweep.sweep` /
-:func:`calq_datagen.analysis.sweep.save_sweep` and
-:func:`calq_datagen.analysis.sweep.correlate`: load, call, save, print.
+:func:`calq_datagen.analysis.sweep_io.save_sweep` and
+:func:`calq_datagen.analysis.correlation.correlate`: load, call, save, print.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -17,16 +16,17 @@ from pathlib import Path
 import click
 
 from calq_common.images import read_image
+from calq_common.progress import progress_bar
+from calq_datagen.analysis.correlation import correlate
 from calq_datagen.analysis.sweep import (
     CSV_COLUMNS,
     DEFAULT_RANGE,
     DEFAULT_STEPS,
     DOF_NAMES,
-    correlate,
-    save_sweep,
+    SweepSpec,
     sweep,
-    sweep_grid,
 )
+from calq_datagen.analysis.sweep_io import save_sweep
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
 
@@ -117,28 +117,15 @@ def sweep_cmd(
     as the generator does. Writes OUT/sweep.csv (dof, d, wode, e_epi, matches) and the figures
     OUT/wode.png, OUT/e_epi.png, OUT/matches.png.
     """
-    total = 1 + len(DOF_NAMES) * (len(sweep_grid(steps, range_factor)) - 1)  # checks first
+    spec = SweepSpec(steps=steps, range_factor=range_factor, output_size=output_size)
+    total = spec.evaluations  # checks the grid first
     calib = open_calibration(calib_path, fmt, cameras, rectified, image_size)
     left = read_image(left_path)
     right = read_image(right_path)
     n_workers = workers or _default_workers()
-    stderr = sys.stderr
-    with contextlib.ExitStack() as stack:
-        progress = None
-        if stderr.isatty():  # a bar for people; nothing for logs, so errors stay one line
-            bar = stack.enter_context(click.progressbar(length=total, label="sweep", file=stderr))
-            progress = lambda _done, _total: bar.update(1)  # noqa: E731
-        result = sweep(
-            left,
-            right,
-            calib,
-            d_thr,
-            steps=steps,
-            range_factor=range_factor,
-            output_size=output_size,
-            workers=n_workers,
-            progress=progress,
-        )
+    shown = sys.stderr.isatty()  # a bar for people; nothing for logs, so errors stay one line
+    with progress_bar(total=total, desc="sweep", unit="step", enabled=shown) as progress:
+        result = sweep(left, right, calib, d_thr, spec, workers=n_workers, progress=progress)
     title = f"left {_short(left_path)}, right {_short(right_path)}; {calib.source or calib_path}"
     paths = save_sweep(result, out_dir, title=title)
     failed = sum(1 for v in result.e_epi if math.isnan(v))
