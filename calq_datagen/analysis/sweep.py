@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -277,7 +277,7 @@ def sweep(
     left: np.ndarray,
     right: np.ndarray,
     calib_true: StereoCalibration,
-    d_thr: float | Sequence[float] | np.ndarray,
+    d_thr: float | list[float] | tuple[float, ...] | np.ndarray,
     spec: SweepSpec | None = None,
     *,
     workers: int = 1,

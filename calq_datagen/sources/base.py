@@ -227,9 +227,9 @@ class SequenceSource(ABC):
             return value
         from calq_datagen.formats import load_calibration
 
-        if isinstance(value, list | tuple):
-            return load_calibration([self._existing(p) for p in value])
-        return load_calibration(self._existing(value))
+        if isinstance(value, str | Path):
+            return load_calibration(self._existing(value))
+        return load_calibration([self._existing(p) for p in value])
 
     def _existing(self, value: str | Path) -> Path:
         p = Path(value)

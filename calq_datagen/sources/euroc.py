@@ -152,7 +152,7 @@ class EurocSource(SequenceSource):
             entries = read_data_csv(index)
             if not entries:
                 raise SourceError(f"{index}: no rows, expected one row per {cam} image")
-            return entries
+            return {stamp: entry for stamp, entry in entries.items()}
         out: dict[object, Entry] = {}
         for p in list_images(folder, cam):
             if not p.stem.isdigit():

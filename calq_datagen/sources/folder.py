@@ -60,21 +60,21 @@ class FolderSource(SequenceSource):
         self.rate_hz = float(rate_hz)
         self.name = name or self.root.resolve().name
 
-    def _calibration_path(self) -> Path | list[Path]:
-        c = self.calibration
+    def _calibration_path(self, c: str | Path | Sequence[str | Path] | None) -> Path | list[Path]:
+        """The calibration file(s) of ``c`` (the given paths, or the folder's default)."""
         if c is None:
             default = self.root / DEFAULT_CALIBRATION
             return default if default.is_file() else self.root
-        if isinstance(c, list | tuple):
-            return [self._existing(p) for p in c]
-        return self._existing(c)
+        if isinstance(c, str | Path):
+            return self._existing(c)
+        return [self._existing(p) for p in c]
 
     def _load_calibration(self, left_dir: Path) -> StereoCalibration:
         from calq_datagen.formats import detect_format, load_calibration
 
         if isinstance(self.calibration, StereoCalibration):
             return self.calibration
-        path = self._calibration_path()
+        path = self._calibration_path(self.calibration)
         try:
             fmt = detect_format(path)
         except CalibrationError as exc:

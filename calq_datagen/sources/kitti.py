@@ -137,12 +137,13 @@ class KittiSource(SequenceSource):
         ``prefer`` decides, respectively.
         """
         names = sorted(found)
-        parts = {n: _DRIVE.match(n) for n in names}
+        parts = {n: m for n in names if (m := _DRIVE.match(n))}  # all match: found by _DRIVE
+        explicit: set[str] = set()
         if self.drives is None:
-            chosen, explicit = set(names), set()
+            chosen = set(names)
         else:
             pats = [self.drives] if isinstance(self.drives, str) else list(self.drives)
-            chosen, explicit = set(), set()
+            chosen = set()
             for pat in pats:
                 hit = [
                     n
@@ -190,7 +191,7 @@ class KittiSource(SequenceSource):
         for name in self._select(found):
             drive = found[name]
             calib = self.calibration or self._drive_calibration(drive)
-            notes = ()
+            notes: tuple[str, ...] = ()
             if not (drive / f"image_{left}" / "timestamps.txt").is_file():
                 notes = (f"no image_{left}/timestamps.txt: frame number / 10 Hz used",)
             layouts.append(

@@ -181,7 +181,7 @@ def _projected_bounds(
     nx, ny = pts[..., 0] / zz, pts[..., 1] / zz
     lo = np.stack([np.where(use, nx, np.inf).min(1), np.where(use, ny, np.inf).min(1)], 1)
     hi = np.stack([np.where(use, nx, -np.inf).max(1), np.where(use, ny, -np.inf).max(1)], 1)
-    return lo, hi, use.any(axis=1)
+    return lo, hi, np.asarray(use.any(axis=1))
 
 
 def _box_distance(prims: Prims, C_w: np.ndarray) -> np.ndarray:

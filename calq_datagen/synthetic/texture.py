@@ -38,7 +38,9 @@ def lattice(x: np.ndarray) -> np.ndarray:
     return np.floor(x).astype(np.int32).view(np.uint32)
 
 
-def hash2(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray | np.uint32) -> np.ndarray:
+def hash2(
+    ix: np.ndarray | np.uint32, iy: np.ndarray | np.uint32, seed: np.ndarray | np.uint32
+) -> np.ndarray:
     """uint32 hash of integer lattice coordinates (uint32 views of int32) and a seed.
 
     Arithmetic wraps modulo 2**32 (scalar arguments included).
@@ -68,7 +70,7 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: np.ndarray | np.uint32) -> n
     return top + sy * (bottom - top)
 
 
-def aa_weight(period_m: np.ndarray | float, footprint_m: np.ndarray) -> np.ndarray:
+def aa_weight(period_m: np.ndarray | np.floating | float, footprint_m: np.ndarray) -> np.ndarray:
     """1 where a detail of ``period_m`` spans >= 4 footprints, fading to 0 at 2 footprints."""
     return np.clip(period_m / footprint_m * F32(0.5) - F32(1.0), F32(0), F32(1))
 
