@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from calq_datagen.analysis.sweep import correlate
+from calq_datagen.analysis.correlation import correlate
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "long_results.json"
