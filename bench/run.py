@@ -88,17 +88,19 @@ def _config(name: str, data_root: Path | None, **overrides: Any):
 def naive_reference(frames: list, calib, config, n: int) -> float:
     """Samples per second of the plain loop: full-resolution maps + remap of both images, crop,
     resize, WODE; frames decoded beforehand (no I/O)."""
+    from calq_datagen.geometry.rectify import RectificationSpec
     from calq_datagen.geometry.sample import make_sample
     from calq_datagen.run.generate import disturbance_for
 
     images = [f.load() for f in frames]
     d_thr = np.asarray(config.d_thr_vector)
+    spec = RectificationSpec(config.output_size, config.alpha, "reference")
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
     for k in range(n):
         left, right = images[k % len(images)]
         d = disturbance_for(config.seed, k, d_thr, config.range_factor)
-        make_sample(left, right, calib, d, d_thr, config.output_size, config.alpha, "reference")
+        make_sample(left, right, calib, d, d_thr, spec)
     return n / (time.perf_counter() - t0)
 
 
@@ -353,7 +355,8 @@ def bench_training(quick: bool, tmp: Path) -> dict[str, Any]:
 def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
     from calq_datagen.geometry.crop import largest_common_rect
     from calq_datagen.geometry.disturbance import apply_disturbance
-    from calq_datagen.geometry.rectify import rectification_maps, stereo_rectify, valid_mask
+    from calq_datagen.geometry.maps import rectification_maps, validity_mask
+    from calq_datagen.geometry.transforms import stereo_rectify
     from calq_datagen.synthetic import StereoRenderer, default_calibration
 
     calib = default_calibration()
@@ -361,7 +364,7 @@ def bench_misc(quick: bool, tmp: Path) -> dict[str, Any]:
     dc = apply_disturbance(calib, d)
     rect = stereo_rectify(dc)
     (ml, mr) = rectification_maps(dc, rect)
-    masks = (valid_mask(*ml, calib.image_size), valid_mask(*mr, calib.image_size))
+    masks = (validity_mask(*ml, calib.image_size), validity_mask(*mr, calib.image_size))
     reps = 20
 
     def crop_once() -> float:

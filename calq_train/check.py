@@ -123,11 +123,10 @@ class Predictor:
         self, left: np.ndarray, right: np.ndarray, calib: StereoCalibration
     ) -> tuple[np.ndarray, np.ndarray]:
         """Raw pair (H, W[, C]) uint8 -> network input pair (h, w, C) uint8."""
-        from calq_datagen.geometry.rectify import rectify_pair
+        from calq_datagen.geometry.rectify import RectificationSpec, rectify_pair
 
-        rect = rectify_pair(
-            left, right, calib, output_size=self.output_size, alpha=self.alpha, method=self.method
-        )
+        spec = RectificationSpec(self.output_size, self.alpha, self.method)
+        rect = rectify_pair(left, right, calib, spec)
         c = self.model.spec.in_channels
         return (
             to_network_input(rect.left, self.model.spec.input_size, c),

@@ -12,6 +12,7 @@ from test_train_support import kitti_run
 from calq_common.errors import CheckpointError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import make_sample
 from calq_train.check import Predictor, check_pair, check_pairs, folder_pairs
 from calq_train.evaluate import verdict
@@ -45,7 +46,7 @@ def test_live_pair_is_prepared_like_a_zero_disturbance_sample(run):
     calib = load_calibration(KITTI_CALIB)
     left, right = (read_image(f) for f in _raw(FRAMES[0]))
     x_l, x_r = p.prepare(left, right, calib)
-    sample = make_sample(left, right, calib, np.zeros(6), 0.05, output_size=(348, 128))
+    sample = make_sample(left, right, calib, np.zeros(6), 0.05, RectificationSpec((348, 128)))
     np.testing.assert_array_equal(x_l, sample.left)
     np.testing.assert_array_equal(x_r, sample.right)
 

@@ -15,7 +15,7 @@ from calq_common.images import read_image
 from calq_datagen.cli import cli
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.disturbance import apply_disturbance
-from calq_datagen.geometry.rectify import rectify_pair
+from calq_datagen.geometry.rectify import RectificationSpec, rectify_pair
 from calq_datagen.geometry.wode import wode_label
 
 pytestmark = pytest.mark.usefixtures("shared_data")
@@ -147,7 +147,10 @@ def test_rectify_writes_the_sample_pair_and_record(tmp_path, capsys):
     d = np.array([float(v) for v in D.split(",")])
     calib = load_calibration(KITTI_CALIB)
     pair = rectify_pair(
-        read_image(LEFT), read_image(RIGHT), apply_disturbance(calib, d), (348, 128)
+        read_image(LEFT),
+        read_image(RIGHT),
+        apply_disturbance(calib, d),
+        RectificationSpec((348, 128)),
     )
     label = wode_label(calib, d, 0.05)
     assert record["crop"] == list(pair.crop)

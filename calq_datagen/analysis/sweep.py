@@ -40,7 +40,7 @@ from calq_common.errors import CalqError, ConfigError, ImageError
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance, d_thr_vector
 from calq_datagen.geometry.epipolar import DEFAULT_RATIO, MIN_MATCHES, epipolar_error
-from calq_datagen.geometry.rectify import METHODS, rectify_pair
+from calq_datagen.geometry.rectify import METHODS, RectificationSpec, rectify_pair
 from calq_datagen.geometry.wode import wode_label
 
 if TYPE_CHECKING:
@@ -204,7 +204,7 @@ def _evaluate(
         cv2.setNumThreads(1)  # one OpenCV thread per worker process: the workers fill the cores
     cpu_start = time.process_time()
     believed = apply_disturbance(calib_true, d)
-    pair = rectify_pair(left, right, believed, output_size=output_size, alpha=alpha, method=method)
+    pair = rectify_pair(left, right, believed, RectificationSpec(output_size, alpha, method))
     err = epipolar_error(pair.left, pair.right, ratio=ratio, min_matches=min_matches)
     label = wode_label(calib_true, d, d_thr)
     return _Point(

@@ -23,7 +23,8 @@ from calq_datagen.cli import cli
 from calq_datagen.cli.options import DISTURBANCE, SIZE, calibration_options, open_calibration
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance
-from calq_datagen.geometry.rectify import DEFAULT_ALPHA, METHODS, rectify_pair
+from calq_datagen.geometry.rectify import METHODS, RectificationSpec, rectify_pair
+from calq_datagen.geometry.transforms import DEFAULT_ALPHA
 from calq_datagen.geometry.wode import dof_weights, wode_label
 
 _POSITIVE = click.FloatRange(min=0.0, min_open=True)
@@ -152,7 +153,7 @@ def rectify(
     left, right = (_read_for(calibration, p) for p in (left_path, right_path))
     d = disturbance if disturbance is not None else np.zeros(6)
     believed = apply_disturbance(calibration, d)
-    pair = rectify_pair(left, right, believed, output_size, alpha=alpha, method=method)
+    pair = rectify_pair(left, right, believed, RectificationSpec(output_size, alpha, method))
     record: dict[str, Any] = {"crop": [int(v) for v in pair.crop], "disturbance": _floats(d)}
     if d_thr is not None:
         label = wode_label(calibration, d, d_thr)

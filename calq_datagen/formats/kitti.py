@@ -35,7 +35,7 @@ from calq_datagen.formats._common import (
     read_text,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
-from calq_datagen.geometry.rectify import stereo_rectify
+from calq_datagen.geometry.transforms import stereo_rectify
 
 FILE_NAME = "calib_cam_to_cam.txt"
 DEFAULT_CAMERAS = ("02", "03")

@@ -7,11 +7,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.crop import Crop
 from calq_datagen.geometry.disturbance import apply_disturbance, as_disturbance
-from calq_datagen.geometry.rectify import DEFAULT_ALPHA, rectify_pair
+from calq_datagen.geometry.rectify import (
+    DEFAULT_SPEC,
+    Image,
+    PrefilterCache,
+    RectificationSpec,
+    rectify_pair,
+)
 from calq_datagen.geometry.wode import WodeLabel, wode_label
 
 
@@ -27,23 +34,21 @@ class Sample:
         label: the :class:`~calq_datagen.geometry.wode.WodeLabel` of ``disturbance``.
     """
 
-    left: np.ndarray
-    right: np.ndarray
+    left: Image
+    right: Image
     crop: Crop
-    disturbance: np.ndarray
+    disturbance: NDArray[np.float64]
     label: WodeLabel
 
 
 def make_sample(
-    left: np.ndarray,
-    right: np.ndarray,
+    left: Image,
+    right: Image,
     calib_true: StereoCalibration,
-    d: np.ndarray,
-    d_thr: float | np.ndarray,
-    output_size: tuple[int, int] | None = None,
-    alpha: float = DEFAULT_ALPHA,
-    method: str = "fast",
-    prefiltered: dict | None = None,
+    d: NDArray[np.float64],
+    d_thr: float | NDArray[np.float64],
+    spec: RectificationSpec = DEFAULT_SPEC,
+    prefiltered: PrefilterCache | None = None,
 ) -> Sample:
     """Make one sample from a raw pair and its rig's true calibration.
 
@@ -53,22 +58,13 @@ def make_sample(
         d: (6,) disturbance, metres and radians (e.g. from
             :func:`~calq_datagen.geometry.disturbance.sample_disturbance`).
         d_thr: WODE threshold, scalar or (6,), metres and radians.
-        output_size: ``(width, height)`` of the sample's images, default the raw size.
-        alpha: rectification free scaling (fisheye ``balance``).
-        method: ``"fast"`` or ``"reference"`` (:func:`~calq_datagen.geometry.rectify.rectify_pair`).
+        spec: output size (default the raw size), rectification free scaling (fisheye
+            ``balance``) and method of :func:`~calq_datagen.geometry.rectify.rectify_pair`.
         prefiltered: a per-frame cache for :func:`~calq_datagen.geometry.rectify.rectify_pair`.
     """
     disturbance = as_disturbance(d)
     calib_believed = apply_disturbance(calib_true, disturbance)
-    pair = rectify_pair(
-        left,
-        right,
-        calib_believed,
-        output_size,
-        alpha=alpha,
-        method=method,
-        prefiltered=prefiltered,
-    )
+    pair = rectify_pair(left, right, calib_believed, spec, prefiltered=prefiltered)
     label = wode_label(calib_true, disturbance, d_thr)
     disturbance.setflags(write=False)
     return Sample(

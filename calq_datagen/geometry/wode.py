@@ -30,7 +30,7 @@ from calq_datagen.geometry.disturbance import (
     rotation_xyz,
     unit_disturbance,
 )
-from calq_datagen.geometry.rectify import rectifying_rotations
+from calq_datagen.geometry.transforms import rectifying_rotations
 
 
 @dataclass(frozen=True, eq=False)

@@ -265,6 +265,7 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
     """
     from calq_datagen.geometry.disturbance import apply_disturbance
     from calq_datagen.geometry.epipolar import epipolar_error
+    from calq_datagen.geometry.rectify import RectificationSpec
     from calq_datagen.geometry.sample import make_sample
 
     calib = settings.calib
@@ -275,9 +276,8 @@ def trial_labels(settings: OdometrySettings, d: np.ndarray) -> dict[str, float]:
     label = None
     for i in settings.e_epi_indices():
         left, right = _read_pair(settings.frames[i])
-        sample = make_sample(
-            left, right, calib, d, d_thr, alpha=settings.alpha, method=settings.method
-        )
+        spec = RectificationSpec(alpha=settings.alpha, method=settings.method)
+        sample = make_sample(left, right, calib, d, d_thr, spec)
         label = sample.label
         ee = epipolar_error(sample.left, sample.right)
         e.append(ee.e_epi)
@@ -317,7 +317,8 @@ class FullRectifier:
     def build(cls, calib: StereoCalibration, alpha: float, fps: float) -> FullRectifier:
         import cv2
 
-        from calq_datagen.geometry.rectify import stereo_rectify, undistort_rectify_map
+        from calq_datagen.geometry.maps import undistort_rectify_map
+        from calq_datagen.geometry.transforms import stereo_rectify
 
         rect = stereo_rectify(calib, alpha)
         size = calib.image_size

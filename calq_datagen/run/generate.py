@@ -47,6 +47,7 @@ from calq_common.images import read_image
 from calq_datagen import __version__
 from calq_datagen.geometry.disturbance import sample_disturbance
 from calq_datagen.geometry.epipolar import epipolar_error
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import Sample, make_sample
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.config import PipelineConfig
@@ -260,19 +261,12 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
     out = Path(spec.out)
     skipped: list[str] = []
     d_thr = np.asarray(spec.d_thr, dtype=np.float64)
+    rectification = RectificationSpec(spec.output_size, spec.alpha, spec.method)
 
     def make(left: np.ndarray, right: np.ndarray, frame: Any, k: int, cache: dict) -> Sample:
         d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
         return make_sample(
-            left,
-            right,
-            frame.calibration,
-            d,
-            d_thr,
-            output_size=spec.output_size,
-            alpha=spec.alpha,
-            method=spec.method,
-            prefiltered=cache,
+            left, right, frame.calibration, d, d_thr, rectification, prefiltered=cache
         )
 
     writer = ShardWriter(

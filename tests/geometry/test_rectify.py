@@ -21,26 +21,25 @@ from calq_datagen.geometry.disturbance import (
     unit_disturbance,
 )
 from calq_datagen.geometry.epipolar import epipolar_error
-from calq_datagen.geometry.rectify import (
-    DEFAULT_ALPHA,
-    RectifiedPair,
-    RectifyPlan,
+from calq_datagen.geometry.maps import (
     exact_sources,
-    fast_crop,
     full_validity_masks,
     grid_maps,
-    lattice_validity_mask,
-    plan_rectification,
-    prefilter_size,
     rectification_maps,
-    rectify_pair,
-    rectifying_rotations,
-    reference_crop,
-    stereo_rectify,
-    supersample_factor,
     undistort_rectify_map,
     validity_mask,
 )
+from calq_datagen.geometry.mask import fast_crop, lattice_validity_mask, reference_crop
+from calq_datagen.geometry.rectify import (
+    RectificationSpec,
+    RectifiedPair,
+    RectifyPlan,
+    plan_rectification,
+    prefilter_size,
+    rectify_pair,
+    supersample_factor,
+)
+from calq_datagen.geometry.transforms import DEFAULT_ALPHA, rectifying_rotations, stereo_rectify
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 
@@ -117,7 +116,7 @@ def test_smoke_and_shapes(kitti):
     assert rect.P1.shape == rect.P2.shape == (3, 4) and rect.Q.shape == (4, 4)
     assert rect.image_size == (1392, 512) and rect.alpha == DEFAULT_ALPHA == 0.0
     left, right = _kitti_pair()
-    pair = rectify_pair(left, right, kitti, output_size=(348, 128))
+    pair = rectify_pair(left, right, kitti, RectificationSpec((348, 128)))
     assert pair.left.shape == pair.right.shape == (128, 348, 3)
     assert pair.left.dtype == np.uint8
     assert len(pair.crop) == 4 and all(isinstance(v, int) for v in pair.crop)
@@ -219,9 +218,9 @@ def test_wrong_image_size_is_an_error(kitti):
 def test_bad_method_and_output_size(kitti):
     left, right = _kitti_pair()
     with pytest.raises(ConfigError, match="method"):
-        rectify_pair(left, right, kitti, method="slow")
+        rectify_pair(left, right, kitti, RectificationSpec(method="slow"))
     with pytest.raises(ConfigError, match="output_size"):
-        rectify_pair(left, right, kitti, output_size=(0, 10))
+        rectify_pair(left, right, kitti, RectificationSpec((0, 10)))
 
 
 def test_no_valid_region_is_an_error(euroc):
@@ -284,18 +283,19 @@ def test_rotation_about_x_breaks_alignment_and_baseline_shift_does_not(name, d_t
 
 def test_plan_reuse_gives_the_same_result(kitti):
     left, right = _kitti_pair()
-    plan = plan_rectification(kitti, (696, 256))
-    assert isinstance(plan, RectifyPlan) and plan.matches(kitti, (696, 256), 0.0, "fast")
-    a = rectify_pair(left, right, kitti, (696, 256), plan=plan)
-    b = rectify_pair(left, right, kitti, (696, 256))
+    spec = RectificationSpec((696, 256))
+    plan = plan_rectification(kitti, spec)
+    assert isinstance(plan, RectifyPlan) and plan.matches(kitti, RectificationSpec((696, 256)))
+    a = rectify_pair(left, right, kitti, spec, plan=plan)
+    b = rectify_pair(left, right, kitti, spec)
     np.testing.assert_array_equal(a.left, b.left)
     assert a.crop == b.crop
     # a plan for other arguments is not misused
-    other = rectify_pair(left, right, kitti, (348, 128), plan=plan)
+    other = rectify_pair(left, right, kitti, RectificationSpec((348, 128)), plan=plan)
     assert other.left.shape == (128, 348, 3)
-    assert not plan.matches(kitti, (348, 128), 0.0, "fast")
+    assert not plan.matches(kitti, RectificationSpec((348, 128)))
     disturbed = apply_disturbance(kitti, unit_disturbance(3, 0.01))
-    assert not plan.matches(disturbed, (696, 256), 0.0, "fast")
+    assert not plan.matches(disturbed, spec)
 
 
 def test_prefiltered_cache_gives_the_same_images(kitti):
@@ -303,17 +303,19 @@ def test_prefiltered_cache_gives_the_same_images(kitti):
     cache: dict = {}
     for d in (np.zeros(6), unit_disturbance(3, 0.02), unit_disturbance(1, -0.03)):
         believed = apply_disturbance(kitti, d)
-        plan = plan_rectification(believed, (696, 256))
+        plan = plan_rectification(believed, RectificationSpec((696, 256)))
         assert plan.prefilter == 2  # a half-size output takes the prefilter path
-        cached = rectify_pair(left, right, believed, (696, 256), plan=plan, prefiltered=cache)
-        fresh = rectify_pair(left, right, believed, (696, 256), plan=plan)
+        cached = rectify_pair(left, right, believed, plan.spec, plan=plan, prefiltered=cache)
+        fresh = rectify_pair(left, right, believed, plan.spec, plan=plan)
         np.testing.assert_array_equal(cached.left, fresh.left)
         np.testing.assert_array_equal(cached.right, fresh.right)
     assert cache[("left", 2)][0] is left and cache[("right", 2)][0] is right
     # another raw pair with the same cache is prefiltered anew, never served the old images
     other_left, other_right = _kitti_pair(9)
-    a = rectify_pair(other_left, other_right, kitti, (696, 256), prefiltered=cache)
-    b = rectify_pair(other_left, other_right, kitti, (696, 256))
+    a = rectify_pair(
+        other_left, other_right, kitti, RectificationSpec((696, 256)), prefiltered=cache
+    )
+    b = rectify_pair(other_left, other_right, kitti, RectificationSpec((696, 256)))
     np.testing.assert_array_equal(a.left, b.left)
 
 
@@ -321,7 +323,7 @@ def test_grayscale_images(euroc):
     left, right = _euroc_pair()
     assert left.ndim == 2
     for method in ("fast", "reference"):
-        pair = rectify_pair(left, right, euroc, (376, 240), method=method)
+        pair = rectify_pair(left, right, euroc, RectificationSpec((376, 240), method=method))
         assert pair.left.shape == (240, 376)
 
 
@@ -423,8 +425,10 @@ def test_fast_images_within_two_grey_levels_of_the_reference(which, request):
             believed = apply_disturbance(calib, d)
             for div in (1, 2, 4):
                 out = (W // div, H // div)
-                fast = rectify_pair(left, right, believed, out, method="fast")
-                ref = rectify_pair(left, right, believed, out, method="reference")
+                fast = rectify_pair(left, right, believed, RectificationSpec(out, method="fast"))
+                ref = rectify_pair(
+                    left, right, believed, RectificationSpec(out, method="reference")
+                )
                 assert np.abs(np.subtract(fast.crop, ref.crop)).max() <= 2
                 assert fast.left.shape == ref.left.shape
                 mad = max(_mad(fast.left, ref.left), _mad(fast.right, ref.right))
@@ -443,7 +447,7 @@ def test_rectification_maps_and_remap_consistency(kitti):
     assert 0.99 < ml.mean() <= 1.0  # alpha = 0: (nearly) every rectified pixel is valid
     left, _ = _kitti_pair()
     full = cv2.remap(left, lx, ly, cv2.INTER_LINEAR)
-    ref = rectify_pair(left, left, kitti, method="reference")
+    ref = rectify_pair(left, left, kitti, RectificationSpec(method="reference"))
     x, y, w, h = ref.crop
     expect = cv2.resize(full[y : y + h, x : x + w], (1392, 512), interpolation=cv2.INTER_LINEAR)
     np.testing.assert_array_equal(ref.left, expect)
@@ -457,9 +461,9 @@ def test_an_ideal_rectified_rig_leaves_the_images_unchanged():
     left = cv2.GaussianBlur(rng.integers(0, 256, (120, 320, 3), dtype=np.uint8), (0, 0), 1.5)
     right = np.roll(left, -7, axis=1)
     for method in ("fast", "reference"):
-        pair = rectify_pair(left, right, calib, method=method)
+        pair = rectify_pair(left, right, calib, RectificationSpec(method=method))
         assert pair.crop == (0, 0, 320, 120)
         assert _mad(pair.left, left) < 0.05 and _mad(pair.right, right) < 0.05
-        half = rectify_pair(left, right, calib, (160, 60), method=method)
+        half = rectify_pair(left, right, calib, RectificationSpec((160, 60), method=method))
         expect = cv2.resize(left, (160, 60), interpolation=cv2.INTER_AREA)
         assert _mad(half.left, expect) < 0.6

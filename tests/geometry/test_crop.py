@@ -21,7 +21,8 @@ from calq_datagen.geometry.crop import (
     resize_interpolation,
 )
 from calq_datagen.geometry.disturbance import apply_disturbance, sample_disturbance
-from calq_datagen.geometry.rectify import full_validity_masks, stereo_rectify
+from calq_datagen.geometry.maps import full_validity_masks
+from calq_datagen.geometry.transforms import stereo_rectify
 
 
 def _brute_height(valid: np.ndarray, width_of) -> int:

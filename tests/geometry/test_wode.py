@@ -16,7 +16,7 @@ from calq_datagen.geometry.disturbance import (
     sample_disturbance,
     unit_disturbance,
 )
-from calq_datagen.geometry.rectify import stereo_rectify
+from calq_datagen.geometry.transforms import stereo_rectify
 from calq_datagen.geometry.wode import WodeLabel, dof_weights, wode_label, wode_threshold
 
 pytestmark = pytest.mark.usefixtures("shared_data")

@@ -169,10 +169,12 @@ def test_bad_inputs_raise():
 def _rectified(calib_path, left_path, right_path, output_size=None):
     from calq_common.images import read_image
     from calq_datagen.formats import load_calibration
-    from calq_datagen.geometry.rectify import rectify_pair
+    from calq_datagen.geometry.rectify import RectificationSpec, rectify_pair
 
     calib = load_calibration(calib_path)
-    pair = rectify_pair(read_image(left_path), read_image(right_path), calib, output_size)
+    pair = rectify_pair(
+        read_image(left_path), read_image(right_path), calib, RectificationSpec(output_size)
+    )
     return pair.left, pair.right
 
 
