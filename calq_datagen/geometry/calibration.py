@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calq_common.errors import CalibrationError
 
@@ -30,30 +31,39 @@ _ORTHO_REPAIR_LIMIT = 1e-3  # larger deviations from orthonormality are an error
 _ORTHO_TOL = 1e-6
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
+def _frozen(a: NDArray[np.float64]) -> NDArray[np.float64]:
     a = np.array(a, dtype=np.float64, copy=True)
     a.setflags(write=False)
     return a
 
 
-def rotation_angle_rad(R: np.ndarray) -> float:
-    """Angle (radians) of the rotation ``R`` (3, 3): the norm of its rotation vector."""
-    c = (np.trace(R) - 1.0) / 2.0
-    s = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
-    return float(np.arctan2(s, np.clip(c, -1.0, 1.0)))
+def rotation_angle_rad(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Angles (radians) of the rotations ``R`` (..., 3, 3): the norms of their rotation vectors.
+
+    Returns an array of shape ``R.shape[:-2]`` (0-d for one (3, 3) rotation). ``atan2`` of the
+    sine and cosine parts, so exact near 0 where ``arccos`` of the trace would lose precision.
+    """
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    skew = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+        axis=-1,
+    )
+    s = np.linalg.norm(skew, axis=-1) / 2.0
+    angle: NDArray[np.float64] = np.arctan2(s, np.clip(c, -1.0, 1.0))
+    return angle
 
 
-def orthonormalize(R: np.ndarray) -> np.ndarray:
+def orthonormalize(R: NDArray[np.float64]) -> NDArray[np.float64]:
     """Nearest rotation matrix to ``R`` (3, 3) in the Frobenius norm (SVD projection)."""
     U, _, Vt = np.linalg.svd(R)
-    Rn = U @ Vt
+    Rn: NDArray[np.float64] = U @ Vt
     if np.linalg.det(Rn) < 0:
         U[:, -1] *= -1
         Rn = U @ Vt
     return Rn
 
 
-def _check_matrix(name: str, a: Any, shape: tuple[int, ...], source: str) -> np.ndarray:
+def _check_matrix(name: str, a: Any, shape: tuple[int, ...], source: str) -> NDArray[np.float64]:
     try:
         arr = np.asarray(a, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -65,8 +75,8 @@ def _check_matrix(name: str, a: Any, shape: tuple[int, ...], source: str) -> np.
     return arr
 
 
-def _check_intrinsics(name: str, K: Any, source: str) -> np.ndarray:
-    K = _check_matrix(name, K, (3, 3), source)
+def _check_intrinsics(name: str, value: Any, source: str) -> NDArray[np.float64]:
+    K = _check_matrix(name, value, (3, 3), source)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CalibrationError(
             f"expected positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}", source or None, name
@@ -76,7 +86,7 @@ def _check_intrinsics(name: str, K: Any, source: str) -> np.ndarray:
     return K
 
 
-def _check_distortion(name: str, D: Any, model: str, source: str) -> np.ndarray:
+def _check_distortion(name: str, D: Any, model: str, source: str) -> NDArray[np.float64]:
     try:
         arr = np.asarray(D, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as exc:
@@ -108,12 +118,12 @@ class StereoCalibration:
         source: where the calibration came from (a path and a note), informational.
     """
 
-    K_left: np.ndarray
-    D_left: np.ndarray
-    K_right: np.ndarray
-    D_right: np.ndarray
-    R_right_left: np.ndarray
-    T_right_left: np.ndarray
+    K_left: NDArray[np.float64]
+    D_left: NDArray[np.float64]
+    K_right: NDArray[np.float64]
+    D_right: NDArray[np.float64]
+    R_right_left: NDArray[np.float64]
+    T_right_left: NDArray[np.float64]
     image_size: tuple[int, int]
     distortion_model: str = "radtan"
     source: str = field(default="", compare=False)
@@ -188,7 +198,7 @@ class StereoCalibration:
         return float(np.degrees(rotation_angle_rad(self.R_right_left)))
 
     @property
-    def T_right_left_4x4(self) -> np.ndarray:
+    def T_right_left_4x4(self) -> NDArray[np.float64]:
         """Homogeneous (4, 4) transform, left camera frame -> right camera frame."""
         M = np.eye(4)
         M[:3, :3] = self.R_right_left
@@ -196,7 +206,7 @@ class StereoCalibration:
         return M
 
     def with_extrinsics(
-        self, R_right_left: np.ndarray, T_right_left: np.ndarray
+        self, R_right_left: NDArray[np.float64], T_right_left: NDArray[np.float64]
     ) -> StereoCalibration:
         """A new calibration with the same intrinsics and other extrinsics."""
         return StereoCalibration(

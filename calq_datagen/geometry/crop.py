@@ -18,10 +18,11 @@ Pure computation; no I/O.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from calq_common.errors import CalibrationError, ImageError
 
@@ -44,11 +45,12 @@ def aspect_width(h: int, aspect: float) -> int:
     return int(max(1, round(h * aspect)))
 
 
-def _invalid_map(masks: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
+def _invalid_map(masks: NDArray[Any] | Sequence[NDArray[Any]]) -> NDArray[np.uint8]:
     """(H, W) uint8, 1 where any mask is zero (the pixel is invalid somewhere)."""
     if isinstance(masks, np.ndarray):
         if masks.ndim == 2 and masks.dtype == bool:  # the common case: one pass
-            return np.logical_not(masks).view(np.uint8)
+            invalid_one: NDArray[np.uint8] = np.logical_not(masks).view(np.uint8)
+            return invalid_one
         masks = [masks]
     if len(masks) == 0:
         raise ValueError("expected at least one mask")
@@ -62,17 +64,18 @@ def _invalid_map(masks: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
     return invalid.view(np.uint8)
 
 
-def _fits(integral: np.ndarray, h: int, w: int) -> np.ndarray:
+def _fits(integral: NDArray[np.int32], h: int, w: int) -> NDArray[np.bool_]:
     """(H-h+1, W-w+1) bool: True where the h x w rectangle with that top-left is valid.
 
     ``integral`` is the (H+1, W+1) int32 integral image of the invalid pixels.
     """
     S = integral
-    return (S[h:, w:] - S[:-h, w:] - S[h:, :-w] + S[:-h, :-w]) == 0
+    fits: NDArray[np.bool_] = (S[h:, w:] - S[:-h, w:] - S[h:, :-w] + S[:-h, :-w]) == 0
+    return fits
 
 
 def largest_valid_rectangle(
-    masks: np.ndarray | Sequence[np.ndarray], aspect: float | None = None
+    masks: NDArray[Any] | Sequence[NDArray[Any]], aspect: float | None = None
 ) -> Crop:
     """The largest rectangle of ratio ``aspect`` (width / height) valid in all ``masks``.
 
@@ -96,7 +99,7 @@ def largest_valid_rectangle(
         aspect = W / H
     if not np.isfinite(aspect) or aspect <= 0:
         raise ValueError(f"expected a positive aspect ratio, got {aspect!r}")
-    integral = cv2.integral(invalid, sdepth=cv2.CV_32S)
+    integral = np.asarray(cv2.integral(invalid, sdepth=cv2.CV_32S), dtype=np.int32)
 
     def fits(h: int) -> bool:
         return bool(_fits(integral, h, aspect_width(h, aspect)).any())
@@ -144,7 +147,7 @@ def largest_valid_rectangle(
 
 
 def largest_common_rect(
-    mask_left: np.ndarray, mask_right: np.ndarray, image_size: tuple[int, int]
+    mask_left: NDArray[Any], mask_right: NDArray[Any], image_size: tuple[int, int]
 ) -> Crop:
     """The pair crop: :func:`largest_valid_rectangle` of both masks with the raw aspect ratio
     ``image_size = (W, H)``."""
@@ -160,7 +163,9 @@ def resize_interpolation(src_size: tuple[int, int], dst_size: tuple[int, int]) -
     return cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
 
 
-def crop_and_resize(img: np.ndarray, crop: Crop, output_size: tuple[int, int]) -> np.ndarray:
+def crop_and_resize(
+    img: NDArray[np.uint8], crop: Crop, output_size: tuple[int, int]
+) -> NDArray[np.uint8]:
     """``img`` (H, W[, C]) cut to ``crop`` and resized to ``output_size = (width, height)``.
 
     Area interpolation when shrinking, bilinear otherwise; no resampling at equal size.
@@ -175,4 +180,4 @@ def crop_and_resize(img: np.ndarray, crop: Crop, output_size: tuple[int, int]) -
     out = cv2.resize(part, (ow, oh), interpolation=resize_interpolation((w, h), (ow, oh)))
     if img.ndim == 3 and out.ndim == 2:
         out = out[:, :, None]
-    return out
+    return np.asarray(out, dtype=np.uint8)

@@ -13,6 +13,7 @@ Pure computation; no I/O.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calq_common.errors import ConfigError
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -21,7 +22,9 @@ DOF_NAMES = ("x", "y", "z", "alpha", "beta", "gamma")
 DEFAULT_RANGE_FACTOR = 1.5
 
 
-def d_thr_vector(d_thr: float | np.ndarray | list[float] | tuple[float, ...]) -> np.ndarray:
+def d_thr_vector(
+    d_thr: float | NDArray[np.float64] | list[float] | tuple[float, ...],
+) -> NDArray[np.float64]:
     """The per-DoF threshold ``d_thr`` as a (6,) float64 vector (metres, radians).
 
     Args:
@@ -42,7 +45,7 @@ def d_thr_vector(d_thr: float | np.ndarray | list[float] | tuple[float, ...]) ->
     return arr
 
 
-def as_disturbance(d: np.ndarray | list[float] | tuple[float, ...]) -> np.ndarray:
+def as_disturbance(d: NDArray[np.float64] | list[float] | tuple[float, ...]) -> NDArray[np.float64]:
     """A (6,) float64 copy of ``d``, checked; :class:`ConfigError` otherwise."""
     try:
         arr = np.array(d, dtype=np.float64, copy=True).reshape(-1)
@@ -59,9 +62,9 @@ def as_disturbance(d: np.ndarray | list[float] | tuple[float, ...]) -> np.ndarra
 
 def sample_disturbance(
     rng: np.random.Generator,
-    d_thr: float | np.ndarray,
+    d_thr: float | NDArray[np.float64],
     range_factor: float = DEFAULT_RANGE_FACTOR,
-) -> np.ndarray:
+) -> NDArray[np.float64]:
     """A random disturbance, each component uniform in ``[-f d_thr_i, f d_thr_i]``.
 
     Drawn as ``rng.uniform(-1, 1, 6) * range_factor * d_thr_vector(d_thr)`` so that the draw
@@ -80,7 +83,7 @@ def sample_disturbance(
     return rng.uniform(-1.0, 1.0, 6) * float(range_factor) * d_thr_vector(d_thr)
 
 
-def rotation_xyz(alpha: float, beta: float, gamma: float) -> np.ndarray:
+def rotation_xyz(alpha: float, beta: float, gamma: float) -> NDArray[np.float64]:
     """``Rz(gamma) @ Ry(beta) @ Rx(alpha)``, (3, 3) float64; angles in radians."""
     ca, sa = np.cos(alpha), np.sin(alpha)
     cb, sb = np.cos(beta), np.sin(beta)
@@ -88,10 +91,11 @@ def rotation_xyz(alpha: float, beta: float, gamma: float) -> np.ndarray:
     Rx = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]])
     Ry = np.array([[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]])
     Rz = np.array([[cg, -sg, 0.0], [sg, cg, 0.0], [0.0, 0.0, 1.0]])
-    return Rz @ Ry @ Rx
+    R: NDArray[np.float64] = Rz @ Ry @ Rx
+    return R
 
 
-def apply_disturbance(calib: StereoCalibration, d: np.ndarray) -> StereoCalibration:
+def apply_disturbance(calib: StereoCalibration, d: NDArray[np.float64]) -> StereoCalibration:
     """The calibration with disturbed extrinsics (a new object; ``calib`` is unchanged).
 
     Args:
@@ -106,7 +110,7 @@ def apply_disturbance(calib: StereoCalibration, d: np.ndarray) -> StereoCalibrat
     return calib.with_extrinsics(dR @ calib.R_right_left, calib.T_right_left + d[:3])
 
 
-def unit_disturbance(i: int, value: float) -> np.ndarray:
+def unit_disturbance(i: int, value: float) -> NDArray[np.float64]:
     """(6,) disturbance with ``value`` in degree of freedom ``i`` (0..5) and zeros elsewhere."""
     d = np.zeros(6)
     d[i] = value

@@ -187,4 +187,7 @@ def grid_maps(
         np.asarray(cv2.resize(f, (cols * s, rows * s), interpolation=cv2.INTER_LINEAR))
         for f in lattice_sources(calib, side, R_rect, P_grid, s, off, (rows, cols))
     )
-    return mx[s : s + gh, s : s + gw], my[s : s + gh, s : s + gw]
+    return (
+        np.asarray(mx[s : s + gh, s : s + gw], dtype=np.float32),
+        np.asarray(my[s : s + gh, s : s + gw], dtype=np.float32),
+    )

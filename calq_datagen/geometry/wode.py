@@ -22,8 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
-from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.calibration import StereoCalibration, rotation_angle_rad
 from calq_datagen.geometry.disturbance import (
     as_disturbance,
     d_thr_vector,
@@ -47,27 +48,16 @@ class WodeLabel:
 
     delta: float
     wode: float
-    weights: np.ndarray
+    weights: NDArray[np.float64]
     delta_thr: float
-    weights_thr: np.ndarray
-
-
-def _rotation_angles(R: np.ndarray) -> np.ndarray:
-    """(n,) angles (radians) of the rotations ``R`` (n, 3, 3); vectorised
-    :func:`~calq_datagen.geometry.calibration.rotation_angle_rad` (atan2: exact near 0)."""
-    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    skew = np.stack(
-        [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1
-    )
-    s = np.linalg.norm(skew, axis=1) / 2.0
-    return np.arctan2(s, np.clip(c, -1.0, 1.0))
+    weights_thr: NDArray[np.float64]
 
 
 def dof_weights(
     calib_true: StereoCalibration,
-    d: np.ndarray,
-    reference: tuple[np.ndarray, np.ndarray] | None = None,
-) -> np.ndarray:
+    d: NDArray[np.float64],
+    reference: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+) -> NDArray[np.float64]:
     """(6,) float64 per-DoF weights ``w_i(d_i)`` in radians (see the module docstring).
 
     Args:
@@ -91,16 +81,16 @@ def dof_weights(
         di = unit_disturbance(int(i), d[i])
         R1, R2 = rectifying_rotations(calib_true, rotation_xyz(*di[3:]) @ R, T + di[:3])
         between += [R1.T @ R1_true, R2.T @ R2_true]
-    angles = _rotation_angles(np.stack(between)).reshape(-1, 2)
+    angles = rotation_angle_rad(np.stack(between)).reshape(-1, 2)
     weights[active] = angles.sum(axis=1)
     return weights
 
 
 def wode_threshold(
     calib_true: StereoCalibration,
-    d_thr: float | np.ndarray,
-    reference: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[float, np.ndarray]:
+    d_thr: float | NDArray[np.float64],
+    reference: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+) -> tuple[float, NDArray[np.float64]]:
     """``(delta_thr, weights_thr)``: the normalisation with every DoF at ``+d_thr_i``."""
     thr = d_thr_vector(d_thr)
     weights_thr = dof_weights(calib_true, thr, reference)
@@ -109,8 +99,8 @@ def wode_threshold(
 
 def wode_label(
     calib_true: StereoCalibration,
-    d: np.ndarray,
-    d_thr: float | np.ndarray,
+    d: NDArray[np.float64],
+    d_thr: float | NDArray[np.float64],
 ) -> WodeLabel:
     """The WODE label of disturbance ``d`` for the rig ``calib_true``.
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from calq_common.errors import CalibrationError
-from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.calibration import StereoCalibration, rotation_angle_rad
 
 
 def _calib(**kw) -> StereoCalibration:
@@ -95,3 +96,13 @@ def test_from_dict_rejects_malformed_values_with_a_calibration_error(patch, key)
     d = {**_calib().to_dict(), **patch}
     with pytest.raises(CalibrationError, match=key):
         StereoCalibration.from_dict(d, source="x.json")
+
+
+def test_rotation_angle_is_the_rotation_vector_norm_single_and_stacked():
+    rvecs = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0], [1e-9, 0.0, 0.0], [0.0, 3.0, 0.0]])
+    R = np.stack([cv2.Rodrigues(r)[0] for r in rvecs])
+    angles = rotation_angle_rad(R)
+    assert angles.shape == (4,)
+    np.testing.assert_allclose(angles, np.linalg.norm(rvecs, axis=1), rtol=1e-12, atol=0)
+    assert float(rotation_angle_rad(R[0])) == angles[0]  # one (3, 3) rotation: a 0-d angle
+    assert rotation_angle_rad(np.eye(3)) == 0.0
