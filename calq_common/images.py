@@ -58,12 +58,3 @@ def write_image(path: str | Path, img: np.ndarray) -> None:
     if not ok:
         raise ImageError(f"{p}: could not encode image")
     buf.tofile(p)
-
-
-def to_gray(img: np.ndarray) -> np.ndarray:
-    """``(H, W)`` uint8 grayscale of an RGB or grayscale image."""
-    if img.ndim == 2:
-        return img
-    if img.shape[2] == 1:
-        return img[:, :, 0]
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)

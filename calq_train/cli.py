@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from calq_common.errors import ConfigError, run_cli
+from calq_common.cli import run_cli
+from calq_common.errors import ConfigError
 from calq_train import __doc__ as _pkg_doc
 
 

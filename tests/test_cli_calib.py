@@ -11,7 +11,7 @@ from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_DATE, OPENC
 from test_formats_malformed import CORPUS, build_case
 
 import calq_datagen.cli.calib  # noqa: F401  (registers the calib group on cli)
-from calq_common.errors import run_cli
+from calq_common.cli import run_cli
 from calq_datagen.cli import cli
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.calibration import StereoCalibration

@@ -10,7 +10,7 @@ import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 
 import calq_datagen.cli.geometry  # noqa: F401  (registers the verbs on cli)
-from calq_common.errors import run_cli
+from calq_common.cli import run_cli
 from calq_common.images import read_image
 from calq_datagen.cli import cli
 from calq_datagen.formats import load_calibration

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import click
 
-from calq_common.errors import run_cli
+from calq_common.cli import run_cli
 from calq_datagen import __version__
 
 

@@ -19,9 +19,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from calq_common.errors import ImageError
-from calq_common.images import to_gray
+from calq_common.pixels import to_gray
 
 DEFAULT_RATIO = 0.75
 MIN_MATCHES = 8  # the eight-point minimum of the RANSAC fundamental-matrix fit
@@ -40,11 +41,11 @@ class RowMatches:
             ``left`` matches row ``k`` of ``right``.
     """
 
-    left: np.ndarray
-    right: np.ndarray
+    left: NDArray[np.float64]
+    right: NDArray[np.float64]
 
     @property
-    def dy(self) -> np.ndarray:
+    def dy(self) -> NDArray[np.float64]:
         """(N,) ``y_left - y_right`` in pixels: the distances to the epipolar lines (rows)."""
         return self.left[:, 1] - self.right[:, 1]
 
@@ -56,7 +57,7 @@ def _empty_matches() -> RowMatches:
     return RowMatches(np.zeros((0, 2)), np.zeros((0, 2)))
 
 
-def _check_image(name: str, img: np.ndarray) -> np.ndarray:
+def _check_image(name: str, img: NDArray[np.uint8]) -> NDArray[np.uint8]:
     a = np.asarray(img)
     if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3)):
         raise ImageError(
@@ -71,8 +72,8 @@ def _check_ratio(ratio: float) -> None:
 
 
 def match_sift(
-    left: np.ndarray,
-    right: np.ndarray,
+    left: NDArray[np.uint8],
+    right: NDArray[np.uint8],
     ratio: float = DEFAULT_RATIO,
     n_features: int = 0,
     ransac_px: float = DEFAULT_RANSAC_PX,
@@ -96,12 +97,13 @@ def match_sift(
     _check_ratio(ratio)
     gray_left = _check_image("left", left)
     gray_right = _check_image("right", right)
-    sift = cv2.SIFT_create(nfeatures=int(n_features))
+    sift = cv2.SIFT.create(nfeatures=int(n_features))
     kp_left, desc_left = sift.detectAndCompute(gray_left, None)
     kp_right, desc_right = sift.detectAndCompute(gray_right, None)
     if desc_left is None or desc_right is None or len(kp_left) < 2 or len(kp_right) < 2:
         return _empty_matches()
-    i_left, i_right = _mutual_ratio_matches(desc_left, desc_right, ratio)
+    d_left, d_right = (np.asarray(desc, dtype=np.float32) for desc in (desc_left, desc_right))
+    i_left, i_right = _mutual_ratio_matches(d_left, d_right, ratio)
     if len(i_left) == 0:
         return _empty_matches()
     pts_left = np.array([kp.pt for kp in kp_left], dtype=np.float64)[i_left]
@@ -113,8 +115,8 @@ def match_sift(
 
 
 def _mutual_ratio_matches(
-    desc_left: np.ndarray, desc_right: np.ndarray, ratio: float
-) -> tuple[np.ndarray, np.ndarray]:
+    desc_left: NDArray[np.float32], desc_right: NDArray[np.float32], ratio: float
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Indices (K,), (K,) of descriptor pairs that pass Lowe's ratio test left -> right and are
     each other's nearest neighbour (brute force, L2).
 
@@ -162,7 +164,9 @@ def _mutual_ratio_matches(
     return i_left, best_right[i_left]
 
 
-def _unique_pairs(pts_left: np.ndarray, pts_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _unique_pairs(
+    pts_left: NDArray[np.float64], pts_right: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Each point correspondence (N, 2) + (N, 2) once, in first-seen order.
 
     SIFT gives one keypoint per dominant orientation, so one image location can yield several
@@ -176,8 +180,8 @@ def _unique_pairs(pts_left: np.ndarray, pts_right: np.ndarray) -> tuple[np.ndarr
 
 
 def _ransac_inliers(
-    pts_left: np.ndarray, pts_right: np.ndarray, ransac_px: float
-) -> tuple[np.ndarray, np.ndarray]:
+    pts_left: NDArray[np.float64], pts_right: NDArray[np.float64], ransac_px: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Matches (N, 2) consistent with one RANSAC fundamental matrix; all of them when the fit
     is degenerate (OpenCV finds no model)."""
     try:
@@ -215,8 +219,8 @@ class EpipolarError:
 
 
 def epipolar_error(
-    left: np.ndarray,
-    right: np.ndarray,
+    left: NDArray[np.uint8],
+    right: NDArray[np.uint8],
     ratio: float = DEFAULT_RATIO,
     min_matches: int = MIN_MATCHES,
     n_features: int = 0,

@@ -332,7 +332,7 @@ class FullRectifier:
         """Grey rectified images (H, W) uint8 of a raw pair."""
         import cv2
 
-        from calq_common.images import to_gray
+        from calq_common.pixels import to_gray
 
         out = []
         for img, (m1, m2) in ((left, self.maps_left), (right, self.maps_right)):

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalqError
-from calq_common.images import to_gray
+from calq_common.pixels import to_gray
 
 DESCRIPTOR_BYTES = 32
 SCORING_L1 = 0
