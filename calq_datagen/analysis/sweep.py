@@ -32,7 +32,7 @@ from calq_common.progress import Progress
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance, d_thr_vector
 from calq_datagen.geometry.epipolar import DEFAULT_RATIO, MIN_MATCHES, epipolar_error
-from calq_datagen.geometry.rectify import METHODS, rectify_pair
+from calq_datagen.geometry.rectify import METHODS, RectificationSpec, rectify_pair
 from calq_datagen.geometry.wode import wode_label
 
 DOF_UNITS: tuple[str, ...] = ("m", "m", "m", "rad", "rad", "rad")
@@ -213,7 +213,7 @@ def _evaluate(
     cpu_start = time.process_time()
     believed = apply_disturbance(calib_true, d)
     pair = rectify_pair(
-        left, right, believed, output_size=spec.output_size, alpha=spec.alpha, method=spec.method
+        left, right, believed, RectificationSpec(spec.output_size, spec.alpha, spec.method)
     )
     err = epipolar_error(pair.left, pair.right, ratio=spec.ratio, min_matches=spec.min_matches)
     label = wode_label(calib_true, d, d_thr)

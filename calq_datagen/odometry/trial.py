@@ -18,12 +18,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calq_common.images import read_image, to_gray
+from calq_common.images import read_image
+from calq_common.pixels import to_gray
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import apply_disturbance
 from calq_datagen.geometry.epipolar import epipolar_error
-from calq_datagen.geometry.rectify import stereo_rectify, undistort_rectify_map
+from calq_datagen.geometry.maps import undistort_rectify_map
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import make_sample
+from calq_datagen.geometry.transforms import stereo_rectify
 from calq_datagen.odometry.groundtruth import GroundTruth
 from calq_datagen.odometry.metrics import trajectory_errors
 from calq_datagen.odometry.settings import (
@@ -78,9 +81,8 @@ def trial_labels(
     label = None
     for i in settings.e_epi_indices():
         left, right = _read_pair(settings.frames[i])
-        sample = make_sample(
-            left, right, calib, d, d_thr, alpha=settings.alpha, method=settings.method
-        )
+        spec = RectificationSpec(alpha=settings.alpha, method=settings.method)
+        sample = make_sample(left, right, calib, d, d_thr, spec)
         label = sample.label
         ee = epipolar_error(sample.left, sample.right)
         e.append(ee.e_epi)

@@ -35,7 +35,7 @@ import numpy as np
 
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalqError
-from calq_common.images import to_gray
+from calq_common.pixels import to_gray
 from calq_common.progress import Progress
 
 DESCRIPTOR_BYTES = 32

@@ -15,6 +15,7 @@ import numpy as np
 
 from calq_common.errors import ImageError
 from calq_datagen.geometry.epipolar import epipolar_error
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import Sample, make_sample
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob, disturbance_for
@@ -70,9 +71,7 @@ def _make(
         frame.calibration,
         d,
         np.asarray(spec.d_thr, dtype=np.float64),
-        output_size=spec.output_size,
-        alpha=spec.alpha,
-        method=spec.method,
+        RectificationSpec(spec.output_size, spec.alpha, spec.method),
         prefiltered=cache,
     )
 

@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "formats"))  # the 
 from test_formats_malformed import CORPUS, build_case
 
 import calq_datagen.cli.calib  # noqa: F401  (registers the calib group on cli)
-from calq_common.errors import run_cli
+from calq_common.cli import run_cli
 from calq_datagen.cli import cli
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.calibration import StereoCalibration
