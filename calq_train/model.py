@@ -14,6 +14,7 @@ preprocessing.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,11 +110,14 @@ class CalQNet(nn.Module):
     per-channel normalisation statistics (C,), in pixel units, applied inside the network.
     """
 
+    mean: torch.Tensor  # buffer (1, C, 1, 1)
+    std: torch.Tensor  # buffer (1, C, 1, 1)
+
     def __init__(
         self,
         spec: ModelSpec,
-        mean: torch.Tensor | list[float] | None = None,
-        std: torch.Tensor | list[float] | None = None,
+        mean: torch.Tensor | Sequence[float] | None = None,
+        std: torch.Tensor | Sequence[float] | None = None,
     ):
         super().__init__()
         self.spec = spec
@@ -145,7 +149,8 @@ class CalQNet(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d | nn.Linear):
                 nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         """Pixel units (B, C, H, W) -> zero-mean unit-variance per channel."""
