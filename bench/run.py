@@ -201,9 +201,9 @@ def _raw_h5py_rate(paths: list[Path]) -> float:
 def _loader_rate(root: Path, workers: int, batch_size: int, epochs: int = 3) -> float:
     """Best epoch of ``epochs`` after one untimed epoch (persistent workers started, files
     open, page cache warm), shuffled as in training."""
-    from calq_train.data import make_loader
+    from calq_train.data import LoaderSpec, make_loader
 
-    loader = make_loader(root, "train", batch_size=batch_size, workers=workers, shuffle=True)
+    loader = make_loader(root, LoaderSpec(batch_size, workers, shuffle=True), "train")
     best = 0.0
     for epoch in range(epochs + 1):
         loader.batch_sampler.sampler.set_epoch(epoch)
@@ -325,7 +325,8 @@ def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
 def bench_training(quick: bool, tmp: Path) -> dict[str, Any]:
     import torch
 
-    from calq_train.train import DEFAULT_INPUT_SIZE, benchmark_steps
+    from calq_train.loop import StepWorkload, benchmark_steps
+    from calq_train.model import DEFAULT_INPUT_SIZE
 
     rows = []
     runs = [("cpu", DEFAULT_INPUT_SIZE, 8), ("cpu", SIZES["quarter"], 16)]
@@ -333,7 +334,7 @@ def bench_training(quick: bool, tmp: Path) -> dict[str, Any]:
         runs += [("cuda", DEFAULT_INPUT_SIZE, 64), ("cuda", FULL, 32)]
     for device, size, bs in runs:
         steps = (3 if quick else 8) if device == "cpu" else 50
-        sps = benchmark_steps(size, bs, steps, device)
+        sps = benchmark_steps(StepWorkload(size, bs), steps, device)
         name = torch.cuda.get_device_name(0) if device == "cuda" else platform.processor()
         rows.append(
             {
@@ -518,7 +519,7 @@ def render(results: dict[str, Any], command: str) -> str:
         "",
         "## 4. Training step throughput",
         "",
-        "`calq_train.train.benchmark_steps`: forward, MSE, backward and Adam step on batches "
+        "`calq_train.loop.benchmark_steps`: forward, MSE, backward and Adam step on batches "
         "already in memory (no loading), after two warm-up steps; the default input size is "
         "the synthetic default's shard size."
         + (

@@ -11,6 +11,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import TextIO
 
 Progress = Callable[[int], None]
 """Called with the number of items just finished."""
@@ -53,8 +54,9 @@ def progress_bar(
         yield bar.update
 
 
-def say(message: str) -> None:
-    """Print one line on stderr without breaking a progress bar that is drawn there."""
+def say(message: str, file: TextIO | None = None) -> None:
+    """Print one line on ``file`` (default stderr) without breaking a progress bar that is
+    drawn on stderr or stdout."""
     from tqdm import tqdm
 
-    tqdm.write(message, file=sys.stderr)
+    tqdm.write(message, file=file or sys.stderr)

@@ -26,10 +26,11 @@ import torch
 from calq_common.errors import CheckpointError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
 from calq_train.data import to_network_input
+from calq_train.distributed import resolve_device
 from calq_train.evaluate import verdict
 from calq_train.model import CalQNet
-from calq_train.train import load_checkpoint, model_from_checkpoint, resolve_device
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 

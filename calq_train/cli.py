@@ -19,7 +19,7 @@ class _Size(click.ParamType):
     name = "WxH"
 
     def convert(self, value, param, ctx):  # type: ignore[override]
-        from calq_train.train import parse_size
+        from calq_train.config import parse_size
 
         if isinstance(value, tuple):
             return value
@@ -65,8 +65,10 @@ def fit(
     no_progress,
 ) -> None:
     """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
-    from calq_train.train import fit as fit_run
-    from calq_train.train import load_config, resume_config
+    from calq_common.progress import progress_bar
+    from calq_train.checkpoint import resume_config
+    from calq_train.config import load_config
+    from calq_train.fit import fit as fit_run
 
     out = out or Path("runs") / Path(shards).resolve().name
     overrides = {
@@ -84,8 +86,13 @@ def fit(
         config = base.replace(**overrides)
     else:
         config = load_config(config_path, overrides)
-    result = fit_run(shards, out, config, resume=resume, progress=not no_progress, log=click.echo)
-    if int(os.environ.get("RANK", "0")) != 0:
+    main_rank = int(os.environ.get("RANK", "0")) == 0
+    bar = progress_bar(
+        total=None, desc="fit", unit="batch", enabled=main_rank and not no_progress, leave=False
+    )
+    with bar as progress:
+        result = fit_run(shards, out, config, resume=resume, progress=progress)
+    if not main_rank:
         return
     click.echo(
         f"best epoch {result.best_epoch}: test loss {result.best_test_loss:.4f}, "
@@ -116,20 +123,12 @@ def fit(
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
 def eval_cmd(checkpoint, shards, split, out, works_below, batch_size, workers, device) -> None:
     """Evaluate a checkpoint on a split; a test evaluation stores sigma in the checkpoint."""
-    from calq_train.evaluate import evaluate
+    from calq_train.evaluate import EvalOptions, evaluate
 
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
-    r = evaluate(
-        checkpoint,
-        shards,
-        out,
-        split,
-        works_below=works_below,
-        batch_size=batch_size,
-        workers=workers,
-        device=device,
-    )
+    options = EvalOptions(split, works_below, batch_size, workers, device)
+    r = evaluate(checkpoint, shards, out, options)
     m, d = r.metrics, r.metrics["decision"]
 
     def ratio(v: float) -> str:  # precision has no value when nothing is judged valid

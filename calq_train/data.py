@@ -191,7 +191,8 @@ class ShardDataset(Dataset):
         self.attrs = read_attrs(self.index)
         H, W, C = (int(v) for v in self.attrs["image_shape"])
         self.shard_image_shape = (H, W, C)
-        self.input_size = (W, H) if input_size is None else tuple(int(v) for v in input_size)
+        w, h = (W, H) if input_size is None else (int(v) for v in input_size)
+        self.input_size: tuple[int, int] = (w, h)
         self.channels = C if channels is None else int(channels)
         if self.channels not in (1, 3) or (self.channels == 3 and C == 1):
             raise ShardError(
@@ -260,16 +261,16 @@ class ShardDataset(Dataset):
 
     def __getitems__(self, items: Sequence[int]) -> dict[str, torch.Tensor]:
         """A batch of dataset items: left/right (B, h, w, C) uint8, wode (B,), position (B,)."""
-        items = np.asarray(items, dtype=np.int64).reshape(-1)
-        if items.size and (items.min() < -len(self) or items.max() >= len(self)):
+        idx = np.asarray(items, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             raise IndexError(f"dataset index out of range 0..{len(self) - 1}")
-        b = int(items.size)
+        b = int(idx.size)
         shape = (b, *self.image_shape)
         left, right = _uint8_buffer(shape), _uint8_buffer(shape)
         left_np, right_np = left.numpy(), right.numpy()
         wode = np.empty(b, dtype=np.float32)
         transform = self.needs_transform()
-        for p, i in enumerate(items):
+        for p, i in enumerate(idx):
             k, j = int(self._shard_of[i]), int(self._local[i])
             reader, labels = self._reader(k)
             if transform:
@@ -283,7 +284,7 @@ class ShardDataset(Dataset):
             "left": left,
             "right": right,
             "wode": torch.from_numpy(wode),
-            "position": torch.from_numpy(self.positions[items]),
+            "position": torch.from_numpy(self.positions[idx]),
         }
 
     def labels(self) -> np.ndarray:
@@ -404,22 +405,33 @@ class EpochShuffleSampler(Sampler[int]):
         return len(range(self.rank, self.n, self.world_size))
 
 
+@dataclass(frozen=True)
+class LoaderSpec:
+    """How a split is batched and read: pairs per batch, worker processes (0: in this
+    process), shuffled (by ``seed`` and the epoch) or in order, padded to a multiple of the
+    world size (every process gets as many items), pinned host memory, the last short batch
+    dropped, and batches prefetched per worker."""
+
+    batch_size: int
+    workers: int = 2
+    shuffle: bool = False
+    seed: int = 0
+    pad: bool = True
+    pin_memory: bool = False
+    drop_last: bool = False
+    prefetch_factor: int = 2
+
+
 def make_loader(
     source: ShardDataset | str | Path,
+    spec: LoaderSpec,
     split: str | None = None,
     *,
-    batch_size: int,
-    workers: int = 2,
-    shuffle: bool = False,
-    seed: int = 0,
     rank: int = 0,
     world_size: int = 1,
-    pad: bool = True,
-    pin_memory: bool = False,
-    drop_last: bool = False,
-    prefetch_factor: int = 2,
 ) -> DataLoader:
-    """A ``DataLoader`` of whole batches (dicts of tensors, see :class:`ShardDataset`).
+    """A ``DataLoader`` of whole batches (dicts of tensors, see :class:`ShardDataset`) of
+    every ``world_size``-th item from ``rank`` on.
 
     ``source`` is a :class:`ShardDataset`, or a dataset folder whose ``split`` is read at the
     shards' own size and channels. Workers are persistent; the loader's own generator seeds
@@ -433,18 +445,23 @@ def make_loader(
             raise ShardError(f"{source}: make_loader needs a split for a dataset folder")
         dataset = ShardDataset(source, split)
     sampler = EpochShuffleSampler(
-        len(dataset), shuffle=shuffle, seed=seed, rank=rank, world_size=world_size, pad=pad
+        len(dataset),
+        shuffle=spec.shuffle,
+        seed=spec.seed,
+        rank=rank,
+        world_size=world_size,
+        pad=spec.pad,
     )
     kwargs: dict[str, Any] = {}
-    if workers > 0:
-        kwargs = {"persistent_workers": True, "prefetch_factor": prefetch_factor}
+    if spec.workers > 0:
+        kwargs = {"persistent_workers": True, "prefetch_factor": spec.prefetch_factor}
     return DataLoader(
         dataset,
-        batch_sampler=BatchSampler(sampler, batch_size=batch_size, drop_last=drop_last),
-        num_workers=workers,
-        collate_fn=collate_batch,
-        pin_memory=pin_memory,
-        generator=torch.Generator().manual_seed(seed),
+        batch_sampler=BatchSampler(sampler, batch_size=spec.batch_size, drop_last=spec.drop_last),
+        num_workers=spec.workers,
+        collate_fn=collate_batch,  # type: ignore[arg-type]  # batches, not lists of items
+        pin_memory=spec.pin_memory,
+        generator=torch.Generator().manual_seed(spec.seed),
         **kwargs,
     )
 

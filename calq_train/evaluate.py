@@ -26,14 +26,11 @@ from scipy import stats
 
 from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
-from calq_train.data import ShardDataset, make_loader
-from calq_train.train import (
-    load_checkpoint,
-    model_from_checkpoint,
-    predict,
-    resolve_device,
-    update_checkpoint,
-)
+from calq_common.progress import Progress
+from calq_train.checkpoint import load_checkpoint, model_from_checkpoint, update_checkpoint
+from calq_train.data import LoaderSpec, ShardDataset, make_loader
+from calq_train.distributed import resolve_device
+from calq_train.loop import predict
 
 VALID, RECALIBRATE = "valid", "recalibrate"
 DEFAULT_WORKS_BELOW = 1.0
@@ -187,34 +184,44 @@ class EvalResult:
         return float(self.metrics["sigma"])
 
 
+@dataclass(frozen=True)
+class EvalOptions:
+    """How :func:`evaluate` runs: the split (``test``, ``seen`` or ``train``), the true WODE up
+    to which the rig still works, pairs per batch, loader workers, the device (``auto``, ``cpu``,
+    ``cuda``), and whether a ``test`` evaluation stores its sigma in the checkpoint."""
+
+    split: str = "test"
+    works_below: float = DEFAULT_WORKS_BELOW
+    batch_size: int = 64
+    workers: int = 2
+    device: str = "auto"
+    store_sigma: bool = True
+
+
 def evaluate(
     checkpoint: str | Path,
     shards: str | Path,
     out: str | Path,
-    split: str = "test",
-    *,
-    works_below: float = DEFAULT_WORKS_BELOW,
-    batch_size: int = 64,
-    workers: int = 2,
-    device: str = "auto",
-    store_sigma: bool = True,
-    progress: bool = False,
+    options: EvalOptions = EvalOptions(),
+    progress: Progress | None = None,
 ) -> EvalResult:
-    """Predict every sample of ``split``, write ``out/metrics.json`` and ``out/scatter.png``.
+    """Predict every sample of ``options.split``, write ``out/metrics.json`` and
+    ``out/scatter.png``; ``progress`` gets 1 per batch.
 
     For the ``test`` split (new scenes) the measured sigma becomes the checkpoint's decision
-    sigma (written back atomically) unless ``store_sigma`` is False.
+    sigma (written back atomically) unless ``options.store_sigma`` is False.
     """
+    split, works_below = options.split, options.works_below
     if not (math.isfinite(works_below) and works_below > 0):
         raise ConfigError(f"works_below: expected a positive number, got {works_below}")
     ckpt = load_checkpoint(checkpoint)
     model = model_from_checkpoint(ckpt, checkpoint)
     spec = model.spec
     dataset = ShardDataset(shards, split, spec.input_size, spec.in_channels)
-    dev = resolve_device(device)
+    dev = resolve_device(options.device)
     model = model.to(dev)
     channels_last = bool(ckpt["config"].get("channels_last", True))
-    loader = make_loader(dataset, batch_size=batch_size, workers=workers, shuffle=False)
+    loader = make_loader(dataset, LoaderSpec(options.batch_size, options.workers))
     _, pred, truth = predict(
         model, loader, dev, amp=False, channels_last=channels_last, progress=progress
     )
@@ -251,7 +258,7 @@ def evaluate(
         f"σ = {metrics['sigma']:.3f}, ρ = {metrics['spearman']:.3f}"
     )
     plot_scatter(pred, truth, metrics["sigma"], scatter_path, title)
-    if store_sigma:
+    if options.store_sigma:
         by_split = dict(ckpt.get("sigma_by_split") or {})
         by_split[split] = metrics["sigma"]
         values: dict[str, Any] = {"sigma_by_split": by_split}

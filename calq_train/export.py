@@ -17,8 +17,8 @@ import torch
 
 from calq_common.atomic import atomic_path
 from calq_common.errors import CheckpointError, ConfigError
+from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
 from calq_train.model import CalQNet
-from calq_train.train import load_checkpoint, model_from_checkpoint
 
 FORMATS = ("torchscript", "onnx")
 TOLERANCE = 1e-4

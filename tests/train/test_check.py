@@ -14,8 +14,8 @@ from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.sample import make_sample
 from calq_train.check import Predictor, check_pair, check_pairs, folder_pairs
+from calq_train.checkpoint import update_checkpoint
 from calq_train.evaluate import verdict
-from calq_train.train import update_checkpoint
 
 FRAMES = [f"00000000{n:02d}.png" for n in range(5, 10)]
 

@@ -13,8 +13,8 @@ from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 from test_train_support import kitti_run, trained_run, write_shards
 
 from calq_datagen import shards
+from calq_train.checkpoint import load_checkpoint
 from calq_train.cli import main
-from calq_train.train import load_checkpoint
 
 LEFT = KITTI_EXTRACT / "image_02" / "data" / "0000000005.png"
 RIGHT = KITTI_EXTRACT / "image_03" / "data" / "0000000005.png"

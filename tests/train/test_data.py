@@ -15,6 +15,7 @@ from calq_datagen import shards
 from calq_datagen.shards import ShardReader
 from calq_train.data import (
     EpochShuffleSampler,
+    LoaderSpec,
     ShardDataset,
     compute_normalisation,
     make_loader,
@@ -109,10 +110,10 @@ def test_loader_with_workers_equals_in_process(dataset_root):
     ds = ShardDataset(dataset_root, "train")
     seq = [
         {k: v.clone() for k, v in b.items()}
-        for b in make_loader(ds, batch_size=6, workers=0, shuffle=True, seed=5)
+        for b in make_loader(ds, LoaderSpec(6, workers=0, shuffle=True, seed=5))
     ]
     ds.close()
-    loader = make_loader(ds, batch_size=6, workers=2, shuffle=True, seed=5)
+    loader = make_loader(ds, LoaderSpec(6, workers=2, shuffle=True, seed=5))
     par = list(loader)
     assert not ds._readers, "the parent must not open shards for its workers"
     assert [b["left"].shape[0] for b in par] == [6, 6, 6, 2]
@@ -174,9 +175,9 @@ def test_errors_name_the_problem(dataset_root, tmp_path, monkeypatch):
 
 
 def test_make_loader_from_a_folder(dataset_root):
-    loader = make_loader(dataset_root, "test", batch_size=4, workers=0)
+    loader = make_loader(dataset_root, LoaderSpec(4, workers=0), "test")
     batches = list(loader)
     assert [len(b["wode"]) for b in batches] == [4, 2]
     assert batches[0]["left"].shape == (4, 128, 160, 3)
     with pytest.raises(ShardError, match="needs a split"):
-        make_loader(dataset_root, batch_size=4)
+        make_loader(dataset_root, LoaderSpec(4))

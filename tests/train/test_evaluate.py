@@ -11,8 +11,14 @@ import pytest
 from test_train_support import trained_run
 
 from calq_common.errors import ConfigError
-from calq_train.evaluate import decision_metrics, evaluate, regression_metrics, verdict
-from calq_train.train import load_checkpoint
+from calq_train.checkpoint import load_checkpoint
+from calq_train.evaluate import (
+    EvalOptions,
+    decision_metrics,
+    evaluate,
+    regression_metrics,
+    verdict,
+)
 
 PRED = np.array([0.1, 0.4, 1.2, 2.0])
 TRUTH = np.array([0.0, 0.5, 1.0, 1.6])
@@ -57,7 +63,8 @@ def test_evaluate_writes_files_and_stores_sigma(tmp_path_factory, tmp_path):
     shards = run.parent / "shards"
     before = load_checkpoint(ckpt_path)
 
-    r = evaluate(ckpt_path, shards, tmp_path / "eval", "test", workers=0, device="cpu")
+    on_cpu = EvalOptions(workers=0, device="cpu")
+    r = evaluate(ckpt_path, shards, tmp_path / "eval", on_cpu)
     saved = json.loads(r.metrics_path.read_text())
     assert saved["n"] == 6 and saved["split"] == "test" and saved["scene"] == "new"
     assert saved["same_data_as_training"] is True
@@ -70,11 +77,12 @@ def test_evaluate_writes_files_and_stores_sigma(tmp_path_factory, tmp_path):
     assert after["sigma_source"].startswith("eval: test")
     assert after["model"].keys() == before["model"].keys()
 
-    seen = evaluate(ckpt_path, shards, tmp_path / "seen", "seen", workers=0, device="cpu")
+    seen_options = EvalOptions("seen", workers=0, device="cpu")
+    seen = evaluate(ckpt_path, shards, tmp_path / "seen", seen_options)
     assert seen.metrics["n"] == 4 and seen.metrics["scene"] == "seen"
     assert seen.metrics["decision"]["sigma"] == pytest.approx(saved["sigma"])
     final = load_checkpoint(ckpt_path)
     assert final["sigma"] == after["sigma"]  # a seen evaluation does not move the rule
     assert set(final["sigma_by_split"]) == {"test", "seen"}
     with pytest.raises(ConfigError, match="works_below"):
-        evaluate(ckpt_path, shards, tmp_path / "x", works_below=0)
+        evaluate(ckpt_path, shards, tmp_path / "x", EvalOptions(works_below=0))

@@ -8,8 +8,8 @@ import torch
 from test_train_support import trained_run
 
 from calq_common.errors import CheckpointError, ConfigError
+from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
 from calq_train.export import TOLERANCE, export_model
-from calq_train.train import load_checkpoint, model_from_checkpoint
 
 
 def _fresh_pair(batch: int = 3) -> tuple[torch.Tensor, torch.Tensor]:

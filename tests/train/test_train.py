@@ -9,20 +9,13 @@ import torch
 from test_train_support import write_shards
 
 from calq_common.errors import CheckpointError, ConfigError
-from calq_train.data import ShardDataset, compute_normalisation, make_loader
+from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
+from calq_train.config import AugmentConfig, TrainConfig, load_config
+from calq_train.data import LoaderSpec, ShardDataset, compute_normalisation, make_loader
+from calq_train.distributed import Runtime
+from calq_train.fit import fit
+from calq_train.loop import StepWorkload, TrainStep, augment_images, benchmark_steps, train_epoch
 from calq_train.model import CalQNet, ModelSpec
-from calq_train.train import (
-    AugmentConfig,
-    Runtime,
-    TrainConfig,
-    augment_images,
-    benchmark_steps,
-    fit,
-    load_checkpoint,
-    load_config,
-    model_from_checkpoint,
-    train_epoch,
-)
 
 QUICK = {"batch_size": 4, "workers": 0, "eval_batch_size": 8}
 
@@ -85,23 +78,18 @@ def test_overfits_a_tiny_fixed_dataset(tiny_root):
     torch.manual_seed(0)
     model = CalQNet(ModelSpec((128, 128), 1, dropout=0.0), norm.mean, norm.std)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
-    loader = make_loader(ds, batch_size=4, workers=0, shuffle=True)
+    loader = make_loader(ds, LoaderSpec(batch_size=4, workers=0, shuffle=True))
     rt = Runtime(torch.device("cpu"), 0, 1, amp=False, pin_memory=False)
     scaler = torch.amp.GradScaler("cuda", enabled=False)
+    step = TrainStep(model, optimizer, scaler, rt, channels_last=True)
+    batches: list[int] = []
     losses = [
-        train_epoch(
-            model,
-            loader,
-            optimizer,
-            scaler,
-            AugmentConfig(enabled=False),
-            torch.Generator(),
-            rt,
-            True,
-            progress=False,
-        )[0]
+        train_epoch(step, loader, AugmentConfig(enabled=False), torch.Generator(), batches.append)[
+            0
+        ]
         for _ in range(20)
     ]
+    assert batches == [1] * 20, "one progress report per batch"
     assert losses[0] > 0.3
     assert sum(losses[-5:]) / 5 < 0.25 * losses[0], losses
 
@@ -130,7 +118,7 @@ def _weights(path):
 
 def test_fit_writes_metrics_and_checkpoints(tiny_root, tmp_path):
     config = load_config(None, {**QUICK, "epochs": 2})
-    result = fit(tiny_root, tmp_path / "run", config, progress=False, log=lambda s: None)
+    result = fit(tiny_root, tmp_path / "run", config, log=lambda s: None)
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2]
     assert {"train_loss", "test_loss", "test_sigma"} <= set(rows[0])
@@ -150,7 +138,7 @@ def test_fit_writes_metrics_and_checkpoints(tiny_root, tmp_path):
 
 def test_resume_equals_uninterrupted_run(tiny_root, tmp_path):
     config = load_config(None, {**QUICK, "epochs": 2})
-    quiet = {"progress": False, "log": lambda s: None}
+    quiet = {"log": lambda s: None}
     fit(tiny_root, tmp_path / "a", config, **quiet)
     fit(tiny_root, tmp_path / "b", config.replace(epochs=1), **quiet)
     fit(tiny_root, tmp_path / "b", config, resume=True, **quiet)
@@ -169,7 +157,7 @@ def test_resume_equals_uninterrupted_run(tiny_root, tmp_path):
 
 def test_resume_refuses_changes(tiny_root, tmp_path):
     config = load_config(None, {**QUICK, "epochs": 1})
-    quiet = {"progress": False, "log": lambda s: None}
+    quiet = {"log": lambda s: None}
     with pytest.raises(CheckpointError, match="nothing to resume"):
         fit(tiny_root, tmp_path / "r", config, resume=True, **quiet)
     fit(tiny_root, tmp_path / "r", config, **quiet)
@@ -194,5 +182,6 @@ def test_not_a_checkpoint(tmp_path):
 
 
 def test_benchmark_steps_measures_throughput():
-    rate = benchmark_steps((128, 128), batch_size=2, steps=2, device="cpu", channels=1, warmup=1)
+    workload = StepWorkload((128, 128), batch_size=2, channels=1)
+    rate = benchmark_steps(workload, steps=2, device="cpu", warmup=1)
     assert 0 < rate < 1e4

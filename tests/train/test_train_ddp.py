@@ -15,7 +15,9 @@ import pytest
 import torch
 from test_train_support import write_shards
 
-from calq_train.train import fit, load_checkpoint, load_config
+from calq_train.checkpoint import load_checkpoint
+from calq_train.config import load_config
+from calq_train.fit import fit
 
 CONFIG = "epochs: 2\nbatch_size: 4\nworkers: 0\ndropout: 0.0\naugment: {enabled: false}\n"
 
@@ -38,7 +40,7 @@ def test_two_process_gloo_run_matches_one_process(tmp_path):
     assert ddp["data"]["train_samples"] == 16
 
     single = load_config(config_path, {"batch_size": 8})
-    fit(root, tmp_path / "one", single, progress=False, log=lambda s: None)
+    fit(root, tmp_path / "one", single, log=lambda s: None)
     one = load_checkpoint(tmp_path / "one" / "last.pt")
     for a, b in zip(ddp["history"], one["history"], strict=True):
         assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)

@@ -136,12 +136,13 @@ def trained_run(tmp_path_factory) -> Path:
     """A run folder (best.pt, last.pt, metrics.csv) of 1 epoch on a tiny set with a seen
     split, trained once per test session; ``run.parent / "shards"`` holds its data."""
     if "tiny" not in _RUNS:
-        from calq_train.train import fit, load_config
+        from calq_train.config import load_config
+        from calq_train.fit import fit
 
         base = tmp_path_factory.mktemp("trained")
         root = write_shards(base / "shards", {"train": 8, "test": 6, "seen": 4}, seed=7)
         config = load_config(None, {"epochs": 1, "batch_size": 4, "workers": 0})
-        fit(root, base / "run", config, progress=False, log=lambda s: None)
+        fit(root, base / "run", config, log=lambda s: None)
         _RUNS["tiny"] = base / "run"
     return _RUNS["tiny"]
 
@@ -155,7 +156,8 @@ def kitti_run(tmp_path_factory) -> Path:
 
         from calq_datagen.run.config import from_dict
         from calq_datagen.run.generate import generate
-        from calq_train.train import fit, load_config
+        from calq_train.config import load_config
+        from calq_train.fit import fit
 
         base = tmp_path_factory.mktemp("kitti")
         pipeline = from_dict(
@@ -172,6 +174,6 @@ def kitti_run(tmp_path_factory) -> Path:
         )
         generate(pipeline, base / "shards", workers=1, progress=False)
         config = load_config(None, {"epochs": 1, "batch_size": 4, "workers": 0})
-        fit(base / "shards", base / "run", config, progress=False, log=lambda s: None)
+        fit(base / "shards", base / "run", config, log=lambda s: None)
         _RUNS["kitti"] = base / "run"
     return _RUNS["kitti"]

@@ -1,0 +1,107 @@
+"""CalQNet checkpoints: the atomic save, the checked load, the model and the data fields.
+
+A checkpoint is a ``torch.save`` dict marked ``format: calq-train-checkpoint`` (version 1)
+holding the weights (``model``), ``model_spec``, ``normalisation``, the training ``config``,
+``data`` (what the shards were and how their pairs were rectified, so that ``check`` can
+prepare a live pair exactly like the samples: :func:`rectify_settings`), the ``epoch``, and
+the optimiser, scheduler, scaler and RNG states that ``fit --resume`` continues from.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from calq_common.atomic import atomic_path
+from calq_common.errors import CheckpointError, ConfigError
+from calq_train.config import TrainConfig, config_from_dict
+from calq_train.data import Normalisation
+from calq_train.model import CalQNet, ModelSpec
+
+CHECKPOINT_FORMAT = "calq-train-checkpoint"
+CHECKPOINT_VERSION = 1
+REQUIRED_KEYS = ("model", "model_spec", "normalisation", "config", "data", "epoch")
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to ``path`` atomically (temporary sibling, fsync, rename)."""
+    p = Path(path)
+    try:
+        with atomic_path(p) as tmp:
+            torch.save(obj, tmp)
+    except OSError as exc:
+        raise CheckpointError(f"{p}: cannot write checkpoint ({exc.strerror or exc})") from exc
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and check a checkpoint written by :func:`fit`; CheckpointError if it is not one."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: checkpoint not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a file that is not a checkpoint
+        kind = type(exc).__name__
+        raise CheckpointError(
+            f"{p}: not a CalQNet checkpoint (unreadable by torch: {kind})"
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{p}: not a CalQNet checkpoint (no {CHECKPOINT_FORMAT!r} marker)")
+    if ckpt.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{p}: checkpoint format version {ckpt.get('format_version')!r}, "
+            f"expected {CHECKPOINT_VERSION}"
+        )
+    for key in REQUIRED_KEYS:
+        if key not in ckpt:
+            raise CheckpointError(f"{p}: checkpoint lacks {key!r}")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> CalQNet:
+    """The CalQNet of a loaded checkpoint, in eval mode on CPU."""
+    try:
+        spec = ModelSpec.from_dict(ckpt["model_spec"])
+        norm = Normalisation.from_dict(ckpt["normalisation"])
+        model = CalQNet(spec, norm.mean, norm.std)
+        model.load_state_dict(ckpt["model"])
+    except (KeyError, TypeError, RuntimeError, ConfigError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointError(f"{path}: model weights do not fit CalQNet ({first})") from None
+    return model.eval()
+
+
+def update_checkpoint(path: str | Path, **values: Any) -> None:
+    """Set top-level metadata of a checkpoint file in place, atomically."""
+    ckpt = load_checkpoint(path)
+    ckpt.update(values)
+    atomic_torch_save(ckpt, path)
+
+
+def resume_config(run_dir: str | Path) -> TrainConfig:
+    """The config stored in ``run_dir/last.pt`` (the base for ``fit --resume``)."""
+    return config_from_dict(load_checkpoint(Path(run_dir) / "last.pt")["config"], "last.pt")
+
+
+def rectify_settings(attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """The shard attributes ``check`` needs to prepare a live pair exactly like the samples:
+    calibration JSON, output size ``[w, h]``, rectification alpha and method, d_thr."""
+    try:
+        pipeline = json.loads(attrs.get("pipeline", "{}"))
+    except (TypeError, ValueError):
+        pipeline = {}
+    H, W, C = attrs["image_shape"]
+    return {
+        "calibration": attrs["calibration"],
+        "output_size": list(attrs.get("output_size") or [W, H]),
+        "alpha": float(pipeline.get("alpha", 0.0)),
+        "method": str(pipeline.get("method", "fast")),
+        "image_shape": [int(H), int(W), int(C)],
+        "d_thr": list(attrs.get("d_thr", [])),
+        "delta_thr": attrs.get("delta_thr"),
+        "pipeline_name": pipeline.get("name"),
+    }

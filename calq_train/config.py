@@ -1,0 +1,218 @@
+"""The training config: :class:`TrainConfig` (everything that determines a run), its
+validation with one-line errors naming the key, and its YAML loading.
+
+Method section 7 sets the defaults: Adam (lr 1e-4), the learning rate halved every 20 epochs,
+dropout 0.5, photometric augmentation only (a geometric one would change the label).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from calq_common.errors import ConfigError
+from calq_train.model import feature_map_size
+
+# Options that may change when a run is resumed; anything else must match the stored config.
+RESUMABLE_OVERRIDES = ("epochs", "workers", "device")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Photometric augmentation, drawn independently per image (geometric ones would change
+    the label): brightness offset uniform in ``±brightness`` grey levels, contrast factor
+    uniform in ``1 ± contrast`` about the image mean, Gaussian noise of ``noise_std`` grey
+    levels; then clipped to 0..255."""
+
+    enabled: bool = True
+    brightness: float = 20.0
+    contrast: float = 0.2
+    noise_std: float = 2.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run (see ``pipelines/train_small.yaml``).
+
+    ``input_size`` ``(w, h)``: ``None`` trains at the shards' output size. ``grayscale``:
+    convert RGB shards to one channel. ``amp`` / ``pin_memory``: ``None`` means on for CUDA.
+    ``max_train_samples`` / ``max_test_samples``: use an evenly spaced subset of the split.
+    ``norm_samples``: how many train items the normalisation statistics are taken from.
+    """
+
+    epochs: int = 60
+    batch_size: int = 16
+    lr: float = 1e-4
+    lr_step_epochs: int = 20
+    lr_gamma: float = 0.5
+    weight_decay: float = 0.0
+    dropout: float = 0.5
+    input_size: tuple[int, int] | None = None
+    grayscale: bool = False
+    seed: int = 0
+    workers: int = 2
+    device: str = "auto"
+    amp: bool | None = None
+    pin_memory: bool | None = None
+    channels_last: bool = True
+    norm_samples: int = 256
+    max_train_samples: int | None = None
+    max_test_samples: int | None = None
+    eval_batch_size: int = 64
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if d["input_size"] is not None:
+            d["input_size"] = list(d["input_size"])
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "config") -> TrainConfig:
+        return config_from_dict(data, where)
+
+    def replace(self, **overrides: Any) -> TrainConfig:
+        """A new config with the given (non-None) values replaced, validated."""
+        d = self.to_dict()
+        d.update({k: v for k, v in overrides.items() if v is not None})
+        return config_from_dict(d, "override")
+
+
+def parse_size(value: Any, key: str = "input_size") -> tuple[int, int]:
+    """``"WxH"`` or ``[w, h]`` -> ``(w, h)``; :class:`ConfigError` naming ``key`` otherwise."""
+    parts = value.lower().split("x") if isinstance(value, str) else value
+    try:
+        ok = isinstance(parts, list | tuple) and len(parts) == 2
+        w, h = (int(v) for v in parts) if ok else (0, 0)
+        ok = ok and all(not isinstance(v, bool) and float(v) == int(v) for v in parts)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or w <= 0 or h <= 0:
+        raise ConfigError(
+            f"{key}: expected WxH or [w, h] with two positive integers, got {value!r}"
+        )
+    return (w, h)
+
+
+_ANY = (lambda v: True, "")
+_POS_INT = (lambda v: v >= 1, "an integer >= 1")
+_NONNEG_INT = (lambda v: v >= 0, "an integer >= 0")
+_NONNEG = (lambda v: math.isfinite(v) and v >= 0, "a number >= 0")
+_FRACTION = (lambda v: 0 <= v < 1, "a number in [0, 1)")
+# key: (type, check, what is expected, may be null)
+_AUGMENT_RULES: dict[str, tuple[type, Callable[[Any], bool], str, bool]] = {
+    "enabled": (bool, _ANY[0], "true or false", False),
+    "brightness": (float, *_NONNEG, False),
+    "contrast": (float, *_FRACTION, False),
+    "noise_std": (float, *_NONNEG, False),
+}
+_RULES: dict[str, tuple[type, Callable[[Any], bool], str, bool]] = {
+    "epochs": (int, *_POS_INT, False),
+    "batch_size": (int, *_POS_INT, False),
+    "lr": (float, lambda v: math.isfinite(v) and v > 0, "a positive number", False),
+    "lr_step_epochs": (int, *_POS_INT, False),
+    "lr_gamma": (float, lambda v: 0 < v <= 1, "a number in (0, 1]", False),
+    "weight_decay": (float, *_NONNEG, False),
+    "dropout": (float, *_FRACTION, False),
+    "grayscale": (bool, _ANY[0], "true or false", False),
+    "seed": (int, *_NONNEG_INT, False),
+    "workers": (int, *_NONNEG_INT, False),
+    "device": (
+        str,
+        lambda v: v in ("auto", "cpu", "cuda") or v.startswith("cuda:"),
+        "auto, cpu, cuda or cuda:N",
+        False,
+    ),
+    "amp": (bool, _ANY[0], "true, false or null", True),
+    "pin_memory": (bool, _ANY[0], "true, false or null", True),
+    "channels_last": (bool, _ANY[0], "true or false", False),
+    "norm_samples": (int, *_POS_INT, False),
+    "max_train_samples": (int, _POS_INT[0], "an integer >= 1 or null", True),
+    "max_test_samples": (int, _POS_INT[0], "an integer >= 1 or null", True),
+    "eval_batch_size": (int, *_POS_INT, False),
+}
+
+
+def _checked(where: str, key: str, value: Any, rule: tuple) -> Any:
+    kind, ok, what, nullable = rule
+    if value is None and nullable:
+        return None
+    good = isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value, good = float(value), True
+    if not good or not ok(value):
+        raise ConfigError(f"{where}: {key}: expected {what}, got {value!r}")
+    return value
+
+
+def _known_keys(where: str, data: Any, known: list[str], prefix: str = "") -> None:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: {prefix.rstrip('.') or 'config'}: expected a mapping")
+    for key in data:
+        if key not in known:
+            raise ConfigError(
+                f"{where}: unknown key '{prefix}{key}'; expected one of {', '.join(known)}"
+            )
+
+
+def config_from_dict(data: Mapping[str, Any], where: str = "config") -> TrainConfig:
+    """Validate a mapping of training options (the :class:`TrainConfig` fields, ``augment``
+    nested); an unknown key or a bad value is a ConfigError naming it."""
+    _known_keys(where, data, [f.name for f in fields(TrainConfig)])
+    aug = data.get("augment") or {}
+    if isinstance(aug, AugmentConfig):
+        aug = asdict(aug)
+    _known_keys(where, aug, list(_AUGMENT_RULES), "augment.")
+    defaults, aug_defaults = TrainConfig(), AugmentConfig()
+    augment = AugmentConfig(
+        **{
+            k: _checked(where, f"augment.{k}", aug.get(k, getattr(aug_defaults, k)), rule)
+            for k, rule in _AUGMENT_RULES.items()
+        }
+    )
+    values = {
+        k: _checked(where, k, data.get(k, getattr(defaults, k)), rule) for k, rule in _RULES.items()
+    }
+    size = data.get("input_size")
+    if size is not None:
+        try:
+            size = parse_size(size)
+            feature_map_size(size)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    return TrainConfig(input_size=size, augment=augment, **values)
+
+
+def load_config(path: str | Path | None, overrides: Mapping[str, Any] | None = None) -> TrainConfig:
+    """A :class:`TrainConfig` from a YAML file (``None``: the defaults) and non-None overrides."""
+    data: dict[str, Any] = {}
+    where = "config"
+    if path is not None:
+        p = Path(path)
+        where = str(p)
+        try:
+            loaded = yaml.safe_load(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: training config not found") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{p}: cannot read the training config ({exc})") from None
+        except yaml.YAMLError:
+            raise ConfigError(f"{p}: not valid YAML") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"{p}: expected a YAML mapping of training options")
+        data = loaded or {}
+    for key, value in (overrides or {}).items():
+        if value is not None:
+            data[key] = value
+    return config_from_dict(data, where)
+
+
+def config_diff(stored: TrainConfig, new: TrainConfig) -> list[str]:
+    """The options in which ``new`` differs from ``stored``, other than the resumable ones."""
+    da, db = stored.to_dict(), new.to_dict()
+    return [k for k in da if k not in RESUMABLE_OVERRIDES and da[k] != db[k]]
