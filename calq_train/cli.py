@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import click
 
 from calq_common.errors import ConfigError, run_cli
+from calq_common.progress import Progress, progress_bar
 from calq_train import __doc__ as _pkg_doc
 
 
@@ -27,6 +30,24 @@ class _Size(click.ParamType):
             return parse_size(value, "--input-size")
         except ConfigError as exc:
             self.fail(str(exc).split(": ", 1)[-1], param, ctx)
+
+
+@contextmanager
+def _batch_bar(enabled: bool) -> Iterator[Progress]:
+    """A bar of training batches that appears with the first batch, so that an error found
+    before training starts is the only line on stderr."""
+    with ExitStack() as stack:
+        bar: list[Progress] = []
+
+        def advance(n: int) -> None:
+            if not bar:
+                opened = progress_bar(
+                    total=None, desc="fit", unit="batch", enabled=enabled, leave=False
+                )
+                bar.append(stack.enter_context(opened))
+            bar[0](n)
+
+        yield advance
 
 
 _PATH = click.Path(path_type=Path)
@@ -65,7 +86,6 @@ def fit(
     no_progress,
 ) -> None:
     """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
-    from calq_common.progress import progress_bar
     from calq_train.checkpoint import resume_config
     from calq_train.config import load_config
     from calq_train.fit import fit as fit_run
@@ -87,10 +107,7 @@ def fit(
     else:
         config = load_config(config_path, overrides)
     main_rank = int(os.environ.get("RANK", "0")) == 0
-    bar = progress_bar(
-        total=None, desc="fit", unit="batch", enabled=main_rank and not no_progress, leave=False
-    )
-    with bar as progress:
+    with _batch_bar(enabled=main_rank and not no_progress) as progress:
         result = fit_run(shards, out, config, resume=resume, progress=progress)
     if not main_rank:
         return
