@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import click
 
 from calq_common.cli import run_cli
 from calq_common.errors import ConfigError
+from calq_common.progress import Progress, progress_bar
 from calq_train import __doc__ as _pkg_doc
 
 
@@ -20,7 +23,7 @@ class _Size(click.ParamType):
     name = "WxH"
 
     def convert(self, value, param, ctx):  # type: ignore[override]
-        from calq_train.train import parse_size
+        from calq_train.config import parse_size
 
         if isinstance(value, tuple):
             return value
@@ -28,6 +31,24 @@ class _Size(click.ParamType):
             return parse_size(value, "--input-size")
         except ConfigError as exc:
             self.fail(str(exc).split(": ", 1)[-1], param, ctx)
+
+
+@contextmanager
+def _batch_bar(enabled: bool) -> Iterator[Progress]:
+    """A bar of training batches that appears with the first batch, so that an error found
+    before training starts is the only line on stderr."""
+    with ExitStack() as stack:
+        bar: list[Progress] = []
+
+        def advance(n: int) -> None:
+            if not bar:
+                opened = progress_bar(
+                    total=None, desc="fit", unit="batch", enabled=enabled, leave=False
+                )
+                bar.append(stack.enter_context(opened))
+            bar[0](n)
+
+        yield advance
 
 
 _PATH = click.Path(path_type=Path)
@@ -66,8 +87,9 @@ def fit(
     no_progress,
 ) -> None:
     """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
-    from calq_train.train import fit as fit_run
-    from calq_train.train import load_config, resume_config
+    from calq_train.checkpoint import resume_config
+    from calq_train.config import load_config
+    from calq_train.fit import fit as fit_run
 
     out = out or Path("runs") / Path(shards).resolve().name
     overrides = {
@@ -85,8 +107,10 @@ def fit(
         config = base.replace(**overrides)
     else:
         config = load_config(config_path, overrides)
-    result = fit_run(shards, out, config, resume=resume, progress=not no_progress, log=click.echo)
-    if int(os.environ.get("RANK", "0")) != 0:
+    main_rank = int(os.environ.get("RANK", "0")) == 0
+    with _batch_bar(enabled=main_rank and not no_progress) as progress:
+        result = fit_run(shards, out, config, resume=resume, progress=progress)
+    if not main_rank:
         return
     click.echo(
         f"best epoch {result.best_epoch}: test loss {result.best_test_loss:.4f}, "
@@ -117,20 +141,12 @@ def fit(
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
 def eval_cmd(checkpoint, shards, split, out, works_below, batch_size, workers, device) -> None:
     """Evaluate a checkpoint on a split; a test evaluation stores sigma in the checkpoint."""
-    from calq_train.evaluate import evaluate
+    from calq_train.evaluate import EvalOptions, evaluate
 
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
-    r = evaluate(
-        checkpoint,
-        shards,
-        out,
-        split,
-        works_below=works_below,
-        batch_size=batch_size,
-        workers=workers,
-        device=device,
-    )
+    options = EvalOptions(split, works_below, batch_size, workers, device)
+    r = evaluate(checkpoint, shards, out, options)
     m, d = r.metrics, r.metrics["decision"]
 
     def ratio(v: float) -> str:  # precision has no value when nothing is judged valid

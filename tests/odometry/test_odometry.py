@@ -472,7 +472,7 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
     does; its median is the trial's ``predicted_wode``, equal to the predictor's own median.
     The CLI's predictor pickles as its checkpoint (each trial's process loads it again)."""
     from conftest import KITTI_CALIB, KITTI_EXTRACT
-    from test_train_support import kitti_run
+    from train_support import kitti_run
 
     from calq_datagen.cli.odometry import CheckpointPredictor
     from calq_datagen.formats import load_calibration

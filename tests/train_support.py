@@ -143,7 +143,8 @@ def trained_run(tmp_path_factory) -> Path:
     """A run folder (best.pt, last.pt, metrics.csv) of 1 epoch on a tiny set with a seen
     split, trained once per test session; ``run.parent / "shards"`` holds its data."""
     if "tiny" not in _RUNS:
-        from calq_train.train import fit, load_config
+        from calq_train.config import load_config
+        from calq_train.fit import fit
 
         base = tmp_path_factory.mktemp("trained")
         root = write_shards(base / "shards", {"train": 8, "test": 6, "seen": 4}, seed=7)
@@ -162,7 +163,8 @@ def kitti_run(tmp_path_factory) -> Path:
 
         from calq_datagen.run.config import from_dict
         from calq_datagen.run.generate import generate
-        from calq_train.train import fit, load_config
+        from calq_train.config import load_config
+        from calq_train.fit import fit
 
         base = tmp_path_factory.mktemp("kitti")
         pipeline = from_dict(
