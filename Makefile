@@ -15,12 +15,14 @@ SLOW ?= 0
 DATA_ROOT_OPT := $(if $(DATA_ROOT),--data-root $(DATA_ROOT),)
 WORKERS_OPT := $(if $(WORKERS),--workers $(WORKERS),)
 PYTEST_MARK := $(if $(filter 1,$(SLOW)),,-m "not slow")
+# What the lint covers; mypy's files and strictness are in pyproject.toml ([tool.mypy]).
+CHECKED := calq_common calq_datagen calq_train tests bench
 
-.PHONY: install test lint dataset train bench clean
+.PHONY: install test lint typecheck dataset train bench clean
 
 install: $(STAMP)
 
-# Extras: dev (tests, lint), dask, onnx, blosc (hdf5plugin), slam (ORB-SLAM3 wheel, Linux x86-64
+# Extras: dev (tests, lint, type check, pre-commit), dask, onnx, blosc (hdf5plugin), slam (ORB-SLAM3 wheel, Linux x86-64
 # only; the marker in pyproject skips it elsewhere). constraints.txt pins torch.
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,12 +30,16 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,dask,onnx,blosc,slam]'
 	touch $@
 
-test: $(STAMP)
+# CI runs this (.ci/run): the lint and the type check, then the tests.
+test: lint typecheck
 	$(BIN)/python -m pytest -q $(PYTEST_MARK) $(PYTEST_ARGS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check calq_datagen calq_train tests bench
-	$(BIN)/ruff format --check calq_datagen calq_train tests bench
+	$(BIN)/ruff check $(CHECKED)
+	$(BIN)/ruff format --check $(CHECKED)
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
 
 dataset: $(STAMP)
 	$(BIN)/calq-datagen generate pipelines/$(SEQ).yaml $(DATA_ROOT_OPT) --out $(OUT) $(WORKERS_OPT)
@@ -47,4 +53,4 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.run --out BENCHMARKS.md
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info build
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache *.egg-info build
