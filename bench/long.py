@@ -205,109 +205,137 @@ def _commands(record: dict[str, Any], timed: bool = True) -> list[str]:
 
 
 def markdown(runs: dict[str, Any]) -> list[str]:
+    """The report's section 6: one subsection per recorded run, in the order of ``runs``."""
     lines: list[str] = []
     for name, r in runs.items():
         if "eval" in r:
-            pipeline = r.get("pipeline", "pipelines/synthetic.yaml")
-            lines += [f"### CalQNet on CPU, `{pipeline}` (`{name}`, {r['date']})", ""]
-            lines += _commands(r)
-            total = sum(c["seconds"] for c in r["commands"])
-            lines += [f"Samples: {r['samples']}. Total wall time {total / 60:.1f} min.", ""]
-            lines += ["| split | scenes | n | sigma | Spearman | MAE | rule accuracy | "]
-            lines[-1] += "precision | recall |"
-            lines += ["|---|---|---:|---:|---:|---:|---:|---:|---:|"]
-            for split, m in r["eval"].items():
-                d = m.get("decision") or {}
-                scene = "new" if split == "test" else "seen"
-                lines.append(
-                    f"| {split} | {scene} | {m['n']} | {_f(m['sigma'])} | {_f(m['spearman'])} "
-                    f"| {_f(m['mae'])} | {_f(d.get('accuracy'))} | {_f(d.get('precision'))} "
-                    f"| {_f(d.get('recall'))} |"
-                )
-            lines += ["", "Per epoch (`metrics.csv`):", "", "```", *r["epochs_csv"], "```", ""]
+            lines += _training_markdown(name, r)
         elif "summary" in r:
-            s = r["summary"]
-            u = s["undisturbed"]
-            lines += [f"### ORB-SLAM3 trials (`{name}`, {r['date']})", ""]
-            lines += _commands(r, timed=False)
-            lines += [
-                f"{s['trials']} trials (the undisturbed one and {s['trials'] - 1} disturbances, "
-                f"`d_thr` {r['d_thr']}, range 1.5), {s['frames']} frames, path "
-                f"{s['path_length_m']:.1f} m; {r.get('trials_wall_s', math.nan) / 60:.1f} min "
-                f"wall for the trials on {r.get('workers', 2)} workers "
-                f"(each ORB-SLAM3 run about {_median_slam(r):.0f} s). Undisturbed: tracked "
-                f"to the end {bool(u['tracked'])}, tracked fraction {u['tracked_fraction']:.3f}, "
-                f"ATE RMSE {_f(u['ate_rmse'])} m "
-                f"({100 * u['ate_rmse'] / s['path_length_m']:.2f} % of the path). "
-                f"Tracked to the end: {s['tracked_to_end']} of {s['trials']}; odometry works "
-                f"(ATE under {s['ate_limit_m']:.3g} m): {s['works']}.",
-                "",
-                "Spearman rank correlation of ATE RMSE with each metric (runs tracked to the end;"
-                " and all runs with a failed run ranked worst):",
-                "",
-                "| metric | r | 95 % CI of r | p | n | r (all runs) | p (all runs) |",
-                "|---|---:|---:|---:|---:|---:|---:|",
-            ]
-            for metric, v in sorted(s["spearman"].items(), key=lambda kv: METRIC_ORDER[kv[0]]):
-                a = s["spearman_all_runs"][metric]
-                lines.append(
-                    f"| {metric} | {_f(v['r'])} | {_ci(v.get('ci95'))} | {_p(v['p'])} | {v['n']} "
-                    f"| {_f(a['r'])} | {_p(a['p'])} |"
-                )
-            compare = s.get("wode_vs_e_epi")
-            if compare:
-                ok, every = compare["successful_runs"], compare["all_runs"]
-                lines += [
-                    "",
-                    f"r(WODE) - r(e_epi), paired bootstrap: {_f(ok['r_difference'])} "
-                    f"(95 % CI {_ci(ok['ci95'])}) on the successful runs, "
-                    f"{_f(every['r_difference'])} (95 % CI {_ci(every['ci95'])}) on all runs.",
-                ]
-            if s["trials"] > FIRST_TRIALS + 1:
-                lines += ["", _first_trials(r)]
-            by_dof = s.get("spearman_by_dof")
-            if by_dof:
-                by_dof = {k: by_dof[k] for k in DOF_ORDER if k in by_dof}
-                lines += [
-                    "",
-                    "Spearman of ATE RMSE with each degree of freedom's disturbance size "
-                    "`|d_i|` (runs tracked to the end): which DoF this odometry is sensitive to.",
-                    "",
-                    "| DoF | " + " | ".join(by_dof) + " |",
-                    "|---|" + "---:|" * len(by_dof),
-                    "| r | " + " | ".join(_f(v["r"]) for v in by_dof.values()) + " |",
-                    "| p | " + " | ".join(_p(v["p"]) for v in by_dof.values()) + " |",
-                ]
-                every = s.get("spearman_by_dof_all_runs")
-                if every and s["tracked_to_end"] < s["trials"]:
-                    lines += [
-                        "| r (all runs) | " + " | ".join(_f(every[k]["r"]) for k in by_dof) + " |",
-                        "| p (all runs) | " + " | ".join(_p(every[k]["p"]) for k in by_dof) + " |",
-                    ]
-                ranked = [(k, v) for k, v in by_dof.items() if v["r"] is not None]
-                if ranked:
-                    top, v = max(ranked, key=lambda kv: abs(kv[1]["r"]))
-                    w = s["spearman"]["wode"]
-                    lines += [
-                        "",
-                        f"ATE follows `|{top}|` most closely (r = {v['r']:.2f}); WODE's "
-                        f"r = {_f(w['r'], '.2f')} (p = {_p(w['p'])}).",
-                    ]
-            rule = s["rule"]
-            lines += [
-                "",
-                f"2 sigma rule on `{rule['score']}` (sigma {rule['sigma']:.3g}, "
-                f"{rule['sigma_source']}): accuracy {_f(rule['accuracy'])}, precision "
-                f"{_f(rule['precision'])} (tp {rule['tp']}, fp {rule['fp']}, tn {rule['tn']}, "
-                f"fn {rule['fn']}).",
-                "",
-                "`trials.csv`:",
-                "",
-                "```",
-                *r["trials_csv"],
-                "```",
-                "",
-            ]
+            lines += _trials_markdown(name, r)
+    return lines
+
+
+def _training_markdown(name: str, r: dict[str, Any]) -> list[str]:
+    """A training run: its commands, the evaluation table per split and the epochs' CSV."""
+    pipeline = r.get("pipeline", "pipelines/synthetic.yaml")
+    lines = [f"### CalQNet on CPU, `{pipeline}` (`{name}`, {r['date']})", ""]
+    lines += _commands(r)
+    total = sum(c["seconds"] for c in r["commands"])
+    lines += [f"Samples: {r['samples']}. Total wall time {total / 60:.1f} min.", ""]
+    lines += ["| split | scenes | n | sigma | Spearman | MAE | rule accuracy | "]
+    lines[-1] += "precision | recall |"
+    lines += ["|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for split, m in r["eval"].items():
+        d = m.get("decision") or {}
+        scene = "new" if split == "test" else "seen"
+        lines.append(
+            f"| {split} | {scene} | {m['n']} | {_f(m['sigma'])} | {_f(m['spearman'])} "
+            f"| {_f(m['mae'])} | {_f(d.get('accuracy'))} | {_f(d.get('precision'))} "
+            f"| {_f(d.get('recall'))} |"
+        )
+    return [*lines, "", "Per epoch (`metrics.csv`):", "", "```", *r["epochs_csv"], "```", ""]
+
+
+def _trials_markdown(name: str, r: dict[str, Any]) -> list[str]:
+    """An ORB-SLAM3 trials run: its commands, the undisturbed run, the correlations, the
+    per-DoF sensitivity, the 2 sigma rule and the trials' CSV."""
+    s = r["summary"]
+    u = s["undisturbed"]
+    lines = [f"### ORB-SLAM3 trials (`{name}`, {r['date']})", ""]
+    lines += _commands(r, timed=False)
+    lines += [
+        f"{s['trials']} trials (the undisturbed one and {s['trials'] - 1} disturbances, "
+        f"`d_thr` {r['d_thr']}, range 1.5), {s['frames']} frames, path "
+        f"{s['path_length_m']:.1f} m; {r.get('trials_wall_s', math.nan) / 60:.1f} min "
+        f"wall for the trials on {r.get('workers', 2)} workers "
+        f"(each ORB-SLAM3 run about {_median_slam(r):.0f} s). Undisturbed: tracked "
+        f"to the end {bool(u['tracked'])}, tracked fraction {u['tracked_fraction']:.3f}, "
+        f"ATE RMSE {_f(u['ate_rmse'])} m "
+        f"({100 * u['ate_rmse'] / s['path_length_m']:.2f} % of the path). "
+        f"Tracked to the end: {s['tracked_to_end']} of {s['trials']}; odometry works "
+        f"(ATE under {s['ate_limit_m']:.3g} m): {s['works']}.",
+        "",
+    ]
+    lines += _spearman_markdown(s)
+    if s["trials"] > FIRST_TRIALS + 1:
+        lines += ["", _first_trials(r)]
+    lines += _by_dof_markdown(s)
+    rule = s["rule"]
+    return [
+        *lines,
+        "",
+        f"2 sigma rule on `{rule['score']}` (sigma {rule['sigma']:.3g}, "
+        f"{rule['sigma_source']}): accuracy {_f(rule['accuracy'])}, precision "
+        f"{_f(rule['precision'])} (tp {rule['tp']}, fp {rule['fp']}, tn {rule['tn']}, "
+        f"fn {rule['fn']}).",
+        "",
+        "`trials.csv`:",
+        "",
+        "```",
+        *r["trials_csv"],
+        "```",
+        "",
+    ]
+
+
+def _spearman_markdown(s: dict[str, Any]) -> list[str]:
+    """The table of Spearman r of ATE RMSE with each metric, and the WODE - e_epi difference."""
+    lines = [
+        "Spearman rank correlation of ATE RMSE with each metric (runs tracked to the end;"
+        " and all runs with a failed run ranked worst):",
+        "",
+        "| metric | r | 95 % CI of r | p | n | r (all runs) | p (all runs) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for metric, v in sorted(s["spearman"].items(), key=lambda kv: METRIC_ORDER[kv[0]]):
+        a = s["spearman_all_runs"][metric]
+        lines.append(
+            f"| {metric} | {_f(v['r'])} | {_ci(v.get('ci95'))} | {_p(v['p'])} | {v['n']} "
+            f"| {_f(a['r'])} | {_p(a['p'])} |"
+        )
+    compare = s.get("wode_vs_e_epi")
+    if compare:
+        ok, every = compare["successful_runs"], compare["all_runs"]
+        lines += [
+            "",
+            f"r(WODE) - r(e_epi), paired bootstrap: {_f(ok['r_difference'])} "
+            f"(95 % CI {_ci(ok['ci95'])}) on the successful runs, "
+            f"{_f(every['r_difference'])} (95 % CI {_ci(every['ci95'])}) on all runs.",
+        ]
+    return lines
+
+
+def _by_dof_markdown(s: dict[str, Any]) -> list[str]:
+    """The per-DoF Spearman table (ATE RMSE against ``|d_i|``) and the DoF ATE follows most."""
+    by_dof = s.get("spearman_by_dof")
+    if not by_dof:
+        return []
+    by_dof = {k: by_dof[k] for k in DOF_ORDER if k in by_dof}
+    lines = [
+        "",
+        "Spearman of ATE RMSE with each degree of freedom's disturbance size "
+        "`|d_i|` (runs tracked to the end): which DoF this odometry is sensitive to.",
+        "",
+        "| DoF | " + " | ".join(by_dof) + " |",
+        "|---|" + "---:|" * len(by_dof),
+        "| r | " + " | ".join(_f(v["r"]) for v in by_dof.values()) + " |",
+        "| p | " + " | ".join(_p(v["p"]) for v in by_dof.values()) + " |",
+    ]
+    every = s.get("spearman_by_dof_all_runs")
+    if every and s["tracked_to_end"] < s["trials"]:
+        lines += [
+            "| r (all runs) | " + " | ".join(_f(every[k]["r"]) for k in by_dof) + " |",
+            "| p (all runs) | " + " | ".join(_p(every[k]["p"]) for k in by_dof) + " |",
+        ]
+    ranked = [(k, v) for k, v in by_dof.items() if v["r"] is not None]
+    if ranked:
+        top, v = max(ranked, key=lambda kv: abs(kv[1]["r"]))
+        w = s["spearman"]["wode"]
+        lines += [
+            "",
+            f"ATE follows `|{top}|` most closely (r = {v['r']:.2f}); WODE's "
+            f"r = {_f(w['r'], '.2f')} (p = {_p(w['p'])}).",
+        ]
     return lines
 
 
