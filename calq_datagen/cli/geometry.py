@@ -79,7 +79,7 @@ def wode(
         click.echo(_dof_line("weights", label.weights, "rad"))
 
 
-def _write_outputs(out: Path, left: np.ndarray, right: np.ndarray, record: dict) -> None:
+def _write_outputs(out: Path, left: np.ndarray, right: np.ndarray, record: dict[str, Any]) -> None:
     """Write left.png, right.png, rectify.json into ``out``: each is written under a temporary
     name first and moved into place, so that no half-written file carries a final name."""
     out.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,9 @@ class SizeType(click.ParamType):
 
     name = "WxH"
 
-    def convert(self, value, param, ctx):  # type: ignore[override]
+    def convert(
+        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+    ) -> tuple[int, int]:
         if isinstance(value, tuple):
             return value
         try:
@@ -37,11 +39,13 @@ class SizeType(click.ParamType):
 class VectorType(click.ParamType):
     """Comma-separated floats of a fixed length (``n``), e.g. a 6-DoF disturbance."""
 
-    def __init__(self, n: int, what: str):
+    def __init__(self, n: int, what: str) -> None:
         self.n = n
         self.name = what
 
-    def convert(self, value, param, ctx):  # type: ignore[override]
+    def convert(
+        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+    ) -> np.ndarray:
         if isinstance(value, np.ndarray):
             return value
         try:
@@ -58,7 +62,9 @@ class CameraPairType(click.ParamType):
 
     name = "NN,NN"
 
-    def convert(self, value, param, ctx):  # type: ignore[override]
+    def convert(
+        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+    ) -> tuple[str, ...]:
         if isinstance(value, tuple):
             return value
         parts = [p.strip() for p in str(value).split(",")]
