@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import click
+if TYPE_CHECKING:  # click is imported by run_cli alone: the libraries raise these errors
+    import click  # without loading a CLI framework
 
 
 class CalqError(Exception):
@@ -60,6 +62,8 @@ def _one_line(text: str) -> str:
 
 def run_cli(group: click.Group, args: list[str] | None = None) -> None:
     """Run a click group so that user errors print one line on stderr and exit with code 2."""
+    import click
+
     prog = group.name or "calq"
     try:
         rv = group.main(args=args, prog_name=prog, standalone_mode=False)
