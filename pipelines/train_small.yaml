@@ -1,5 +1,5 @@
-# `make train`: a short CPU run of CalQNet on data/shards/$(SEQ) (the synthetic default: 384
-# train / 96 test pairs at 696x256), shrunk to a quarter of KITTI's raw size so that fitting
+# `make train`: a short CPU run of CalQNet on data/shards/$(SEQ) (the synthetic default: 504
+# train / 136 test pairs at 696x256), shrunk to a quarter of KITTI's raw size so that fitting
 # and evaluation finish within 10 minutes on two CPU cores. For the real thing use the shards'
 # size (input_size: null), more epochs and a GPU (see the README).
 epochs: 8
