@@ -21,16 +21,13 @@ GEOMETRY_FORBIDDEN = [
     "h5py",
     "click",
     "tqdm",
-    pytest.param(
-        "calq_common.images",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="geometry/epipolar.py imports to_gray from calq_common.images (the geometry "
-            "helper's module); remove this mark once that import is gone",
-        ),
-    ),
+    "torch",
+    "calq_common.images",
+    "calq_common.cli",
     "calq_datagen.formats",
     "calq_datagen.sources",
+    "calq_datagen.shards",
+    "calq_datagen.run",
 ]
 RUN_PACKAGE = "calq_datagen.run"
 LIMITED = ["calq_common", "calq_datagen", "calq_train", "bench"]
@@ -141,7 +138,7 @@ def test_train_imports_nothing_of_the_run_package() -> None:
 
 
 def test_train_loads_nothing_of_the_run_package(train_modules: set[str]) -> None:
-    assert "calq_train.train" in train_modules  # every module was imported
+    assert "calq_train.fit" in train_modules  # every module was imported
     loaded = sorted(m for m in train_modules if _is_within(m, RUN_PACKAGE))
     assert not loaded, f"importing calq_train.* loads {loaded}"
 
@@ -221,11 +218,6 @@ def test_limit_check_finds_violations(tmp_path: Path) -> None:
     ]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the big modules other helpers are splitting in parallel (issue 13) still break the "
-    "limits on this branch; remove this mark after merging them",
-)
 def test_limits() -> None:
     found = limit_violations(REPO_ROOT, LIMITED)
     assert not found, "\n".join(found)
