@@ -7,10 +7,13 @@ See :mod:`calq_datagen.synthetic.sequence` for the scene, the rig and the on-dis
 
 from __future__ import annotations
 
+import copy
+
 import cv2
 import numpy as np
 
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import apply_disturbance
 from calq_datagen.synthetic import shading as sh
 from calq_datagen.synthetic import street as st
 from calq_datagen.synthetic.raycast import CORNER_BITS, CameraRays, camera_rays, trace
@@ -194,6 +197,34 @@ class StereoRenderer:
     def render_pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Left and right raw images of frame ``index``, each (H, W, 3) RGB uint8."""
         return self.render(index, "left"), self.render(index, "right")
+
+    def drifted(self, d: np.ndarray) -> StereoRenderer:
+        """A renderer of the same street through the rig whose right camera drifted by ``d``.
+
+        ``d`` (6,) follows method section 3 (:func:`~calq_datagen.geometry.disturbance.
+        apply_disturbance`): the true extrinsics become ``dR @ R``, ``T + t``; the intrinsics,
+        the scene and the sensor noise stay, so the pixel rays are shared (no set-up cost).
+        """
+        out = copy.copy(self)
+        out.calibration = apply_disturbance(self.calibration, d)
+        out._T_left_right = np.linalg.inv(out.calibration.T_right_left_4x4)
+        return out
+
+    def inverse_depth(self, index: int, camera: str = "left") -> np.ndarray:
+        """(H, W) float32 ``1 / Z`` of ``camera``'s raw pixels at frame ``index``, 1/metres.
+
+        ``Z`` is the depth along the camera's optical axis of the surface each raw (distorted)
+        pixel's ray hits; 0 for the sky and for pixels without a ray.
+        """
+        M = self.camera_pose(index, camera)
+        R, C = M[:3, :3], M[:3, 3]
+        rays = self.rays[camera]
+        prims = st.prims_near(self.street, C[0] - 30.0, C[0] + MAX_DISTANCE_M)
+        hits = trace(rays, R, C, prims, MAX_DISTANCE_M)
+        z = hits.t * rays.dirs[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(np.isfinite(z) & (z > 0), 1.0 / z, 0.0).astype(np.float32)
+        return rays.to_image(inv)
 
     def _sensor_noise(self, index: int, cam: int) -> np.ndarray:
         """(H, W, 3) float32 uniform noise in [-NOISE_DN, NOISE_DN], fixed per frame and camera."""
