@@ -53,14 +53,14 @@ class DepthModel:
         maps_left, maps_right: full-size ``(map_x, map_y)`` float32 rectification maps.
         raw_to_rect: ``(x, y)`` (H, W) float32 rectified coordinates of every raw right pixel.
         z_factor: (H, W) float32 ``Z_raw / Z_rect`` of every raw right pixel's ray.
-        fB: focal length times baseline of the rectified pair, pixels x metres.
+        focal_baseline: ``f B``, focal length times baseline of the rectified pair, pixels x metres.
     """
 
     maps_left: tuple[F32, F32]
     maps_right: tuple[F32, F32]
     raw_to_rect: tuple[F32, F32]
     z_factor: F32
-    fB: float
+    focal_baseline: float
 
 
 def depth_model(
@@ -96,7 +96,7 @@ def depth_model(
             rect[:, 1].reshape(H, W).astype(np.float32),
         ),
         z_factor=rays[:, 2].reshape(H, W).astype(np.float32),
-        fB=float(-P2[0, 3]),
+        focal_baseline=float(-P2[0, 3]),
     )
 
 
@@ -165,9 +165,9 @@ def estimate_inverse_depth(
 
     See the module docstring for the method and its limits.
     """
-    left_rect = cv2.remap(left_raw, *model.maps_left, cv2.INTER_LINEAR)
-    right_rect = cv2.remap(right_raw, *model.maps_right, cv2.INTER_LINEAR)
+    left_rect = np.asarray(cv2.remap(left_raw, *model.maps_left, cv2.INTER_LINEAR), np.uint8)
+    right_rect = np.asarray(cv2.remap(right_raw, *model.maps_right, cv2.INTER_LINEAR), np.uint8)
     disp = fill_holes(right_disparity(left_rect, right_rect))
-    inv_rect = np.maximum(disp, 0.0) / np.float32(model.fB)
+    inv_rect = np.maximum(disp, 0.0) / np.float32(model.focal_baseline)
     on_raw = cv2.remap(inv_rect, *model.raw_to_rect, cv2.INTER_NEAREST)
     return np.asarray(on_raw / model.z_factor, dtype=np.float32)

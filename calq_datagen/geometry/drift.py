@@ -54,11 +54,11 @@ class DriftMotion:
     """The drifted right camera relative to the undrifted one: ``x_drift = dR x_right + tau``.
 
     Attributes:
-        dR: (3, 3) float64 rotation.
+        rotation: (3, 3) float64 ``dR``.
         tau: (3,) float64 translation, metres.
     """
 
-    dR: F64
+    rotation: F64
     tau: F64
 
 
@@ -72,7 +72,7 @@ def drift_motion(calib: StereoCalibration, d: NDArray[np.float64] | list[float])
     d = as_disturbance(d)
     dR = rotation_xyz(d[3], d[4], d[5])
     tau = (np.eye(3) - dR) @ np.asarray(calib.T_right_left, dtype=np.float64) + d[:3]
-    return DriftMotion(dR=dR, tau=tau)
+    return DriftMotion(rotation=dR, tau=tau)
 
 
 def _distort(x: F64, y: F64, D: F64, model: str) -> tuple[F64, F64]:
@@ -167,7 +167,7 @@ def drift_sources(
         (N, 2) float64 raw pixel coordinates in the undrifted right image; NaN where the point
         is behind the camera or where the depth lookup left the image.
     """
-    R = motion.dR
+    R = motion.rotation
     with np.errstate(invalid="ignore", divide="ignore"):
         vx, vy = rays[:, 0] / rays[:, 2], rays[:, 1] / rays[:, 2]
     # dR^T v, one coordinate at a time (faster than an (N, 3) matmul)
@@ -347,7 +347,7 @@ def _fields(
     s = LATTICE_STRIDE
     xy, shape = _lattice_points(grid_size, s)
     rays = rectified_rays(R_rect, P_grid, xy)
-    R, tau = motion.dR, motion.tau
+    R, tau = motion.rotation, motion.tau
     base = rays @ R  # dR^T v, (n, 3)
     shift = R.T @ tau
     srcs = []
