@@ -85,8 +85,13 @@ def _modules_after_importing(package: str) -> set[str]:
         f"top = importlib.import_module({package!r})\n"
         f"for m in pkgutil.walk_packages(top.__path__, {package + '.'!r}):\n"
         "    importlib.import_module(m.name)\n"
-        "print(json.dumps(sorted(sys.modules)))\n"
     )
+    return _modules_after(code)
+
+
+def _modules_after(code: str) -> set[str]:
+    """``sys.modules`` of a fresh interpreter after running ``code``."""
+    code += "import json, sys\nprint(json.dumps(sorted(sys.modules)))\n"
     env = {
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
@@ -221,3 +226,20 @@ def test_limit_check_finds_violations(tmp_path: Path) -> None:
 def test_limits() -> None:
     found = limit_violations(REPO_ROOT, LIMITED)
     assert not found, "\n".join(found)
+
+
+# What ``calq-datagen`` loads before it runs a verb: every verb module is imported to build the
+# command list, so a heavy library imported at module level there slows every command (scipy.stats
+# alone cost 0.6 s of each start-up before it was made lazy).
+CLI_START_FORBIDDEN = ["scipy.stats", "torch", "matplotlib", "sklearn", "calq_train"]
+
+
+@pytest.fixture(scope="module")
+def cli_modules() -> set[str]:
+    return _modules_after("from calq_datagen.cli import _register\n_register()\n")
+
+
+@pytest.mark.parametrize("forbidden", CLI_START_FORBIDDEN)
+def test_cli_start_up_loads_no(forbidden: str, cli_modules: set[str]) -> None:
+    loaded = sorted(m for m in cli_modules if _is_within(m, forbidden))
+    assert not loaded, f"calq-datagen start-up loads {loaded[:5]}"

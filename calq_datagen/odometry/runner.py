@@ -16,8 +16,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-from joblib import Parallel, delayed
-
 from calq_common.progress import Progress
 from calq_datagen.odometry.settings import OdometryError, OdometryRun, TrialResult
 from calq_datagen.odometry.store import (
@@ -117,6 +115,8 @@ def run_trials(
     if progress is not None:
         progress(len(done))
     if pending:
+        from joblib import Parallel, delayed  # not at CLI start-up (0.1 s)
+
         jobs = (delayed(run_in_process)(run, out, t, limit) for t in pending)
         parallel = Parallel(
             n_jobs=min(int(workers), len(pending)),

@@ -16,7 +16,6 @@ from dataclasses import asdict
 from typing import Any
 
 import numpy as np
-from scipy.stats import DegenerateDataWarning, bootstrap, rankdata, spearmanr
 
 from calq_common.errors import ConfigError
 from calq_datagen.geometry.disturbance import DOF_NAMES
@@ -32,6 +31,8 @@ BOOTSTRAP_MIN_N = 8  # below this, most resamples are degenerate: no interval
 def _rank_corr(*arrays: np.ndarray, axis: int = -1) -> np.ndarray:
     """Spearman's r of each array with the last one along ``axis`` (vectorised for the
     bootstrap); with three arrays, the difference r(a, c) - r(b, c). NaN where undefined."""
+    from scipy.stats import rankdata  # scipy.stats costs 0.6 s to import: not at CLI start-up
+
     ranks = [rankdata(a, axis=axis) for a in arrays]
     ranks = [r - r.mean(axis=axis, keepdims=True) for r in ranks]
     target = ranks[-1]
@@ -52,6 +53,8 @@ def bootstrap_interval(*arrays: np.ndarray, seed: int = 0) -> list[float] | None
     is undefined (a constant column) are left out. Seeded, so a summary is reproducible."""
     if len(arrays[0]) < BOOTSTRAP_MIN_N:
         return None
+    from scipy.stats import DegenerateDataWarning, bootstrap  # heavy: see _rank_corr
+
     with warnings.catch_warnings():
         # scipy's own interval is NaN when some resamples are degenerate; the percentiles
         # below leave those out instead
@@ -81,6 +84,8 @@ def spearman(x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
     n = int(keep.sum())
     if n < 3 or np.ptp(x[keep]) == 0 or np.ptp(y[keep]) == 0:
         return {"r": None, "p": None, "n": n, "ci95": None}
+    from scipy.stats import spearmanr  # heavy: see _rank_corr
+
     res = spearmanr(x[keep], y[keep])
     ci = bootstrap_interval(x[keep], y[keep])
     return {"r": float(res.statistic), "p": float(res.pvalue), "n": n, "ci95": ci}
