@@ -1,0 +1,180 @@
+"""Comparison experiments (not CI), decided before they are run and reported whatever they say.
+
+Each subcommand builds its datasets and runs with calq's own verbs, the same data and the same
+budget for every row, times the commands, and stores the table in ``bench/long_results.json``
+(``make bench`` copies it into BENCHMARKS.md, section 6).
+
+- ``python -m bench.experiments geometry``: issue 14's table. The synthetic default's frames
+  (``pipelines/synthetic.yaml``: 80 frames, 8 samples per frame, seed 0) made twice, in the
+  paper's re-rectification geometry and in the drift geometry, each with its own ``test``
+  split and the same ``drift`` split (the test frames rendered with the right camera truly
+  drifted, rectified with the stored calibration). On each, CalQNet (Siamese) and the
+  left-only network, trained with ``pipelines/train_small.yaml`` (8 epochs, 348x128 input,
+  seed 0); every model evaluated on its own geometry's ``test`` split and on the ``drift``
+  split. Decided in advance: the number that decides is the WODE sigma on the ``drift`` split
+  of the two Siamese models; the drift geometry becomes the shipped default if its sigma there
+  is not larger than the paper geometry's. Plus ``calq-datagen audit`` of both datasets.
+- ``python -m bench.experiments labels``: issue 15's run. CalQNet with the three labels
+  ``[wode, misalignment_px, depth_error]`` (one output each, threshold-normalised, weights 1)
+  on the drift-geometry dataset above, same budget: sigma per label on ``test`` and ``drift``,
+  and the three-way rule's accuracy at the default tolerances.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from bench.long import REPO, _load, _now, _run, _store, _tool
+
+EXP = "runs/experiments"
+GEOMETRIES = ("paper", "drift")
+ARCHS = ("calqnet", "left-only")
+LABELS = ("wode", "misalignment_px", "depth_error")
+
+
+def _write_yaml(path: Path, data: dict[str, Any]) -> str:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return str(path.relative_to(REPO))
+
+
+def _pipeline(geometry: str, samples_per_frame: int) -> str:
+    """The synthetic default with ``geometry``, the three labels and a drift split."""
+    data = yaml.safe_load((REPO / "pipelines" / "synthetic.yaml").read_text())
+    data["name"] = f"exp_{geometry}"
+    data["geometry"] = geometry
+    data["labels"] = list(LABELS)
+    data["samples_per_frame"] = samples_per_frame
+    data["drift_split"] = {"samples_per_frame": samples_per_frame}
+    return _write_yaml(REPO / EXP / f"pipeline_{geometry}.yaml", data)
+
+
+def _train_config(labels: tuple[str, ...], epochs: int | None) -> str:
+    data = yaml.safe_load((REPO / "pipelines" / "train_small.yaml").read_text())
+    data["labels"] = list(labels)
+    if epochs:
+        data["epochs"] = epochs
+    return _write_yaml(REPO / EXP / f"train_{len(labels)}labels.yaml", data)
+
+
+def _dataset(geometry: str, args: argparse.Namespace, log: list[dict[str, Any]]) -> str:
+    shards = f"data/shards/exp_{geometry}"
+    cmd = [_tool("calq-datagen"), "generate", _pipeline(geometry, args.samples_per_frame)]
+    _run([*cmd, "--out", shards, "--workers", str(args.workers), "--no-progress"], log)
+    return shards
+
+
+def _fit_eval(
+    shards: str, arch: str, config: str, name: str, log: list[dict[str, Any]]
+) -> dict[str, Any]:
+    run_dir = f"{EXP}/{name}"
+    fit = [_tool("calq-train"), "fit", "--shards", shards, "--config", config, "--arch", arch]
+    fit += ["--out", run_dir, "--no-progress"]
+    if (REPO / run_dir / "last.pt").exists():
+        fit.append("--resume")
+    _run(fit, log)
+    out = {}
+    for split in ("test", "drift"):
+        ev_dir = f"{run_dir}/eval_{split}"
+        ev = [_tool("calq-train"), "eval", "--checkpoint", f"{run_dir}/best.pt"]
+        _run([*ev, "--shards", shards, "--split", split, "--out", ev_dir], log)
+        out[split] = json.loads((REPO / ev_dir / "metrics.json").read_text())
+    return out
+
+
+def _audit(shards: str, log: list[dict[str, Any]]) -> dict[str, Any]:
+    path = REPO / EXP / f"audit_{Path(shards).name}.json"
+    cmd = [_tool("calq-datagen"), "audit", shards, "--split", "test", "--json"]
+    _run([*cmd, "--out-json", str(path)], log)
+    return json.loads(path.read_text())
+
+
+def _label_metrics(m: dict[str, Any], label: str) -> dict[str, Any]:
+    per = m.get("labels", {})
+    return per.get(label, m if label == "wode" else {})
+
+
+def _f(v: Any, spec: str = ".3f") -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def geometry_markdown(r: dict[str, Any]) -> list[str]:
+    lines = [f"### Training geometry: paper against drift (`geometry`, {r['date']})", ""]
+    lines += ["```", *[c["command"] for c in r["commands"]], "```", ""]
+    lines += [
+        "| training geometry | arch | sigma own test | sigma drift split | Spearman drift split |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for row in r["rows"]:
+        t, d = _label_metrics(row["test"], "wode"), _label_metrics(row["drift"], "wode")
+        lines.append(
+            f"| {row['geometry']} | {row['arch']} | {_f(t.get('sigma'))} | "
+            f"{_f(d.get('sigma'))} | {_f(d.get('spearman'))} |"
+        )
+    return [*lines, ""]
+
+
+def run_geometry(args: argparse.Namespace) -> dict[str, Any]:
+    log: list[dict[str, Any]] = []
+    config = _train_config(("wode",), args.epochs)
+    rows, audits = [], {}
+    for geometry in GEOMETRIES:
+        shards = _dataset(geometry, args, log)
+        audits[geometry] = _audit(shards, log)
+        for arch in ARCHS:
+            ev = _fit_eval(shards, arch, config, f"{geometry}-{arch}", log)
+            rows.append({"geometry": geometry, "arch": arch, **ev})
+    record = {"date": _now(), "commands": log, "rows": rows, "audit": audits}
+    record["table_markdown"] = geometry_markdown(record)
+    return record
+
+
+def labels_markdown(r: dict[str, Any]) -> list[str]:
+    lines = [f"### Three labels on the drift geometry (`labels`, {r['date']})", ""]
+    lines += ["```", *[c["command"] for c in r["commands"]], "```", ""]
+    lines += ["| label | sigma test | Spearman test | sigma drift | Spearman drift |"]
+    lines += ["|---|---:|---:|---:|---:|"]
+    for label in LABELS:
+        t = _label_metrics(r["eval"]["test"], label)
+        d = _label_metrics(r["eval"]["drift"], label)
+        lines.append(
+            f"| {label} | {_f(t.get('sigma'), '.4g')} | {_f(t.get('spearman'))} | "
+            f"{_f(d.get('sigma'), '.4g')} | {_f(d.get('spearman'))} |"
+        )
+    for split in ("test", "drift"):
+        rule = r["eval"][split].get("tolerance_rule")
+        if rule:
+            lines += ["", f"Tolerance rule on `{split}`: `{json.dumps(rule, sort_keys=True)}`"]
+    return [*lines, ""]
+
+
+def run_labels(args: argparse.Namespace) -> dict[str, Any]:
+    log: list[dict[str, Any]] = []
+    shards = _dataset("drift", args, log)
+    config = _train_config(LABELS, args.epochs)
+    ev = _fit_eval(shards, "calqnet", config, "drift-calqnet-3labels", log)
+    record = {"date": _now(), "commands": log, "eval": ev}
+    record["table_markdown"] = labels_markdown(record)
+    return record
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.experiments", description=__doc__)
+    ap.add_argument("experiment", choices=("geometry", "labels"))
+    ap.add_argument("--samples-per-frame", type=int, default=8)
+    ap.add_argument("--epochs", type=int, default=None, help="override train_small's 8")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    run = {"geometry": run_geometry, "labels": run_labels}[args.experiment]
+    _store(f"experiment_{args.experiment}", run(args))
+    print("\n".join(_load()["markdown"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
