@@ -248,6 +248,8 @@ class RectifyPlan:
         maps_left, maps_right: ``(map1, map2)`` for :func:`cv2.remap` (fast: fixed-point maps of
             the remap grid; reference: full-size float32 maps).
         prefilter: box size applied to the raw images before the remap (fast path; 1: none).
+        crop_given: True when the crop was given to :func:`plan_rectification` (a drift
+            dataset's fixed crop) instead of computed from the masks.
     """
 
     calib: StereoCalibration
@@ -259,6 +261,7 @@ class RectifyPlan:
     maps_left: RemapMaps
     maps_right: RemapMaps
     prefilter: int = 1
+    crop_given: bool = False
 
     def matches(self, calib: StereoCalibration, spec: RectificationSpec) -> bool:
         """Whether this plan is the one :func:`plan_rectification` would build for the args."""
@@ -266,6 +269,7 @@ class RectifyPlan:
             self.spec.method == spec.method
             and self.output_size == spec.size_for(calib)
             and self.rectification.alpha == spec.alpha
+            and not self.crop_given
             and (self.calib is calib or self.calib == calib)
         )
 
@@ -283,41 +287,89 @@ class RectifyPlan:
             prefiltered[key] = hit
         return hit[1]
 
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        """``(width, height)`` of the remap grid: the raw size (reference), else the output
+        size times :attr:`supersample`."""
+        if self.spec.method == "reference":
+            return self.calib.image_size
+        k = self.supersample
+        return self.output_size[0] * k, self.output_size[1] * k
+
+    @property
+    def map_shift(self) -> float:
+        """Half a pixel for an even prefilter box (see :func:`prefilter`), else 0."""
+        return 0.5 if self.prefilter % 2 == 0 else 0.0
+
+    def grid_projection(self, side: str) -> Matrix:
+        """(3, 3) projection of ``side``'s rectified camera onto the remap grid: ``P[:, :3]``
+        (reference), else with the crop and the scale folded in (:func:`_fold_projection`)."""
+        P_rect = self.rectification.side(side)[1]
+        if self.spec.method == "reference":
+            full: Matrix = P_rect[:, :3]
+            return full
+        return _fold_projection(P_rect, self.crop, self.grid_size)
+
+    def rectify_side(
+        self,
+        img: Image,
+        side: str,
+        prefiltered: PrefilterCache | None = None,
+        maps: RemapMaps | None = None,
+    ) -> Image:
+        """One raw image prefiltered, remapped (with ``side``'s maps, or ``maps`` of the same
+        grid, to which the caller has added :attr:`map_shift`), cropped or area-averaged to
+        the output size: what :meth:`apply` does to each image."""
+        own = self.maps_left if side == "left" else self.maps_right
+        rect = _remap(self._source(img, side, prefiltered), own if maps is None else maps)
+        if self.spec.method == "reference":
+            return crop_and_resize(rect, self.crop, self.output_size)
+        if self.supersample > 1:
+            small = cv2.resize(rect, self.output_size, interpolation=cv2.INTER_AREA)
+            return _keep_channels(np.asarray(small), img)
+        return rect
+
+    def check_pair(self, left: Image, right: Image) -> None:
+        """Raise :class:`ImageError` unless both images are uint8 of the calibration's size."""
+        _check_size(left, self.calib, "left")
+        _check_size(right, self.calib, "right")
+
     def apply(
         self, left: Image, right: Image, prefiltered: PrefilterCache | None = None
     ) -> RectifiedPair:
         """Rectify, crop and resize one raw pair (see :func:`rectify_pair`)."""
-        _check_size(left, self.calib, "left")
-        _check_size(right, self.calib, "right")
-        out = []
-        sides = (("left", left, self.maps_left), ("right", right, self.maps_right))
-        for side, img, maps in sides:
-            rect = _remap(self._source(img, side, prefiltered), maps)
-            if self.spec.method == "reference":
-                rect = crop_and_resize(rect, self.crop, self.output_size)
-            elif self.supersample > 1:
-                small = cv2.resize(rect, self.output_size, interpolation=cv2.INTER_AREA)
-                rect = _keep_channels(np.asarray(small), img)
-            out.append(rect)
-        return RectifiedPair(left=out[0], right=out[1], crop=self.crop)
+        self.check_pair(left, right)
+        return RectifiedPair(
+            left=self.rectify_side(left, "left", prefiltered),
+            right=self.rectify_side(right, "right", prefiltered),
+            crop=self.crop,
+        )
 
 
-def _reference_plan(calib: StereoCalibration, spec: RectificationSpec) -> RectifyPlan:
+def _reference_plan(
+    calib: StereoCalibration, spec: RectificationSpec, given: Crop | None
+) -> RectifyPlan:
     """Full-size float maps, the masks from them, the crop; resize after the remap."""
     rect = stereo_rectify(calib, spec.alpha)
     maps_left, maps_right = rectification_maps(calib, rect)
-    masks = [validity_mask(*m, calib.image_size) for m in (maps_left, maps_right)]
-    W, H = calib.image_size
-    crop = largest_valid_rectangle(masks, aspect=W / H)
+    crop = given
+    if crop is None:
+        masks = [validity_mask(*m, calib.image_size) for m in (maps_left, maps_right)]
+        W, H = calib.image_size
+        crop = largest_valid_rectangle(masks, aspect=W / H)
     out_size = spec.size_for(calib)
-    return RectifyPlan(calib, spec, rect, crop, out_size, 1, maps_left, maps_right)
+    return RectifyPlan(
+        calib, spec, rect, crop, out_size, 1, maps_left, maps_right, crop_given=given is not None
+    )
 
 
-def _fast_plan(calib: StereoCalibration, spec: RectificationSpec) -> RectifyPlan:
+def _fast_plan(
+    calib: StereoCalibration, spec: RectificationSpec, given: Crop | None
+) -> RectifyPlan:
     """Lattice masks and crop; fixed-point maps straight onto the remap grid."""
     rect = stereo_rectify(calib, spec.alpha)
     out_size = spec.size_for(calib)
-    crop = fast_crop(calib, rect)
+    crop = fast_crop(calib, rect) if given is None else given
     box = prefilter_size(crop, out_size)
     k = 1 if box > 1 else supersample_factor(crop, out_size)
     grid = (out_size[0] * k, out_size[1] * k)
@@ -332,21 +384,26 @@ def _fast_plan(calib: StereoCalibration, spec: RectificationSpec) -> RectifyPlan
             my += shift
         m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         maps.append((np.asarray(m1), np.asarray(m2)))
-    return RectifyPlan(calib, spec, rect, crop, out_size, k, maps[0], maps[1], box)
+    return RectifyPlan(
+        calib, spec, rect, crop, out_size, k, maps[0], maps[1], box, given is not None
+    )
 
 
 def plan_rectification(
-    calib: StereoCalibration, spec: RectificationSpec = DEFAULT_SPEC
+    calib: StereoCalibration, spec: RectificationSpec = DEFAULT_SPEC, crop: Crop | None = None
 ) -> RectifyPlan:
     """The maps and the crop of :func:`rectify_pair` for one calibration.
 
     Args:
         calib: the calibration to rectify with.
         spec: output size, alpha and method, default :data:`DEFAULT_SPEC`.
+        crop: a crop ``(x, y, w, h)`` in the full-size rectified image to use instead of the
+            computed common valid rectangle (a drift dataset's fixed crop); such a plan never
+            :meth:`~RectifyPlan.matches` a spec, so :func:`rectify_pair` does not take it.
     """
     if spec.method == "reference":
-        return _reference_plan(calib, spec)
-    return _fast_plan(calib, spec)
+        return _reference_plan(calib, spec, crop)
+    return _fast_plan(calib, spec, crop)
 
 
 def rectify_pair(

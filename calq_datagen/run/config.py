@@ -77,6 +77,8 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
 PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _VAR = re.compile(r"\$\{([^}]*)\}")
 _OPTIONAL_SOURCE_KEYS = ("bags", "left_topic", "right_topic", "every", "units")
+GEOMETRIES = ("paper", "drift")
+_OPTIONAL_KEYS = {"geometry": "paper", "drift_split": None}  # left out of the JSON when default
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,13 @@ class SplitConfig:
 
 
 @dataclass(frozen=True)
+class DriftSplitConfig:
+    """The ``drift`` split: each test frame with its right camera truly drifted (synthetic)."""
+
+    samples_per_frame: int
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """A resolved pipeline; see the module docstring for the meaning of each field."""
 
@@ -143,6 +152,8 @@ class PipelineConfig:
     labels: tuple[str, ...] = ("wode",)
     method: str = "fast"
     max_frames: int | None = None
+    geometry: str = "paper"
+    drift_split: DriftSplitConfig | None = None
 
     @property
     def d_thr_vector(self) -> tuple[float, ...]:
@@ -163,6 +174,9 @@ class PipelineConfig:
         for key in _OPTIONAL_SOURCE_KEYS:
             if d["source"][key] is None:
                 del d["source"][key]
+        for key, default in _OPTIONAL_KEYS.items():
+            if d[key] == default:
+                del d[key]
         return d
 
     def to_json(self) -> str:
@@ -377,9 +391,17 @@ def from_dict(
     if labels not in LABEL_SETS:
         raise c.fail("labels", "[wode] or [wode, e_epi]", list(labels))
     max_frames = data.get("max_frames")
+    source = _source(c, data["source"], data_root)
+    drift_split = data.get("drift_split")
+    if drift_split is not None:
+        c.keys(drift_split, ("samples_per_frame",), ("samples_per_frame",), "drift_split.")
+        n = c.integer("drift_split.samples_per_frame", drift_split["samples_per_frame"], 0)
+        drift_split = DriftSplitConfig(n)
+        if source.kind != "synthetic":
+            raise c.fail("drift_split", "a synthetic source (it renders drifted rigs)", source.kind)
     return PipelineConfig(
         name=c.string("name", data["name"]),
-        source=_source(c, data["source"], data_root),
+        source=source,
         d_thr=_d_thr(c, data["d_thr"]),
         range_factor=c.number("range_factor", data.get("range_factor", 1.5), positive=True),
         samples_per_frame=c.integer("samples_per_frame", data["samples_per_frame"], 1),
@@ -395,6 +417,8 @@ def from_dict(
         labels=labels,
         method=c.choice("method", data.get("method", "fast"), METHODS),
         max_frames=None if max_frames is None else c.integer("max_frames", max_frames, 1),
+        geometry=c.choice("geometry", data.get("geometry", "paper"), GEOMETRIES),
+        drift_split=drift_split,
     )
 
 

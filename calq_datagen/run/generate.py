@@ -44,6 +44,7 @@ from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.backends import BACKENDS, execute
 from calq_datagen.run.config import PipelineConfig
+from calq_datagen.run.drift import DriftSettings
 from calq_datagen.run.frames import open_frames, probe_channels
 from calq_datagen.run.output import (
     ShardResult,
@@ -205,6 +206,12 @@ def _run_spec(
         image_shape=(int(hgt), int(w), channels),
         attrs=attrs,
         skip_bad=skip_bad,
+        drift=DriftSettings(
+            geometry=config.geometry,
+            depth="exact" if config.source.kind == "synthetic" else "sgbm",
+            source_kind=config.source.kind,
+            source_seed=config.source.seed or 0,
+        ),
     )
 
 
@@ -300,8 +307,9 @@ def run_prepared(run: PreparedRun, *, progress: Progress | None = None) -> Gener
 
 def _manifest(run: PreparedRun, shards: Sequence[ShardResult]) -> dict[str, Any]:
     """The manifest of a finished run: config, hash, every shard, totals, what was left out."""
-    totals = {s: sum(r.count for r in shards if r.split == s) for s in SPLITS}
-    totals["all"] = sum(totals[s] for s in SPLITS)
+    splits = [s for s in SPLITS if s != "drift" or run.config.drift_split is not None]
+    totals = {s: sum(r.count for r in shards if r.split == s) for s in splits}
+    totals["all"] = sum(totals[s] for s in splits)
     skipped = sorted({f for r in shards for f in r.skipped_frames})
     return {
         "schema_version": SCHEMA_VERSION,
@@ -310,7 +318,7 @@ def _manifest(run: PreparedRun, shards: Sequence[ShardResult]) -> dict[str, Any]
         "config_hash": run.config.config_hash(),
         "image_shape": list(run.spec.image_shape),
         "delta_thr": run.delta_thr,
-        "frames": {s: len(run.plan.frames[s]) for s in SPLITS},
+        "frames": {s: len(run.plan.frames[s]) for s in splits},
         "shards": [r.entry() for r in shards],
         "totals": totals,
         "skipped_frames": skipped,

@@ -88,7 +88,9 @@ def plan_jobs(
     totals: dict[str, int] = {}
     offset = 0
     for split in SPLITS:
-        frames = tuple(frames_by_split.get(split, ()))
+        if split not in frames_by_split:
+            continue
+        frames = tuple(frames_by_split[split])
         K = samples_per_frame.get(split, 0)
         n = len(frames) * K
         totals[split] = n
@@ -123,7 +125,7 @@ def split_frames_for(config: PipelineConfig, frames: Sequence[Any]) -> dict[str,
     else:
         parts = split_frames(list(frames), ratio=sp.ratio, seed=sp.seed)
     train, test = list(parts["train"]), list(parts["test"])
-    return {"train": train, "test": test, "seen": train}
+    return {"train": train, "test": test, "seen": train, "drift": test}
 
 
 def samples_per_frame_of(config: PipelineConfig) -> dict[str, int]:
@@ -133,4 +135,5 @@ def samples_per_frame_of(config: PipelineConfig) -> dict[str, int]:
         "train": config.samples_per_frame,
         "test": config.samples_per_frame,
         "seen": config.seen_samples_per_frame,
+        "drift": 0 if config.drift_split is None else config.drift_split.samples_per_frame,
     }

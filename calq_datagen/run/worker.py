@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import resource
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -14,9 +14,11 @@ import cv2
 import numpy as np
 
 from calq_common.errors import ImageError
+from calq_datagen.geometry.drift_sample import DriftSample
 from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import Sample, make_sample
+from calq_datagen.run.drift import DriftSettings, make_drift_samples, uses_drift
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob, disturbance_for
 from calq_datagen.shards import SampleRecord, ShardLayout, ShardWriter
@@ -38,6 +40,7 @@ class RunSpec:
     image_shape: tuple[int, int, int]
     attrs: dict[str, Any]
     skip_bad: bool
+    drift: DriftSettings = field(default_factory=DriftSettings)
 
 
 def _reset_peak_rss() -> bool:
@@ -76,7 +79,7 @@ def _make(
     )
 
 
-def _record(frame: Any, k: int, s: Sample, with_e_epi: bool) -> SampleRecord:
+def _record(frame: Any, k: int, s: Sample | DriftSample, with_e_epi: bool) -> SampleRecord:
     """What the shard stores of sample ``k`` (with its epipolar error when asked)."""
     extra: dict[str, float | int] = {}
     if with_e_epi:
@@ -97,9 +100,22 @@ def _record(frame: Any, k: int, s: Sample, with_e_epi: bool) -> SampleRecord:
     )
 
 
-def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> bool:
+def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split: str) -> bool:
     """Write the samples of one frame; False when its images are bad and ``spec.skip_bad``."""
     frame, (k0, *rest) = group.frame, group.sample_indices
+    if uses_drift(spec.drift, split):
+        try:
+            left, right = frame.load()
+            samples = make_drift_samples(frame, left, right, group.sample_indices, spec, split)
+            first_drift = next(samples)  # checks the image sizes
+        except ImageError:
+            if not spec.skip_bad:
+                raise
+            return False
+        writer.append(_record(frame, k0, first_drift, spec.with_e_epi))
+        for k, s in zip(rest, samples, strict=True):
+            writer.append(_record(frame, k, s, spec.with_e_epi))
+        return True
     try:
         left, right = frame.load()
         cache: dict = {}  # this frame's prefiltered raw images, shared by its samples
@@ -140,7 +156,11 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
         fsync=False,  # resume re-verifies each kept shard's sha256 instead (see ShardWriter)
     )
     with writer:
-        skipped = [str(g.frame.frame_id) for g in job.groups if not _write_group(writer, g, spec)]
+        skipped = [
+            str(g.frame.frame_id)
+            for g in job.groups
+            if not _write_group(writer, g, spec, job.split)
+        ]
     result = ShardResult(
         path=job.path,
         split=job.split,

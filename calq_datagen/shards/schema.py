@@ -7,7 +7,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
-SPLITS = ("train", "test", "seen")
+SPLITS = ("train", "test", "seen", "drift")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LIBVER = ("v110", "v110")
 

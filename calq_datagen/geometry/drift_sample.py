@@ -1,0 +1,231 @@
+"""One drift-geometry sample (method section 9): the stored rectification, one fixed crop, the
+right image that the drifted right camera would take. Pure computation; the caller reads the
+raw pair and its depth and writes the shard.
+
+A :class:`DriftPlan` is built once per dataset (:func:`plan_drift`) from the stored calibration
+``C``, the :class:`~calq_datagen.geometry.rectify.RectificationSpec` and the sampled range:
+
+- the fixed crop (:func:`~calq_datagen.geometry.drift.fixed_drift_crop`) valid for every drift
+  of the box ``[-f d_thr, f d_thr]^6`` and every depth from the sky down to the nearest depth
+  ``Z_min = f B / (NEAREST_DISPARITY * W)`` (``f B = -P2[0, 3]`` of ``C``'s rectification,
+  ``W`` the raw width): a disparity of 128 px at KITTI's 1392 px, 4.1 m on the KITTI 02/03 rig
+  at any image scale. Nearer surfaces are treated as at ``Z_min`` (the parallax is clipped
+  there, :func:`~calq_datagen.geometry.drift.drift_grid_maps`), so the crop never shows an
+  invalid pixel; the road at the bottom row of a KITTI frame is about 6 m away, and a nearer
+  bound would shrink the crop of every sample for the few that see nearer surfaces;
+- the stored :class:`~calq_datagen.geometry.rectify.RectifyPlan` with that crop: its left maps,
+  prefilter and supersampling make the left image, exactly the undisturbed rectification;
+- the right camera's projection onto the same remap grid, for the drift maps.
+
+A sample's right image is the raw right image remapped with
+:func:`~calq_datagen.geometry.drift.drift_grid_maps` onto the plan's remap grid (the same
+prefilter, half-pixel shift and area averaging as the plan's own right image), so both images
+are processed alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.crop import Crop
+from calq_datagen.geometry.disturbance import apply_disturbance, as_disturbance, d_thr_vector
+from calq_datagen.geometry.drift import (
+    DriftRange,
+    drift_grid_maps,
+    drift_motion,
+    fixed_drift_crop,
+)
+from calq_datagen.geometry.harm import (
+    DEFAULT_DISPARITIES_PX,
+    HarmLabels,
+    RectifiedRig,
+    harm_labels,
+)
+from calq_datagen.geometry.rectify import (
+    Image,
+    PrefilterCache,
+    RectificationSpec,
+    RectifyPlan,
+    plan_rectification,
+)
+from calq_datagen.geometry.transforms import Rectification, stereo_rectify
+from calq_datagen.geometry.wode import WodeLabel, wode_label
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+NEAREST_DISPARITY = 128.0 / 1392.0
+"""Disparity of the nearest depth a drift dataset accounts for, as a fraction of the raw width."""
+
+
+@dataclass(frozen=True, eq=False)
+class DriftPlan:
+    """What every drift sample of one dataset shares (build with :func:`plan_drift`).
+
+    Attributes:
+        plan: the stored calibration's :class:`RectifyPlan` with the fixed crop.
+        drifts: the sampled range and the nearest inverse depth (1/metres).
+        P_grid_right: (3, 3) the stored right camera's projection onto the remap grid.
+    """
+
+    plan: RectifyPlan
+    drifts: DriftRange
+    P_grid_right: F64
+
+    @property
+    def calib(self) -> StereoCalibration:
+        return self.plan.calib
+
+    @property
+    def crop(self) -> Crop:
+        return self.plan.crop
+
+    @property
+    def rectification(self) -> Rectification:
+        return self.plan.rectification
+
+
+def plan_drift(
+    calib: StereoCalibration,
+    spec: RectificationSpec,
+    d_thr: float | F64,
+    range_factor: float,
+    nearest_disparity: float = NEAREST_DISPARITY,
+) -> DriftPlan:
+    """The :class:`DriftPlan` of a dataset rectified with the stored ``calib``.
+
+    Args:
+        calib: the stored (undrifted) calibration.
+        spec: output size, alpha and method.
+        d_thr: scalar or (6,) thresholds; drifts lie in ``[-range_factor d_thr, ...]``.
+        nearest_disparity: the nearest depth as a disparity, a fraction of the raw width.
+    """
+    rect = stereo_rectify(calib, spec.alpha)
+    drifts = DriftRange(
+        d_thr=d_thr_vector(d_thr),
+        range_factor=float(range_factor),
+        max_inverse_depth=nearest_disparity * calib.image_size[0] / float(-rect.P2[0, 3]),
+    )
+    crop = fixed_drift_crop(calib, rect.R1, rect.P1, rect.R2, rect.P2, drifts)
+    plan = plan_rectification(calib, spec, crop=crop)
+    return DriftPlan(plan=plan, drifts=drifts, P_grid_right=plan.grid_projection("right"))
+
+
+@dataclass(frozen=True, eq=False)
+class DriftSample:
+    """A drift-geometry (or drift-split) sample.
+
+    Attributes:
+        left, right: (h, w[, C]) uint8 at the output size.
+        crop: ``(x, y, w, h)`` in the full-size rectified image (the dataset's fixed crop, or
+            the stored calibration's own crop for a paper dataset's drift split).
+        disturbance: (6,) float64 the physical drift ``d``, metres and radians.
+        label: :func:`~calq_datagen.geometry.wode.wode_label` of ``(C, d)``.
+        harm: harm labels of the drift rig (``S = C``, ``T = C + d``) over ``crop``.
+        rectification: ``C``'s stored rectification (``R1, R2, P1, P2``), the one used.
+    """
+
+    left: Image
+    right: Image
+    crop: Crop
+    disturbance: F64
+    label: WodeLabel
+    harm: HarmLabels
+    rectification: Rectification
+
+
+def drift_right_maps(dplan: DriftPlan, d: F64, inv_depth: F32) -> tuple[F32, F32]:
+    """Remap-grid maps (half-pixel shift included) of the drifted right camera, float32."""
+    motion = drift_motion(dplan.calib, d)
+    plan = dplan.plan
+    mx, my = drift_grid_maps(
+        dplan.calib,
+        plan.rectification.R2,
+        dplan.P_grid_right,
+        plan.grid_size,
+        motion,
+        inv_depth,
+        dplan.drifts.max_inverse_depth,
+    )
+    shift = np.float32(plan.map_shift)
+    if shift:
+        mx = mx + shift
+        my = my + shift
+    return mx, my
+
+
+def label_drift(
+    calib: StereoCalibration,
+    rect: Rectification,
+    crop: Crop,
+    d: F64,
+    d_thr: float | F64,
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
+) -> tuple[WodeLabel, HarmLabels]:
+    """WODE of ``(C, d)`` and the harm labels of the drift rig (method section 10): images
+    rectified with ``rect`` (``C``'s), formed with ``C + d``'s extrinsics, over ``crop``."""
+    true = apply_disturbance(calib, d)
+    rig = RectifiedRig(
+        R1=rect.R1,
+        R2=rect.R2,
+        P1=rect.P1,
+        P2=rect.P2,
+        R_true=np.asarray(true.R_right_left, dtype=np.float64),
+        T_true=np.asarray(true.T_right_left, dtype=np.float64),
+    )
+    return wode_label(calib, d, d_thr), harm_labels(rig, crop, disparities_px)
+
+
+def make_drift_sample(
+    dplan: DriftPlan,
+    left: Image,
+    right: Image,
+    d: F64,
+    inv_depth: F32,
+    d_thr: float | F64,
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
+    prefiltered: PrefilterCache | None = None,
+) -> DriftSample:
+    """One drift sample from a raw pair of the undrifted rig and its right camera's depth.
+
+    Args:
+        dplan: the dataset's :class:`DriftPlan`.
+        left, right: raw images of ``dplan.calib.image_size``, (H, W[, C]) uint8.
+        d: (6,) the physical drift of the right camera, metres and radians.
+        inv_depth: (H, W) float32 ``1 / Z`` of the raw right pixels, 1/metres (0: sky).
+        d_thr: WODE threshold, scalar or (6,).
+        disparities_px: the harm labels' disparity set.
+        prefiltered: a per-frame cache of the plan's prefiltered raw images.
+    """
+    d = as_disturbance(d)
+    plan = dplan.plan
+    plan.check_pair(left, right)
+    left_out = plan.rectify_side(left, "left", prefiltered)
+    maps = drift_right_maps(dplan, d, inv_depth)
+    right_out = plan.rectify_side(right, "right", prefiltered, maps=maps)
+    wode, harm = label_drift(dplan.calib, plan.rectification, plan.crop, d, d_thr, disparities_px)
+    d.setflags(write=False)
+    return DriftSample(left_out, right_out, plan.crop, d, wode, harm, plan.rectification)
+
+
+def make_drifted_render_sample(
+    plan: RectifyPlan,
+    left: Image,
+    right_drifted: Image,
+    d: F64,
+    d_thr: float | F64,
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
+    prefiltered: PrefilterCache | None = None,
+) -> DriftSample:
+    """A ``drift``-split sample: a raw pair whose right camera truly drifted by ``d``,
+    rectified with the stored calibration's ``plan`` (the fixed crop of a drift dataset, or
+    the stored calibration's own crop of a paper dataset), labelled like a drift sample."""
+    d = as_disturbance(d)
+    pair = plan.apply(left, right_drifted, prefiltered)
+    wode, harm = label_drift(plan.calib, plan.rectification, plan.crop, d, d_thr, disparities_px)
+    d.setflags(write=False)
+    return DriftSample(pair.left, pair.right, plan.crop, d, wode, harm, plan.rectification)

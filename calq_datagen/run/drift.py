@@ -1,0 +1,213 @@
+"""Drift-geometry samples and the ``drift`` split in a worker process (method section 9).
+
+:func:`make_drift_samples` makes the samples of one frame:
+
+- ``geometry: drift`` (``train``, ``test``, ``seen``): the raw pair of the undrifted rig, the
+  right camera moved by each sample's drift ``d`` with the depth of the raw right camera
+  (:mod:`calq_datagen.geometry.drift_sample`);
+- the ``drift`` split (synthetic source only): the test frames rendered with the right camera
+  truly drifted by ``d`` and rectified with the stored calibration (the fixed crop in a drift
+  dataset, the stored calibration's own crop in a paper dataset).
+
+Depth sources (:class:`DriftSettings`): ``exact``, the synthetic renderer's inverse-depth PNG of
+the right camera (``depth_03/data/<stem>.png`` beside ``image_03``; rendered here when absent);
+``folder``, the same encoding in a user folder (``<stem>.png`` of the right image); ``sgbm``,
+estimated from the undisturbed pair (:func:`~calq_datagen.geometry.depth.
+estimate_inverse_depth`, a depth model of the stored calibration rectified with alpha 1). PNG
+encoding: 16-bit, value ``round(16384 / Z[m])``, 0 for the sky or unknown.
+
+The dataset's :class:`~calq_datagen.geometry.drift_sample.DriftPlan`, the depth model and the
+renderer are cached per process (they depend only on the calibration and the recipe).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calq_common.errors import ConfigError, ImageError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.depth import DepthModel, depth_model, estimate_inverse_depth
+from calq_datagen.geometry.drift_sample import (
+    DriftPlan,
+    DriftSample,
+    make_drift_sample,
+    make_drifted_render_sample,
+    plan_drift,
+)
+from calq_datagen.geometry.harm import DEFAULT_DISPARITIES_PX
+from calq_datagen.geometry.maps import rectification_maps
+from calq_datagen.geometry.rectify import RectificationSpec, RectifyPlan, plan_rectification
+from calq_datagen.geometry.transforms import stereo_rectify
+from calq_datagen.run.plan import disturbance_for
+
+if TYPE_CHECKING:
+    from calq_datagen.run.worker import RunSpec
+    from calq_datagen.synthetic.render import StereoRenderer
+
+F32 = NDArray[np.float32]
+
+DEPTH_SOURCES = ("exact", "sgbm", "folder")
+DEPTH_SCALE = 16384.0
+"""Inverse-depth PNG encoding: value = round(DEPTH_SCALE / Z[m])."""
+
+
+@dataclass(frozen=True)
+class DriftSettings:
+    """What drift samples need beyond the paper recipe.
+
+    Attributes:
+        geometry: ``"paper"`` or ``"drift"``.
+        depth: ``"exact"`` | ``"sgbm"`` | ``"folder"`` (drift geometry).
+        depth_folder: the folder of a ``"folder"`` depth.
+        disparities_px: the harm labels' disparity set, full-size rectified pixels.
+        source_kind: the pipeline's source kind (the drift split needs ``"synthetic"``).
+        source_seed: the synthetic street's seed.
+    """
+
+    geometry: str = "paper"
+    depth: str = "exact"
+    depth_folder: str | None = None
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
+    source_kind: str = "synthetic"
+    source_seed: int = 0
+
+
+def uses_drift(settings: DriftSettings, split: str) -> bool:
+    """Whether the samples of ``split`` are made here rather than by ``make_sample``."""
+    return settings.geometry == "drift" or split == "drift"
+
+
+def _spec(spec: RunSpec) -> RectificationSpec:
+    return RectificationSpec(spec.output_size, spec.alpha, spec.method)
+
+
+@lru_cache(maxsize=2)
+def cached_drift_plan(
+    calib: StereoCalibration, spec: RectificationSpec, d_thr: tuple[float, ...], factor: float
+) -> DriftPlan:
+    """The dataset's :class:`DriftPlan`, built once per process."""
+    return plan_drift(calib, spec, np.asarray(d_thr, dtype=np.float64), factor)
+
+
+@lru_cache(maxsize=2)
+def _paper_plan(calib: StereoCalibration, spec: RectificationSpec) -> RectifyPlan:
+    return plan_rectification(calib, spec)
+
+
+@lru_cache(maxsize=2)
+def _depth_model(calib: StereoCalibration) -> DepthModel:
+    rect = stereo_rectify(calib, 1.0)  # alpha 1: every raw pixel is covered
+    maps_left, maps_right = rectification_maps(calib, rect)
+    return depth_model(calib, rect.R2, rect.P2, maps_left, maps_right)  # type: ignore[arg-type]
+
+
+@lru_cache(maxsize=2)
+def _renderer(calib: StereoCalibration, seed: int) -> StereoRenderer:
+    from calq_datagen.synthetic.render import StereoRenderer
+
+    return StereoRenderer(calib, seed)
+
+
+def read_inverse_depth(path: Path, image_size: tuple[int, int]) -> F32:
+    """(H, W) float32 ``1 / Z`` from an inverse-depth PNG (module docstring), 1/metres."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    W, H = image_size
+    if raw is None or raw.dtype != np.uint16 or raw.shape != (H, W):
+        got = "unreadable" if raw is None else f"{raw.dtype} {raw.shape[::-1]}"
+        raise ImageError(f"{path}: expected a {W}x{H} 16-bit inverse-depth PNG, got {got}")
+    return np.asarray(raw, dtype=np.float32) / np.float32(DEPTH_SCALE)
+
+
+def quantized_inverse_depth(inv_depth: F32) -> F32:
+    """``inv_depth`` through the PNG encoding, so rendered and stored depths agree exactly."""
+    q = np.clip(np.rint(inv_depth * DEPTH_SCALE), 0, 65535)
+    return np.asarray(q / DEPTH_SCALE, dtype=np.float32)
+
+
+def synthetic_index(frame: Any) -> int:
+    """The rendered frame index of a synthetic frame (its image stem)."""
+    return int(Path(frame.right_path).stem)
+
+
+def exact_depth_path(frame: Any) -> Path:
+    """``depth_03/data/<stem>.png`` beside the right image's ``image_03/data``."""
+    right = Path(frame.right_path)
+    return right.parent.parent.parent / "depth_03" / "data" / f"{right.stem}.png"
+
+
+def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettings) -> F32:
+    """The raw right camera's inverse depth of ``frame`` from the configured source."""
+    calib = frame.calibration
+    if settings.depth == "sgbm":
+        return estimate_inverse_depth(left, right, _depth_model(calib))
+    if settings.depth == "folder":
+        folder = Path(str(settings.depth_folder))
+        return read_inverse_depth(folder / f"{Path(frame.right_path).stem}.png", calib.image_size)
+    path = exact_depth_path(frame)
+    if path.is_file():
+        return read_inverse_depth(path, calib.image_size)
+    if settings.source_kind != "synthetic":
+        raise ConfigError(f"depth: exact depth needs {path} (or depth: sgbm | folder)")
+    inv = _renderer(calib, settings.source_seed).inverse_depth(synthetic_index(frame), "right")
+    return quantized_inverse_depth(inv)
+
+
+def _drifted_right(frame: Any, d: np.ndarray, settings: DriftSettings) -> Any:
+    renderer = _renderer(frame.calibration, settings.source_seed)
+    return renderer.drifted(d).render(synthetic_index(frame), "right")
+
+
+def make_drift_samples(
+    frame: Any,
+    left: Any,
+    right: Any,
+    sample_indices: tuple[int, ...],
+    spec: RunSpec,
+    split: str,
+) -> Iterator[DriftSample]:
+    """The samples ``sample_indices`` (global) of one frame, in order (module docstring).
+
+    Args:
+        frame: a :class:`~calq_datagen.sources.Frame` (its calibration is the stored one).
+        left, right: its raw images.
+        sample_indices: global sample indices; sample ``k`` drifts by
+            :func:`~calq_datagen.run.plan.disturbance_for` of ``k``.
+        spec: the run's recipe (its ``drift`` settings among them).
+        split: the shard's split (``"drift"``: truly drifted renders).
+
+    Raises:
+        ConfigError: for the drift split of a non-synthetic source.
+        ImageError: for a bad image or depth file.
+    """
+    settings = spec.drift
+    calib = frame.calibration
+    rspec = _spec(spec)
+    d_thr = np.asarray(spec.d_thr, dtype=np.float64)
+    cache: dict = {}
+    if split == "drift" and settings.source_kind != "synthetic":
+        raise ConfigError(f"drift_split: expected a synthetic source, got {settings.source_kind}")
+    if split != "drift" or settings.geometry == "drift":
+        dplan = cached_drift_plan(calib, rspec, spec.d_thr, spec.range_factor)
+        plan = dplan.plan
+    else:
+        plan = _paper_plan(calib, rspec)
+    inv = None if split == "drift" else frame_inverse_depth(frame, left, right, settings)
+    for k in sample_indices:
+        d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
+        if inv is None:
+            right_d = _drifted_right(frame, d, settings)
+            yield make_drifted_render_sample(
+                plan, left, right_d, d, d_thr, settings.disparities_px, cache
+            )
+        else:
+            yield make_drift_sample(
+                dplan, left, right, d, inv, d_thr, settings.disparities_px, cache
+            )
