@@ -381,7 +381,6 @@ def drift_grid_maps(
     motion: DriftMotion,
     inv_depth: F32,
     rho_max: float,
-    iterations: int = DEPTH_ITERATIONS,
 ) -> tuple[F32, F32]:
     """Fast :func:`drift_source_maps`: smooth fields on a lattice, depth per pixel.
 
@@ -398,7 +397,7 @@ def drift_grid_maps(
     mx, my = f.A[0], f.A[1]
     if not np.any(motion.tau):
         return mx, my
-    for _ in range(iterations):
+    for _ in range(DEPTH_ITERATIONS):
         w = _lookup(inv_depth, mx, my)
         rho = np.minimum(w * f.bz / (1.0 + w * np.float32(f.sz)), np.float32(rho_max))
         mx = f.A[0] + rho * (f.B[0] + rho * f.C[0])

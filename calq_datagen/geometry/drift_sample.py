@@ -70,11 +70,13 @@ class DriftPlan:
         plan: the stored calibration's :class:`RectifyPlan` with the fixed crop.
         drifts: the sampled range and the nearest inverse depth (1/metres).
         P_grid_right: (3, 3) the stored right camera's projection onto the remap grid.
+        disparities_px: the harm labels' disparity set, full-size rectified pixels.
     """
 
     plan: RectifyPlan
     drifts: DriftRange
     P_grid_right: F64
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
 
     @property
     def calib(self) -> StereoCalibration:
@@ -94,6 +96,7 @@ def plan_drift(
     spec: RectificationSpec,
     d_thr: float | F64,
     range_factor: float,
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
     nearest_disparity: float = NEAREST_DISPARITY,
 ) -> DriftPlan:
     """The :class:`DriftPlan` of a dataset rectified with the stored ``calib``.
@@ -102,6 +105,7 @@ def plan_drift(
         calib: the stored (undrifted) calibration.
         spec: output size, alpha and method.
         d_thr: scalar or (6,) thresholds; drifts lie in ``[-range_factor d_thr, ...]``.
+        disparities_px: the harm labels' disparity set.
         nearest_disparity: the nearest depth as a disparity, a fraction of the raw width.
     """
     rect = stereo_rectify(calib, spec.alpha)
@@ -112,7 +116,8 @@ def plan_drift(
     )
     crop = fixed_drift_crop(calib, rect.R1, rect.P1, rect.R2, rect.P2, drifts)
     plan = plan_rectification(calib, spec, crop=crop)
-    return DriftPlan(plan=plan, drifts=drifts, P_grid_right=plan.grid_projection("right"))
+    P_grid = plan.grid_projection("right")
+    return DriftPlan(plan, drifts, P_grid, tuple(float(v) for v in disparities_px))
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,8 +191,6 @@ def make_drift_sample(
     right: Image,
     d: F64,
     inv_depth: F32,
-    d_thr: float | F64,
-    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
     prefiltered: PrefilterCache | None = None,
 ) -> DriftSample:
     """One drift sample from a raw pair of the undrifted rig and its right camera's depth.
@@ -197,8 +200,6 @@ def make_drift_sample(
         left, right: raw images of ``dplan.calib.image_size``, (H, W[, C]) uint8.
         d: (6,) the physical drift of the right camera, metres and radians.
         inv_depth: (H, W) float32 ``1 / Z`` of the raw right pixels, 1/metres (0: sky).
-        d_thr: WODE threshold, scalar or (6,).
-        disparities_px: the harm labels' disparity set.
         prefiltered: a per-frame cache of the plan's prefiltered raw images.
     """
     d = as_disturbance(d)
@@ -207,7 +208,9 @@ def make_drift_sample(
     left_out = plan.rectify_side(left, "left", prefiltered)
     maps = drift_right_maps(dplan, d, inv_depth)
     right_out = plan.rectify_side(right, "right", prefiltered, maps=maps)
-    wode, harm = label_drift(dplan.calib, plan.rectification, plan.crop, d, d_thr, disparities_px)
+    wode, harm = label_drift(
+        dplan.calib, plan.rectification, plan.crop, d, dplan.drifts.d_thr, dplan.disparities_px
+    )
     d.setflags(write=False)
     return DriftSample(left_out, right_out, plan.crop, d, wode, harm, plan.rectification)
 

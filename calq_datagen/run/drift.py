@@ -91,10 +91,14 @@ def _spec(spec: RunSpec) -> RectificationSpec:
 
 @lru_cache(maxsize=2)
 def cached_drift_plan(
-    calib: StereoCalibration, spec: RectificationSpec, d_thr: tuple[float, ...], factor: float
+    calib: StereoCalibration,
+    spec: RectificationSpec,
+    d_thr: tuple[float, ...],
+    factor: float,
+    disparities_px: tuple[float, ...],
 ) -> DriftPlan:
     """The dataset's :class:`DriftPlan`, built once per process."""
-    return plan_drift(calib, spec, np.asarray(d_thr, dtype=np.float64), factor)
+    return plan_drift(calib, spec, np.asarray(d_thr, dtype=np.float64), factor, disparities_px)
 
 
 @lru_cache(maxsize=2)
@@ -195,7 +199,9 @@ def make_drift_samples(
     if split == "drift" and settings.source_kind != "synthetic":
         raise ConfigError(f"drift_split: expected a synthetic source, got {settings.source_kind}")
     if split != "drift" or settings.geometry == "drift":
-        dplan = cached_drift_plan(calib, rspec, spec.d_thr, spec.range_factor)
+        dplan = cached_drift_plan(
+            calib, rspec, spec.d_thr, spec.range_factor, settings.disparities_px
+        )
         plan = dplan.plan
     else:
         plan = _paper_plan(calib, rspec)
@@ -208,6 +214,4 @@ def make_drift_samples(
                 plan, left, right_d, d, d_thr, settings.disparities_px, cache
             )
         else:
-            yield make_drift_sample(
-                dplan, left, right, d, inv, d_thr, settings.disparities_px, cache
-            )
+            yield make_drift_sample(dplan, left, right, d, inv, cache)
