@@ -101,10 +101,23 @@ def _generation_row(
     }
 
 
+def drift_row(base: PipelineConfig, frames: list[Any], tmp: Path) -> dict[str, Any]:
+    """Drift geometry against paper geometry: samples/s of one worker, the same frames and
+    recipe at the synthetic default's output size, run back to back (best of two each)."""
+    cfg = base.replace(output_size=[696, 256])
+    generator_rate(cfg, frames, 1, tmp)  # untimed: worker start-up, synthetic depth caches
+    paper = max(generator_rate(cfg, frames, 1, tmp)[0] for _ in range(2))
+    drift_cfg = cfg.replace(geometry="drift")
+    generator_rate(drift_cfg, frames, 1, tmp)  # untimed: the drift plan (fixed crop) per worker
+    drift = max(generator_rate(drift_cfg, frames, 1, tmp)[0] for _ in range(2))
+    return {"paper_sps": paper, "drift_sps": drift, "drift_vs_paper": drift / paper}
+
+
 def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
     from calq_datagen.run.frames import open_frames
 
     rows = []
+    drift: dict[str, Any] = {}
     sequences: list[tuple[str, str, Path | None]] = []
     if KITTI_ROOT.is_dir():
         sequences.append(("KITTI 0048 raw", "kitti_0926", KITTI_ROOT))
@@ -129,7 +142,10 @@ def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
         for size_name, size in SIZES.items():
             rows.append(_generation_row(label, size_name, size, base, frames, tmp))
             print(f"  generation {label} {size_name}: {rows[-1]}", file=sys.stderr)
-    return {"rows": rows}
+        if pipeline == "synthetic":
+            drift = drift_row(base, frames, tmp)
+            print(f"  generation drift vs paper: {drift}", file=sys.stderr)
+    return {"rows": rows, "drift": drift}
 
 
 def bench_memory(quick: bool, tmp: Path) -> dict[str, Any]:
