@@ -8,6 +8,8 @@ matplotlib's Agg canvas directly (no display, no global backend switch).
 from __future__ import annotations
 
 import hashlib
+import json
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,41 @@ PERCENTILES = (5, 25, 50, 75, 95)
 HIST_BIN = 0.1  # WODE histogram bin width
 _BAR = 40  # characters of the longest text-histogram bar
 _DOF_UNITS = ("mm", "mm", "mm", "mrad", "mrad", "mrad")
+
+LABEL_NAMES = (
+    "wode",
+    "misalignment_px",
+    "depth_error",
+    "e_epi",
+    "misalignment_px_exact",
+    "depth_error_exact",
+)
+"""The per-sample label datasets a shard may hold, in report order (wode first)."""
+LABEL_UNITS = {
+    "wode": "delta / delta_thr",
+    "misalignment_px": "px",
+    "depth_error": "relative",
+    "e_epi": "px",
+    "misalignment_px_exact": "px",
+    "depth_error_exact": "relative",
+}
+
+
+def label_names(labels: Mapping[str, np.ndarray], declared: Iterable[str] = ()) -> list[str]:
+    """The labels present in ``labels`` (a shard's label arrays): those of
+    :data:`LABEL_NAMES`, then any other 1-D one named in ``declared`` (the shard's ``labels``
+    attribute), in that order."""
+    names = [k for k in LABEL_NAMES if k in labels]
+    extra = [k for k in declared if k not in names and k in labels and labels[k].ndim == 1]
+    return names + extra
+
+
+def declared_labels(attrs: Mapping[str, Any]) -> list[str]:
+    """The ``labels`` attribute of a shard (schema 2: a JSON list or a list; absent: [])."""
+    value = attrs.get("labels", [])
+    if isinstance(value, str):
+        value = json.loads(value) if value.strip().startswith("[") else [value]
+    return [str(v) for v in value]
 
 
 @dataclass(frozen=True)
@@ -166,7 +203,9 @@ def format_stats(stats: DatasetStats) -> str:
     return "\n".join(out)
 
 
-def _figure(nrows: int, ncols: int, size: tuple[float, float]):
+def agg_figure(nrows: int, ncols: int, size: tuple[float, float]) -> tuple[Any, np.ndarray]:
+    """A matplotlib figure on its own Agg canvas (no display, no global backend switch) and
+    its (nrows, ncols) array of axes; ``size`` (width, height) in inches."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -178,7 +217,7 @@ def _figure(nrows: int, ncols: int, size: tuple[float, float]):
 def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
     """PNG: the WODE histogram per split (top row) and the six disturbance histograms."""
     splits = list(stats.splits.values())
-    fig, axes = _figure(3, 3, (13, 10))
+    fig, axes = agg_figure(3, 3, (13, 10))
     top = axes[0]
     wmax = max([float(s.wode.max()) for s in splits if s.n] + [1.0])
     bins = np.arange(0.0, wmax + HIST_BIN, HIST_BIN / 2)
@@ -342,7 +381,7 @@ def inspect_sample(
     }
     H, W, C = left.shape
     pair = np.concatenate([left, np.full((H, max(2, W // 100), C), 255, np.uint8), right], axis=1)
-    fig, axes = _figure(1, 1, (min(16.0, 2 + pair.shape[1] / 100), 1.6 + pair.shape[0] / 100))
+    fig, axes = agg_figure(1, 1, (min(16.0, 2 + pair.shape[1] / 100), 1.6 + pair.shape[0] / 100))
     ax = axes[0, 0]
     ax.imshow(pair[:, :, 0] if C == 1 else pair, cmap="gray" if C == 1 else None, vmin=0, vmax=255)
     for y in np.linspace(0, H - 1, lines + 2)[1:-1]:

@@ -1,8 +1,9 @@
-"""calq-datagen verbs (analysis): ``sweep`` and ``correlate``.
+"""calq-datagen verbs (analysis): ``sweep``, ``correlate`` and ``audit``.
 
 Thin layers over :func:`calq_datagen.analysis.sweep.sweep` /
-:func:`calq_datagen.analysis.sweep_io.save_sweep` and
-:func:`calq_datagen.analysis.correlation.correlate`: load, call, save, print.
+:func:`calq_datagen.analysis.sweep_io.save_sweep`,
+:func:`calq_datagen.analysis.correlation.correlate` and
+:func:`calq_datagen.analysis.audit.audit_dataset`: load, call, save, print.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import click
 
 from calq_common.images import read_image
 from calq_common.progress import progress_bar
+from calq_datagen.analysis.audit import audit_dataset
+from calq_datagen.analysis.audit_io import format_audit, plot_audit
 from calq_datagen.analysis.correlation import correlate
 from calq_datagen.analysis.sweep import (
     CSV_COLUMNS,
@@ -29,6 +32,7 @@ from calq_datagen.analysis.sweep import (
 from calq_datagen.analysis.sweep_io import save_sweep
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
+from calq_datagen.shards import ShardReader, shard_paths
 
 
 def _short(path: Path, parts: int = 3) -> str:
@@ -160,3 +164,38 @@ def correlate_cmd(csv_path: Path, x: str, y: str, as_json: bool) -> None:
         f"spearman rho({x}, {y}) = {result.rho:.4f}, p = {result.p_value:.3g}, "
         f"n = {result.n} ({result.dropped} row(s) with NaN ignored)"
     )
+
+
+@cli.command(name="audit")
+@click.argument("path", type=click.Path(path_type=Path), metavar="DIR")
+@click.option("--split", default=None, help="Audit only this split (default: every split).")
+@click.option("--json", "as_json", is_flag=True, help="Print the audit as one JSON object.")
+@click.option(
+    "--plot", type=click.Path(path_type=Path, dir_okay=False), default=None, help="Write a PNG."
+)
+def audit_cmd(path: Path, split: str | None, as_json: bool, plot: Path | None) -> None:
+    """Measure what of each label the nuisances a drifted rig never shows give away.
+
+    Per nuisance (left view rotation and its tilt / pan / roll, rectified focal length,
+    principal point, crop size, border fraction, brightness): its range and Spearman r with
+    each label; per label: the cross-validated sigma of the better of a degree-2 ridge and a
+    k-NN regressor from the nuisances alone, beside the label's spread, and a verdict.
+    """
+    n = sum(_count(p) for p in shard_paths(path, split)) if path.exists() else None
+    with progress_bar(
+        total=n, desc="audit", unit="sample", enabled=sys.stderr.isatty() and bool(n)
+    ) as progress:
+        report = audit_dataset(path, split, progress=progress)
+    if as_json:
+        click.echo(json.dumps(report.to_dict(), indent=2, sort_keys=True))
+    else:
+        click.echo(format_audit(report))
+    if plot is not None:
+        written = plot_audit(report, plot)
+        if not as_json:
+            click.echo(f"plot: {written}")
+
+
+def _count(shard: Path) -> int:
+    with ShardReader(shard) as r:
+        return len(r)
