@@ -1,4 +1,5 @@
-"""Looking at a dataset: statistics, histograms, ``verify`` and ``inspect``.
+"""Looking at a dataset: statistics and histograms of every label, and ``verify``
+(``inspect`` is in :mod:`.sample_view`).
 
 Works on a dataset folder (``OUT`` with ``manifest.json``) or a single shard file. Only labels
 are read for statistics (images are not touched), so it is cheap on large datasets. Plots use
@@ -32,7 +33,7 @@ from calq_datagen.shards import (
 PERCENTILES = (5, 25, 50, 75, 95)
 HIST_BIN = 0.1  # WODE histogram bin width
 _BAR = 40  # characters of the longest text-histogram bar
-_DOF_UNITS = ("mm", "mm", "mm", "mrad", "mrad", "mrad")
+DOF_UNITS = ("mm", "mm", "mm", "mrad", "mrad", "mrad")
 
 LABEL_NAMES = (
     "wode",
@@ -70,6 +71,34 @@ def declared_labels(attrs: Mapping[str, Any]) -> list[str]:
     return [str(v) for v in value]
 
 
+def label_thresholds(attrs: Mapping[str, Any]) -> dict[str, float]:
+    """The ``label_thresholds`` attribute of a shard (schema 2: {label: value at d_thr}; a JSON
+    string or a mapping; absent: {})."""
+    value = attrs.get("label_thresholds", {})
+    if isinstance(value, str):
+        value = json.loads(value)
+    return {str(k): float(v) for k, v in dict(value).items()}
+
+
+def _label_summary(values: np.ndarray, threshold: float | None) -> dict[str, Any]:
+    """Range, percentiles, mean and NaN share of one label (n,); with ``threshold``, also the
+    share above it."""
+    finite = values[np.isfinite(values)]
+    out: dict[str, Any] = {"nan_share": float(1.0 - finite.size / max(1, values.size))}
+    if not finite.size:
+        return out | {"min": None, "mean": None, "max": None}
+    out |= {
+        "min": float(finite.min()),
+        **{f"p{p}": float(np.percentile(finite, p)) for p in PERCENTILES},
+        "mean": float(finite.mean()),
+        "max": float(finite.max()),
+    }
+    if threshold is not None:
+        out["threshold"] = threshold
+        out["share_above_threshold"] = float(np.mean(finite > threshold))
+    return out
+
+
 @dataclass(frozen=True)
 class SplitStats:
     """Statistics of one split.
@@ -79,7 +108,10 @@ class SplitStats:
         image_shape: ``(H, W, C)``.
         wode: (n,) float64 labels.
         disturbance: (n, 6) float64, metres and radians.
-        e_epi: (n,) float64 pixels when stored, else None.
+        labels: every other label present (:data:`LABEL_NAMES` order), (n,) float64 each:
+            ``e_epi`` and ``misalignment_px`` pixels, ``depth_error`` relative; NaN where a
+            shard lacks it or the value is undefined.
+        thresholds: {label: its value at ``d_thr``} where the shards state it.
     """
 
     split: str
@@ -87,7 +119,13 @@ class SplitStats:
     image_shape: tuple[int, int, int]
     wode: np.ndarray
     disturbance: np.ndarray
-    e_epi: np.ndarray | None = None
+    labels: dict[str, np.ndarray] = field(default_factory=dict)
+    thresholds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def e_epi(self) -> np.ndarray | None:
+        """(n,) float64 epipolar error in pixels when stored, else None."""
+        return self.labels.get("e_epi")
 
     def summary(self) -> dict[str, Any]:
         w = self.wode
@@ -103,12 +141,11 @@ class SplitStats:
             d["disturbance_abs_max"] = dict(
                 zip(DOF_NAMES, np.abs(self.disturbance).max(axis=0).tolist(), strict=True)
             )
+            for name, values in self.labels.items():
+                d[name] = _label_summary(values, self.thresholds.get(name))
             if self.e_epi is not None:
                 finite = self.e_epi[np.isfinite(self.e_epi)]
-                d["e_epi"] = {
-                    "median": float(np.median(finite)) if finite.size else None,
-                    "nan_share": float(1.0 - finite.size / self.n),
-                }
+                d["e_epi"]["median"] = float(np.median(finite)) if finite.size else None
         return d
 
 
@@ -131,41 +168,72 @@ class DatasetStats:
         }
 
 
+def _split_stats(
+    split: str,
+    shape: tuple[int, int, int],
+    parts: list[dict[str, np.ndarray]],
+    thresholds: dict[str, float],
+) -> SplitStats:
+    """One split's statistics from its shards' label arrays (a label missing from a shard is
+    NaN there)."""
+    wode = np.concatenate([p["wode"].astype(np.float64) for p in parts])
+    dist = np.concatenate([p["disturbance"] for p in parts]).reshape(-1, 6)
+    present = {k: np.zeros(1) for p in parts for k in p if k not in ("wode", "disturbance")}
+    names = label_names(present) + [k for k in present if k not in LABEL_NAMES]
+    labels = {
+        k: np.concatenate(
+            [
+                np.asarray(p[k], np.float64) if k in p else np.full(len(p["wode"]), np.nan)
+                for p in parts
+            ]
+        )
+        for k in names
+    }
+    return SplitStats(split, int(wode.size), shape, wode, dist, labels, thresholds)
+
+
 def dataset_stats(path: str | Path) -> DatasetStats:
     """Read every shard's labels under ``path`` (a dataset folder or one shard file)."""
     p = Path(path)
     paths = shard_paths(p)
     if not paths:
         raise ShardError(f"{p}: no shards found")
-    parts: dict[str, dict[str, list[np.ndarray]]] = {}
+    parts: dict[str, list[dict[str, np.ndarray]]] = {}
     shapes: dict[str, tuple[int, int, int]] = {}
+    thresholds: dict[str, float] = {}
     d_thr: tuple[float, ...] = ()
     rf = 1.5
     for sp in paths:
         with ShardReader(sp) as r:
             split = r.split or sp.parent.name
             labels = r.labels()
-            acc = parts.setdefault(split, {"wode": [], "disturbance": [], "e_epi": []})
-            acc["wode"].append(labels["wode"].astype(np.float64))
-            acc["disturbance"].append(labels["disturbance"])
-            if "e_epi" in labels:
-                acc["e_epi"].append(labels["e_epi"])
+            keep = ["disturbance", *label_names(labels, declared_labels(r.attrs))]
+            parts.setdefault(split, []).append({k: labels[k] for k in keep})
             shapes.setdefault(split, r.image_shape)
+            thresholds |= label_thresholds(r.attrs)
             d_thr = tuple(r.attrs.get("d_thr", d_thr))
             rf = float(r.attrs.get("range_factor", rf))
     order = [s for s in SPLITS if s in parts] + sorted(set(parts) - set(SPLITS))
-    splits = {}
-    for s in order:
-        acc = parts[s]
-        wode = np.concatenate(acc["wode"])
-        dist = np.concatenate(acc["disturbance"]).reshape(-1, 6)
-        e_epi = np.concatenate(acc["e_epi"]) if acc["e_epi"] else None
-        splits[s] = SplitStats(s, int(wode.size), shapes[s], wode, dist, e_epi)
+    splits = {s: _split_stats(s, shapes[s], parts[s], thresholds) for s in order}
     return DatasetStats(p, splits, d_thr, rf)
 
 
+def nice_bin_width(values: np.ndarray, bins: int = 20) -> float:
+    """A bin width of 1, 2 or 5 times a power of ten that splits ``[0, max(values)]`` into
+    about ``bins`` bins (:data:`HIST_BIN` when no value is finite and positive)."""
+    v = np.asarray(values, dtype=np.float64)
+    top = float(v[np.isfinite(v)].max()) if np.isfinite(v).any() else 0.0
+    if top <= 0:
+        return HIST_BIN
+    raw = top / bins
+    power = 10.0 ** np.floor(np.log10(raw))
+    return float(next(m * power for m in (1, 2, 5, 10) if m * power >= raw))
+
+
 def text_histogram(values: np.ndarray, bin_width: float = HIST_BIN, width: int = _BAR) -> str:
-    """A terminal histogram of ``values`` (bins of ``bin_width`` from 0), one line per bin."""
+    """A terminal histogram of ``values`` (bins of ``bin_width`` from 0), one line per bin.
+
+    Bin edges get as many decimals as ``bin_width`` needs (one for 0.1 and above)."""
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
     if v.size == 0:
@@ -174,11 +242,28 @@ def text_histogram(values: np.ndarray, bin_width: float = HIST_BIN, width: int =
     edges = np.arange(0.0, top + bin_width / 2, bin_width)
     counts, _ = np.histogram(np.clip(v, 0, None), bins=edges)
     peak = max(1, int(counts.max()))
+    dec = max(1, int(np.ceil(-np.log10(bin_width) - 1e-9)))
+    wide = max(4, len(f"{top:.{dec}f}"))
     lines = []
     for lo, hi, c in zip(edges[:-1], edges[1:], counts, strict=True):
         bar = "#" * round(width * c / peak)
-        lines.append(f"  {lo:4.1f}-{hi:4.1f} {c:7d} {bar}")
+        lines.append(f"  {lo:{wide}.{dec}f}-{hi:{wide}.{dec}f} {c:7d} {bar}")
     return "\n".join(lines)
+
+
+def _format_label(name: str, values: np.ndarray, m: dict[str, Any]) -> list[str]:
+    """Text rows of one label other than wode: range, percentiles, shares; its histogram."""
+    unit = LABEL_UNITS.get(name, "")
+    head = f"  {name}" + (f" ({unit})" if unit else "")
+    if m["min"] is None:
+        return [f"{head}: no finite values"]
+    pct = " ".join(f"p{p} {m[f'p{p}']:.4g}" for p in PERCENTILES)
+    line = f"{head} min {m['min']:.4g} {pct} mean {m['mean']:.4g} max {m['max']:.4g}"
+    if "threshold" in m:
+        line += f"; above {m['threshold']:.4g} (d_thr): {100 * m['share_above_threshold']:.1f} %"
+    if m["nan_share"]:
+        line += f"; NaN {100 * m['nan_share']:.1f} %"
+    return [line, text_histogram(values, nice_bin_width(values))]
 
 
 def format_stats(stats: DatasetStats) -> str:
@@ -189,7 +274,8 @@ def format_stats(stats: DatasetStats) -> str:
         out.append(f"[{name}] {s.n} samples, images {W}x{H}x{C}")
         if not s.n:
             continue
-        m = s.summary()["wode"]
+        summary = s.summary()
+        m = summary["wode"]
         pct = " ".join(f"p{p} {m[f'p{p}']:.3f}" for p in PERCENTILES)
         out.append(
             f"  wode min {m['min']:.3f} {pct} mean {m['mean']:.3f} max {m['max']:.3f}; "
@@ -197,9 +283,11 @@ def format_stats(stats: DatasetStats) -> str:
         )
         out.append(text_histogram(s.wode))
         if s.e_epi is not None:
-            e = s.summary()["e_epi"]
+            e = summary["e_epi"]
             med = "n/a" if e["median"] is None else f"{e['median']:.2f} px"
             out.append(f"  e_epi median {med}, NaN (too few matches) {100 * e['nan_share']:.1f} %")
+        for label, values in s.labels.items():
+            out += _format_label(label, values, summary[label])
     return "\n".join(out)
 
 
@@ -214,16 +302,12 @@ def agg_figure(nrows: int, ncols: int, size: tuple[float, float]) -> tuple[Any, 
     return fig, fig.subplots(nrows, ncols, squeeze=False)
 
 
-def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
-    """PNG: the WODE histogram per split (top row) and the six disturbance histograms."""
-    splits = list(stats.splits.values())
-    fig, axes = agg_figure(3, 3, (13, 10))
-    top = axes[0]
+def _plot_wode(row: np.ndarray, splits: list[SplitStats]) -> None:
     wmax = max([float(s.wode.max()) for s in splits if s.n] + [1.0])
     bins = np.arange(0.0, wmax + HIST_BIN, HIST_BIN / 2)
-    for ax in top:
+    for ax in row:
         ax.set_visible(False)
-    for ax, s in zip(top, splits[:3], strict=False):
+    for ax, s in zip(row, splits[:3], strict=False):
         ax.set_visible(True)
         ax.hist(s.wode, bins=bins, color="tab:blue")
         ax.axvline(1.0, color="tab:red", ls="--", lw=1, label="wode = 1 (d_thr)")
@@ -231,8 +315,31 @@ def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
         ax.set_xlabel("wode (delta / delta_thr)")
         ax.set_ylabel("samples")
         ax.legend(loc="upper right", fontsize=8)
+
+
+def _plot_label(ax: Any, name: str, splits: list[SplitStats]) -> None:
+    """One label's histogram, the splits overlaid, its d_thr value dashed when known."""
+    values = [s.labels[name] for s in splits if name in s.labels]
+    finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.zeros(0)
+    top = float(finite.max()) if finite.size else 1.0
+    edges = np.linspace(min(0.0, float(finite.min()) if finite.size else 0.0), top, 41)
+    for s in splits:
+        v = s.labels.get(name)
+        if v is not None and np.isfinite(v).any():
+            ax.hist(v[np.isfinite(v)], bins=edges, histtype="step", lw=1.5, label=s.split)
+    threshold = next((s.thresholds[name] for s in splits if name in s.thresholds), None)
+    if threshold is not None:
+        ax.axvline(threshold, color="tab:red", ls="--", lw=1, label=f"at d_thr {threshold:.3g}")
+    unit = LABEL_UNITS.get(name, "")
+    ax.set_title(name)
+    ax.set_xlabel(f"{name} ({unit})" if unit else name)
+    ax.set_ylabel("samples")
+    ax.legend(loc="upper right", fontsize=7, framealpha=0.6)
+
+
+def _plot_disturbance(axes: np.ndarray, stats: DatasetStats, splits: list[SplitStats]) -> None:
     scale = 1000.0  # metres -> mm, radians -> mrad
-    for i, ax in enumerate(axes[1:].ravel()):
+    for i, ax in enumerate(axes.ravel()):
         values = [s.disturbance[:, i] * scale for s in splits if s.n]
         if len(stats.d_thr) == 6:
             lim = stats.range_factor * stats.d_thr[i] * scale
@@ -246,10 +353,26 @@ def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
                 )
         for x in (-lim, lim):
             ax.axvline(x, color="grey", ls=":", lw=1)
-        ax.set_title(f"disturbance {DOF_NAMES[i]} (range +-{lim:.0f} {_DOF_UNITS[i]})")
-        ax.set_xlabel(f"{DOF_NAMES[i]} ({_DOF_UNITS[i]})")
+        ax.set_title(f"disturbance {DOF_NAMES[i]} (range +-{lim:.0f} {DOF_UNITS[i]})")
+        ax.set_xlabel(f"{DOF_NAMES[i]} ({DOF_UNITS[i]})")
         ax.set_ylabel("samples")
         ax.legend(loc="upper right", fontsize=7, framealpha=0.6)
+
+
+def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
+    """PNG: the WODE histogram per split (top row), one panel per other label present (splits
+    overlaid; rows of three), and the six disturbance histograms."""
+    splits = list(stats.splits.values())
+    names = list(dict.fromkeys(k for s in splits for k in s.labels))
+    label_rows = -(-len(names) // 3)
+    fig, axes = agg_figure(3 + label_rows, 3, (13, 10 + 3.3 * label_rows))
+    _plot_wode(axes[0], splits)
+    panels = axes[1 : 1 + label_rows].ravel()
+    for ax in panels[len(names) :]:
+        ax.set_visible(False)
+    for ax, name in zip(panels, names, strict=False):
+        _plot_label(ax, name, splits)
+    _plot_disturbance(axes[1 + label_rows :], stats, splits)
     out = Path(png)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out, fsync=False) as tmp:
@@ -337,66 +460,3 @@ def _verify_listed(path: Path, entry: dict[str, Any], config_hash: str) -> list[
             if r.split != entry["split"]:
                 problems.append(f"split {r.split!r}, the manifest lists {entry['split']!r}")
     return problems
-
-
-# -- inspect --------------------------------------------------------------------------------
-
-
-def locate_sample(path: str | Path, index: int, split: str | None = None) -> tuple[Path, int]:
-    """Shard and position of the ``index``-th sample (dataset order: train, test, seen)."""
-    if index < 0:
-        raise ShardError(f"--index {index}: expected a sample index >= 0")
-    seen = 0
-    paths = shard_paths(path, split)
-    for sp in paths:
-        with ShardReader(sp) as r:
-            n = len(r)
-        if index < seen + n:
-            return sp, index - seen
-        seen += n
-    where = f" in split {split}" if split else ""
-    raise ShardError(f"--index {index}: {path} has only {seen} samples{where}")
-
-
-def inspect_sample(
-    path: str | Path, index: int, out_png: str | Path, split: str | None = None, lines: int = 12
-) -> dict[str, Any]:
-    """PNG of sample ``index``: left and right side by side with horizontal guide lines.
-
-    Returns the sample's labels (frame, sample_index, wode, delta, disturbance, crop).
-    """
-    shard, i = locate_sample(path, index, split)
-    with ShardReader(shard) as r:
-        left, right = r.pair(i)
-        labels = r.labels()
-    info = {
-        "shard": str(shard),
-        "position": i,
-        "frame": str(labels["frame"][i]),
-        "sample_index": int(labels["sample_index"][i]),
-        "wode": float(labels["wode"][i]),
-        "delta": float(labels["delta"][i]),
-        "disturbance": labels["disturbance"][i].tolist(),
-        "crop": labels["crop"][i].tolist(),
-    }
-    H, W, C = left.shape
-    pair = np.concatenate([left, np.full((H, max(2, W // 100), C), 255, np.uint8), right], axis=1)
-    fig, axes = agg_figure(1, 1, (min(16.0, 2 + pair.shape[1] / 100), 1.6 + pair.shape[0] / 100))
-    ax = axes[0, 0]
-    ax.imshow(pair[:, :, 0] if C == 1 else pair, cmap="gray" if C == 1 else None, vmin=0, vmax=255)
-    for y in np.linspace(0, H - 1, lines + 2)[1:-1]:
-        ax.axhline(y, color="lime", lw=0.6, alpha=0.8)
-    d = info["disturbance"]
-    dtext = ", ".join(
-        f"{n} {1000 * v:+.1f} {u}" for n, v, u in zip(DOF_NAMES, d, _DOF_UNITS, strict=True)
-    )
-    ax.set_title(
-        f"{info['frame']} (sample {info['sample_index']}): WODE {info['wode']:.3f}\n{dtext}",
-        fontsize=9,
-    )
-    ax.set_axis_off()
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out, fsync=False) as tmp:
-        fig.savefig(tmp, dpi=100)
-    return info

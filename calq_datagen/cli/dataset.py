@@ -11,13 +11,8 @@ from pathlib import Path
 import click
 
 from calq_common.progress import Progress, progress_bar
-from calq_datagen.analysis.stats import (
-    dataset_stats,
-    format_stats,
-    inspect_sample,
-    plot_stats,
-    verify_dataset,
-)
+from calq_datagen.analysis.sample_view import inspect_sample
+from calq_datagen.analysis.stats import dataset_stats, format_stats, plot_stats, verify_dataset
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import SIZE
 from calq_datagen.run.config import PipelineConfig, load_config
@@ -132,7 +127,8 @@ def generate_cmd(
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write a PNG.")
 def stats_cmd(path: Path, as_json: bool, plot: Path | None) -> None:
-    """Samples per split, image shape, WODE statistics and histograms of a dataset or shard."""
+    """Samples per split, image shape, statistics and histograms of every label of a dataset
+    or shard (WODE, and misalignment_px, depth_error, e_epi, ... where stored)."""
     stats = dataset_stats(path)
     if as_json:
         click.echo(json.dumps(stats.to_dict(), indent=2, sort_keys=True))
@@ -165,9 +161,12 @@ def verify_cmd(path: Path) -> None:
 @click.option("--split", type=click.Choice(SPLITS), default=None, help="Count within a split.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="PNG to write.")
 def inspect_cmd(path: Path, index: int, split: str | None, out: Path) -> None:
-    """Write sample K as a PNG: the pair side by side with row guides, WODE and disturbance."""
+    """Write sample K as a PNG: the pair side by side with row guides, its labels and
+    disturbance."""
     info = inspect_sample(path, index, out, split=split)
     d = ", ".join(f"{v:+.5f}" for v in info["disturbance"])
+    labels = "".join(f" {k} {v:.4g}" for k, v in info["labels"].items())
     click.echo(
-        f"{out}: {info['frame']} sample {info['sample_index']} wode {info['wode']:.4f} d [{d}]"
+        f"{out}: {info['frame']} sample {info['sample_index']} wode {info['wode']:.4f}{labels}"
+        f" d [{d}]"
     )

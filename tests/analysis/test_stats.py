@@ -5,15 +5,16 @@ from __future__ import annotations
 import hashlib
 import json
 
+import h5py
 import numpy as np
 import pytest
 
 from calq_common.errors import ShardError
+from calq_datagen.analysis.sample_view import inspect_sample, locate_sample
 from calq_datagen.analysis.stats import (
     dataset_stats,
     format_stats,
-    inspect_sample,
-    locate_sample,
+    nice_bin_width,
     plot_stats,
     text_histogram,
     verify_dataset,
@@ -23,6 +24,7 @@ from calq_datagen.shards import (
     SCHEMA_VERSION,
     SampleRecord,
     ShardLayout,
+    ShardReader,
     ShardWriter,
     shard_name,
     write_manifest,
@@ -185,3 +187,112 @@ def test_locate_and_inspect(dataset, tmp_path):
     info = inspect_sample(dataset, 4, tmp_path / "pair.png")
     assert info["frame"] == "f4" and info["wode"] == pytest.approx(2.0)
     assert (tmp_path / "pair.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# -- the other labels (e_epi, and the harm labels of schema 2) ------------------------------
+
+MISALIGNMENT = [0.0, 1.0, 2.0, 3.0, 4.0, 30.0]
+HARM_DATASETS = ("misalignment_px", "depth_error", "depth_error_exact")
+
+
+@pytest.fixture
+def harm_reader(monkeypatch):
+    """Today's reader returns no schema-2 label datasets: let it return them as the new one
+    does (a no-op once it does)."""
+    labels = ShardReader.labels
+
+    def with_harm(self):
+        out = labels(self)
+        f = self._h5()
+        for name in HARM_DATASETS:
+            if name in f and name not in out:
+                out[name] = f[name][()]
+        return out
+
+    monkeypatch.setattr(ShardReader, "labels", with_harm)
+
+
+def _labelled_dataset(root):
+    """6 train samples with e_epi (one NaN), misalignment_px, depth_error and
+    depth_error_exact (two NaN), and label_thresholds; no manifest."""
+    shard = root / "train" / shard_name(0)
+    attrs = {
+        "calibration": _calibration().to_json(),
+        "d_thr": [0.05] * 6,
+        "delta_thr": 0.01,
+        "range_factor": 1.5,
+        "seed": 0,
+        "split": "train",
+        "output_size": [W, H],
+        "pipeline": PIPELINE,
+    }
+    layout = ShardLayout((H, W, 3), extra_labels=("e_epi", "matches"))
+    with ShardWriter(shard, layout, capacity=6, attrs=attrs) as w:
+        for j, v in enumerate(WODE["train"]):
+            img = np.full((H, W, 3), 10 * j, np.uint8)
+            e = np.nan if j == 5 else 0.5 * j
+            w.append(
+                SampleRecord(
+                    img,
+                    img,
+                    v,
+                    v * 0.01,
+                    np.zeros(6),
+                    np.ones(6),
+                    (0, 0, W, H),
+                    f"f{j}",
+                    j,
+                    extra={"e_epi": e, "matches": 10},
+                )
+            )
+    with h5py.File(shard, "r+") as f:
+        f.create_dataset("misalignment_px", data=np.array(MISALIGNMENT))
+        f.create_dataset("depth_error", data=np.array(MISALIGNMENT) / 100)
+        f.create_dataset("depth_error_exact", data=np.array([0.0, 0.01, np.nan, 0.03, np.nan, 0.3]))
+        f.attrs["labels"] = json.dumps(["wode", "misalignment_px", "depth_error", "e_epi"])
+        f.attrs["label_thresholds"] = json.dumps({"wode": 1.0, "misalignment_px": 2.5})
+    return root
+
+
+def test_stats_know_every_label(tmp_path, harm_reader):
+    stats = dataset_stats(_labelled_dataset(tmp_path))
+    train = stats.splits["train"]
+    assert list(train.labels) == ["misalignment_px", "depth_error", "e_epi", "depth_error_exact"]
+    d = train.summary()
+    m = d["misalignment_px"]
+    assert m["min"] == 0.0 and m["max"] == 30.0 and m["p50"] == pytest.approx(2.5)
+    assert m["threshold"] == 2.5 and m["share_above_threshold"] == pytest.approx(0.5)
+    assert d["e_epi"]["median"] == pytest.approx(1.0) and d["e_epi"]["p50"] == pytest.approx(1.0)
+    assert d["e_epi"]["nan_share"] == pytest.approx(1 / 6)
+    exact = d["depth_error_exact"]
+    assert exact["nan_share"] == pytest.approx(2 / 6) and exact["max"] == pytest.approx(0.3)
+    assert "share_above_threshold" not in d["depth_error"]
+    json.dumps(stats.to_dict())
+    text = format_stats(stats)
+    assert "  e_epi median 1.00 px, NaN (too few matches) 16.7 %" in text
+    assert "  misalignment_px (px) min 0 p5 0.25 " in text
+    assert "above 2.5 (d_thr): 50.0 %" in text
+    assert "  depth_error_exact (relative) min 0 " in text and "NaN 33.3 %" in text
+    assert "   0.0- 2.0       2 " + "#" * 40 in text  # misalignment: bins of 2 px
+    assert "  0.00-0.02       2 " + "#" * 40 in text  # depth_error: bins of 0.02
+    png = plot_stats(stats, tmp_path / "labels.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_wode_only_shards_keep_their_report(dataset):
+    train = dataset_stats(dataset).splits["train"]
+    assert train.labels == {} and train.e_epi is None
+    assert set(train.summary()) == {"n", "image_shape", "wode", "disturbance_abs_max"}
+
+
+def test_inspect_names_every_label(tmp_path, harm_reader):
+    info = inspect_sample(_labelled_dataset(tmp_path), 4, tmp_path / "pair.png")
+    assert info["labels"]["misalignment_px"] == 4.0
+    assert np.isnan(info["labels"]["depth_error_exact"])
+    assert list(info["labels"]) == ["misalignment_px", "depth_error", "e_epi", "depth_error_exact"]
+
+
+def test_nice_bin_width():
+    assert nice_bin_width(np.array([0.0, 30.0])) == 2.0
+    assert nice_bin_width(np.array([0.3])) == pytest.approx(0.02)
+    assert nice_bin_width(np.array([np.nan])) == 0.1
