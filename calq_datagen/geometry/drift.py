@@ -306,14 +306,14 @@ LATTICE_STRIDE = 8  # grid pixels between the nodes where the smooth fields are 
 class _Fields:
     """Smooth per-grid-pixel fields of one drift: the source is ``A + rho (B + rho C)``.
 
-    ``A``, ``B``, ``C``: (2, gh, gw) float32; ``bz``, ``sz``: the ``z`` parts of ``dR^T v``
-    ((gh, gw) float32) and of ``dR^T tau`` (a float), so that the inverse depth ``w`` found at
-    the source gives the drifted ray's ``rho = w bz / (1 + w sz)``.
+    ``A``, ``B``, ``C``: ``(x, y)`` pairs of (gh, gw) float32 fields; ``bz``, ``sz``: the ``z``
+    parts of ``dR^T v`` ((gh, gw) float32) and of ``dR^T tau`` (a float), so that the inverse
+    depth ``w`` found at the source gives the drifted ray's ``rho = w bz / (1 + w sz)``.
     """
 
-    A: F32
-    B: F32
-    C: F32
+    A: tuple[F32, F32]
+    B: tuple[F32, F32]
+    C: tuple[F32, F32]
     bz: F32
     sz: float
 
@@ -358,8 +358,10 @@ def _fields(
     B = (4.0 * s1 - 3.0 * s0 - s2) / (2.0 * h)
     C = (s2 - 2.0 * s1 + s0) / (2.0 * h * h)
 
-    def up(a: F64) -> F32:
-        return np.stack([_upsample(a[:, k].reshape(shape), s, grid_size) for k in range(2)])
+    def up(a: F64) -> tuple[F32, F32]:
+        return _upsample(a[:, 0].reshape(shape), s, grid_size), _upsample(
+            a[:, 1].reshape(shape), s, grid_size
+        )
 
     bz = _upsample(base[:, 2].reshape(shape), s, grid_size)
     return _Fields(A=up(s0), B=up(B), C=up(C), bz=bz, sz=float(shift[2]))
@@ -373,14 +375,60 @@ def _lookup(inv_depth: F32, x: F32, y: F32) -> F32:
     )
 
 
+@dataclass(frozen=True)
+class DepthLookup:
+    """The depth a drift map needs.
+
+    Attributes:
+        inv_depth: (H, W) float32 ``1 / Z`` of the undrifted raw right image (0: sky).
+        rho_max: the largest inverse depth accounted for (nearer surfaces are clipped to it).
+        stride: the parallax is solved on every ``stride``-th grid pixel and shared by its
+            ``stride x stride`` block (1: every pixel); a supersampled remap grid needs no
+            finer depth than the output grid.
+    """
+
+    inv_depth: F32
+    rho_max: float
+    stride: int = 1
+
+
+def _iterate(f: _Fields, depth: DepthLookup, k: int) -> tuple[F32, tuple[F32, F32]]:
+    """Fixed-point steps on every ``k``-th grid pixel: ``(rho, (map_x, map_y))`` there."""
+
+    def sub(a: F32) -> F32:
+        return a if k == 1 else a[::k, ::k]  # strided views: numpy's arithmetic takes them
+
+    (Ax, Ay), (Bx, By), (Cx, Cy) = ((sub(a), sub(b)) for a, b in (f.A, f.B, f.C))
+    bz = sub(f.bz)
+    sz, rho_max = np.float32(f.sz), np.float32(depth.rho_max)
+    mx, my = np.ascontiguousarray(Ax), np.ascontiguousarray(Ay)  # cv2.remap needs contiguous
+    rho = np.zeros(mx.shape, np.float32)
+    for _ in range(DEPTH_ITERATIONS):
+        w = _lookup(depth.inv_depth, mx, my)
+        # rho = min(w bz / (1 + w sz), rho_max); source = A + rho (B + rho C), in place
+        den = w * sz
+        den += 1.0
+        np.multiply(w, bz, out=rho)
+        rho /= den
+        np.minimum(rho, rho_max, out=rho)
+        mx = Cx * rho
+        mx += Bx
+        mx *= rho
+        mx += Ax
+        my = Cy * rho
+        my += By
+        my *= rho
+        my += Ay
+    return rho, (mx, my)
+
+
 def drift_grid_maps(
     calib: StereoCalibration,
     R_rect: F64,
     P_grid: F64,
     grid_size: tuple[int, int],
     motion: DriftMotion,
-    inv_depth: F32,
-    rho_max: float,
+    depth: DepthLookup,
 ) -> tuple[F32, F32]:
     """Fast :func:`drift_source_maps`: smooth fields on a lattice, depth per pixel.
 
@@ -388,18 +436,20 @@ def drift_grid_maps(
     drifted ray's inverse depth ``rho``; the dependence on ``rho`` is a quadratic fitted from
     exact evaluations at ``0, rho_max / 2, rho_max`` on a lattice of :data:`LATTICE_STRIDE`
     (third-order error in ``rho tau``, under 0.01 px for calq's drifts); only the depth lookup
-    is done per pixel. ``rho`` above ``rho_max`` is clipped.
+    is done per pixel (per ``depth.stride`` block). ``rho`` above ``rho_max`` is clipped.
 
     Returns:
         ``(map_x, map_y)``, (gh, gw) float32 sources in the undrifted raw right image.
     """
-    f = _fields(calib, R_rect, P_grid, grid_size, motion, rho_max)
-    mx, my = f.A[0], f.A[1]
+    f = _fields(calib, R_rect, P_grid, grid_size, motion, depth.rho_max)
     if not np.any(motion.tau):
-        return mx, my
-    for _ in range(DEPTH_ITERATIONS):
-        w = _lookup(inv_depth, mx, my)
-        rho = np.minimum(w * f.bz / (1.0 + w * np.float32(f.sz)), np.float32(rho_max))
-        mx = f.A[0] + rho * (f.B[0] + rho * f.C[0])
-        my = f.A[1] + rho * (f.B[1] + rho * f.C[1])
+        return f.A[0], f.A[1]
+    k = max(1, int(depth.stride))
+    rho, maps = _iterate(f, depth, k)
+    if k == 1:
+        return maps
+    gh, gw = f.bz.shape
+    rho = np.ascontiguousarray(np.repeat(np.repeat(rho, k, axis=0), k, axis=1)[:gh, :gw])
+    mx = f.A[0] + rho * (f.B[0] + rho * f.C[0])
+    my = f.A[1] + rho * (f.B[1] + rho * f.C[1])
     return mx, my

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -34,6 +35,7 @@ from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.crop import Crop
 from calq_datagen.geometry.disturbance import apply_disturbance, as_disturbance, d_thr_vector
 from calq_datagen.geometry.drift import (
+    DepthLookup,
     DriftRange,
     drift_grid_maps,
     drift_motion,
@@ -45,6 +47,7 @@ from calq_datagen.geometry.harm import (
     RectifiedRig,
     harm_labels,
 )
+from calq_datagen.geometry.maps import RemapMaps
 from calq_datagen.geometry.rectify import (
     Image,
     PrefilterCache,
@@ -57,6 +60,11 @@ from calq_datagen.geometry.wode import WodeLabel, wode_label
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
+
+DEPTH_STRIDE = 2
+"""The parallax is solved once per ``DEPTH_STRIDE x DEPTH_STRIDE`` block of the remap grid
+(at the synthetic default's 696x256 output a block is about 2.5 raw pixels wide): a quarter of
+the per-pixel work, at the price of blocks straddling a depth edge taking one side's depth."""
 
 NEAREST_DISPARITY = 128.0 / 1392.0
 """Disparity of the nearest depth a drift dataset accounts for, as a fraction of the raw width."""
@@ -143,8 +151,10 @@ class DriftSample:
     rectification: Rectification
 
 
-def drift_right_maps(dplan: DriftPlan, d: F64, inv_depth: F32) -> tuple[F32, F32]:
-    """Remap-grid maps (half-pixel shift included) of the drifted right camera, float32."""
+def drift_right_maps(dplan: DriftPlan, d: F64, inv_depth: F32) -> RemapMaps:
+    """Remap-grid maps (half-pixel shift included) of the drifted right camera, in OpenCV's
+    fixed-point form like the plan's own maps (remapping with them is faster than with float
+    maps, conversion included)."""
     motion = drift_motion(dplan.calib, d)
     plan = dplan.plan
     mx, my = drift_grid_maps(
@@ -153,14 +163,14 @@ def drift_right_maps(dplan: DriftPlan, d: F64, inv_depth: F32) -> tuple[F32, F32
         dplan.P_grid_right,
         plan.grid_size,
         motion,
-        inv_depth,
-        dplan.drifts.max_inverse_depth,
+        DepthLookup(inv_depth, dplan.drifts.max_inverse_depth, max(DEPTH_STRIDE, plan.supersample)),
     )
     shift = np.float32(plan.map_shift)
     if shift:
         mx = mx + shift
         my = my + shift
-    return mx, my
+    m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    return np.asarray(m1), np.asarray(m2)
 
 
 def label_drift(
@@ -185,6 +195,20 @@ def label_drift(
     return wode_label(calib, d, d_thr), harm_labels(rig, crop, disparities_px)
 
 
+def _left(plan: RectifyPlan, left: Image, cache: PrefilterCache | None) -> Image:
+    """The left image: the same for every drift of a frame, so made once per frame (``cache``
+    is the caller's per-frame dict; the identity test on the raw array is exact, as in
+    :meth:`RectifyPlan._source`)."""
+    if cache is None:
+        return plan.rectify_side(left, "left")
+    key = ("drift-left", 0)
+    hit = cache.get(key)
+    if hit is None or hit[0] is not left:
+        hit = (left, plan.rectify_side(left, "left", cache))
+        cache[key] = hit
+    return hit[1]
+
+
 def make_drift_sample(
     dplan: DriftPlan,
     left: Image,
@@ -205,7 +229,7 @@ def make_drift_sample(
     d = as_disturbance(d)
     plan = dplan.plan
     plan.check_pair(left, right)
-    left_out = plan.rectify_side(left, "left", prefiltered)
+    left_out = _left(plan, left, prefiltered)
     maps = drift_right_maps(dplan, d, inv_depth)
     right_out = plan.rectify_side(right, "right", prefiltered, maps=maps)
     wode, harm = label_drift(

@@ -67,6 +67,7 @@ SUPERSAMPLE = 2
 """When shrinking, the fast path remaps at this many times the output size, then area-averages."""
 PREFILTER = 2
 """Box size of the fast path's raw-image prefilter when shrinking by about this factor."""
+MILD_SHRINK = 1.5  # below this shrink ratio a given-crop plan samples the output grid directly
 _PREFILTER_RANGE = (1.5, 2.5)  # shrink ratios handled by the prefilter instead of supersampling
 
 Image = NDArray[np.uint8]
@@ -372,6 +373,11 @@ def _fast_plan(
     crop = fast_crop(calib, rect) if given is None else given
     box = prefilter_size(crop, out_size)
     k = 1 if box > 1 else supersample_factor(crop, out_size)
+    if given is not None and min(crop.w / out_size[0], crop.h / out_size[1]) < MILD_SHRINK:
+        # a drift dataset's fixed crop: its right maps are made per sample on this grid, so a
+        # mild shrink is sampled directly (bilinear) instead of on a 2x grid, at a quarter of
+        # the cost; left and right are processed alike
+        k = 1
     grid = (out_size[0] * k, out_size[1] * k)
     shift = np.float32(0.5 if box % 2 == 0 else 0.0)  # the even box's centre, see prefilter()
     maps = []
