@@ -5,7 +5,9 @@ trial 0, a random disturbance for trials 1..N, drawn as in training: trial ``k``
 ``default_rng([seed, k])``), runs stereo ORB-SLAM3 on the full rectified images with the
 rectified intrinsics and baseline of that calibration (what a rig that believes it would do),
 and compares the trajectory with ground truth (evo). It also records the trial's WODE, its
-``e_epi`` (median over a few frames) and, with a predictor, the predicted WODE.
+``e_epi`` (median over a few frames), its harm labels ``misalignment_px`` and ``depth_error``
+(method section 10, in the trials' paper geometry; recomputed for kept trials on every run,
+without running ORB-SLAM3 again) and, with a predictor, the predicted WODE.
 
 Output folder::
 
@@ -58,7 +60,7 @@ from calq_datagen.odometry.settings import (
 from calq_datagen.odometry.slam import slam_available
 from calq_datagen.odometry.store import write_atomic
 from calq_datagen.odometry.summary import csv_text, summarize
-from calq_datagen.odometry.trial import FullRectifier, prediction_scale
+from calq_datagen.odometry.trial import FullRectifier, prediction_scale, with_harm_labels
 from calq_datagen.odometry.vocabulary import check_vocabulary, ensure_vocabulary
 from calq_datagen.sources.base import single_calibration
 
@@ -207,6 +209,8 @@ def evaluate_odometry(
     out.mkdir(parents=True, exist_ok=True)
     run = prepare_run(frames, out, config, predictor, vocabulary_progress)
     results = run_trials(run, out, int(config.trials), workers=config.workers, progress=progress)
+    # the harm labels of every trial, kept ones included: functions of the calibration and d
+    results = [with_harm_labels(r, run.settings) for r in results]
     sigma, sigma_source = config.sigma, None
     if sigma is not None:
         sigma_source = "--sigma"

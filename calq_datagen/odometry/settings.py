@@ -191,6 +191,10 @@ class TrialResult:
         path_length: metres, of the ground truth over the whole sequence.
         status: ``"ok"``, or ``"crashed"`` / ``"timeout"`` when ORB-SLAM3's process died.
         slam_seconds: wall time of the ORB-SLAM3 run.
+        misalignment_px, depth_error: the harm labels of the trial's calibration and
+            disturbance (method section 10; pixels, fraction), in the trials' own geometry
+            (paper: rectified with the believed calibration); NaN in results written before
+            they existed (the evaluation recomputes them).
     """
 
     trial: int
@@ -208,6 +212,8 @@ class TrialResult:
     path_length: float
     status: str
     slam_seconds: float
+    misalignment_px: float = math.nan
+    depth_error: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -1,8 +1,9 @@
 """The summary of a run's trials (method section 8): pure functions of the results.
 
-Spearman rank correlations of ATE RMSE with WODE, ``e_epi`` and the predicted WODE (with
-bootstrap intervals), the paired WODE-against-``e_epi`` comparison, the per-DoF tables, the
-2 sigma rule, and ``trials.csv``. Nothing here runs SLAM or touches files.
+Spearman rank correlations of ATE RMSE with WODE, ``e_epi``, the harm labels
+``misalignment_px`` and ``depth_error`` and the predicted WODE (with bootstrap intervals), the
+paired WODE-against-``e_epi`` comparison, the per-DoF tables, the 2 sigma rule, and
+``trials.csv``. Nothing here runs SLAM or touches files.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from scipy.stats import DegenerateDataWarning, bootstrap, rankdata, spearmanr
 
 from calq_common.errors import ConfigError
 from calq_datagen.geometry.disturbance import DOF_NAMES
+from calq_datagen.geometry.harm import HARM_LABELS
 from calq_datagen.odometry.settings import TrialResult
 
 DEFAULT_ATE_LIMIT_FRACTION = 0.01
@@ -76,8 +78,8 @@ def bootstrap_interval(*arrays: np.ndarray, seed: int = 0) -> list[float] | None
 def spearman(x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
     """Spearman's r, its p-value (``scipy.stats.spearmanr``), n and a 95 % bootstrap interval
     of r over the rows where both (N,) arrays are defined (``y`` may hold +inf: a failed run
-    ranked worst)."""
-    keep = np.isfinite(x) & ~np.isnan(y)
+    ranked worst; so may ``x``: a depth error with no positive disparity left)."""
+    keep = ~np.isnan(x) & ~np.isnan(y)
     n = int(keep.sum())
     if n < 3 or np.ptp(x[keep]) == 0 or np.ptp(y[keep]) == 0:
         return {"r": None, "p": None, "n": n, "ci95": None}
@@ -150,14 +152,15 @@ def summarize(
 ) -> dict[str, Any]:
     """Spearman correlations and the 2 sigma rule over the trials (method section 8).
 
-    - ``spearman``: rank correlation (r, p, n) of ATE RMSE with WODE, ``e_epi`` and (when
-      present) the predicted WODE, over the successful runs (tracked to the end, finite ATE);
-      ``spearman_all_runs`` ranks the failed runs above every ATE; each has a 95 % bootstrap
-      interval of r (``ci95``); ``wode_vs_e_epi`` is r(WODE) - r(e_epi) on the same runs,
-      with its paired bootstrap interval; ``spearman_by_dof`` relates ATE to each degree of
-      freedom's disturbance size ``|d_i|`` (successful runs), which shows the DoF the odometry
-      is most sensitive to, for choosing a per-DoF ``d_thr`` (``spearman_by_dof_all_runs``:
-      the same with a failed run ranked worst, which shows the DoF that breaks tracking).
+    - ``spearman``: rank correlation (r, p, n) of ATE RMSE with WODE, ``e_epi``, the harm
+      labels ``misalignment_px`` and ``depth_error`` and (when present) the predicted WODE,
+      over the successful runs (tracked to the end, finite ATE); ``spearman_all_runs`` ranks
+      the failed runs above every ATE; each has a 95 % bootstrap interval of r (``ci95``);
+      ``wode_vs_e_epi`` is r(WODE) - r(e_epi) on the same runs, with its paired bootstrap
+      interval; ``spearman_by_dof`` relates ATE to each degree of freedom's disturbance size
+      ``|d_i|`` (successful runs), which shows the DoF the odometry is most sensitive to, for
+      choosing a per-DoF ``d_thr`` (``spearman_by_dof_all_runs``: the same with a failed run
+      ranked worst, which shows the DoF that breaks tracking).
     - ``rule``: "calibration still valid" when the score (the predicted WODE with a checkpoint,
       else the true WODE) is within ``2 sigma`` of zero, against "odometry still works"
       (tracked to the end with ATE RMSE under the limit); accuracy and precision (of "valid").
@@ -171,6 +174,10 @@ def summarize(
         "wode": np.array([r.wode for r in results]),
         "e_epi": np.array([r.e_epi for r in results]),
     }
+    for name in HARM_LABELS:  # absent only from results made without them
+        values = np.array([getattr(r, name) for r in results])
+        if not np.isnan(values).all():
+            metrics[name] = values
     predicted = np.array([r.predicted_wode for r in results])
     has_pred = bool(np.isfinite(predicted).any())
     if has_pred:
@@ -209,6 +216,8 @@ CSV_COLUMNS = (
     "trial",
     "wode",
     "e_epi",
+    "misalignment_px",
+    "depth_error",
     "tracked",
     "tracked_fraction",
     "ate_rmse",

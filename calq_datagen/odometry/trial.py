@@ -12,7 +12,7 @@ import io
 import json
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -26,6 +26,7 @@ from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.maps import undistort_rectify_map
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import make_sample
+from calq_datagen.geometry.tolerance import labels_for
 from calq_datagen.geometry.transforms import stereo_rectify
 from calq_datagen.odometry.groundtruth import GroundTruth
 from calq_datagen.odometry.metrics import trajectory_errors
@@ -47,6 +48,23 @@ def trial_disturbance(settings: OdometrySettings, trial: int) -> np.ndarray:
     if trial == 0:
         return np.zeros(6)
     return disturbance_for(settings.seed, trial, settings.d_thr, settings.range_factor)
+
+
+TRIAL_GEOMETRY = "paper"
+"""The geometry of the trials: each sequence is rectified with the believed calibration
+``C + d`` while its images were formed by the true rig ``C`` (:class:`FullRectifier`)."""
+
+
+def with_harm_labels(result: TrialResult, settings: OdometrySettings) -> TrialResult:
+    """``result`` with the harm labels of its calibration and disturbance (method section 10):
+    paper geometry, the default disparities, the grid over the crop of the believed
+    calibration's own rectification at the run's ``alpha`` (the trials rectify whole images;
+    with ``alpha`` 0 that crop is within a pixel or two of the full image). Pure functions of
+    the calibration and ``d``: recomputed for stored results without running anything."""
+    labels = labels_for(
+        settings.calib, np.asarray(result.disturbance), TRIAL_GEOMETRY, alpha=settings.alpha
+    )
+    return replace(result, misalignment_px=labels.misalignment_px, depth_error=labels.depth_error)
 
 
 def _read_pair(ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
@@ -205,6 +223,7 @@ def run_trial(run: OdometryRun, trial: int, out: Path) -> TrialResult:
         status="ok",
         slam_seconds=slam.seconds,
     )
+    result = with_harm_labels(result, settings)
     write_result(out, result, settings.key())
     for p in work.iterdir():
         p.unlink()
@@ -220,7 +239,7 @@ def crashed_result(run: OdometryRun, trial: int, out: Path, status: str) -> Tria
     except (OSError, ValueError):
         labels = trial_labels(settings, trial_disturbance(settings, trial), run.predictor)
     labels = {k: (float("nan") if v is None else float(v)) for k, v in labels.items()}
-    return TrialResult(
+    result = TrialResult(
         trial=trial,
         disturbance=tuple(float(v) for v in trial_disturbance(settings, trial)),
         wode=labels["wode"],
@@ -237,3 +256,4 @@ def crashed_result(run: OdometryRun, trial: int, out: Path, status: str) -> Tria
         status=status,
         slam_seconds=float("nan"),
     )
+    return with_harm_labels(result, settings)

@@ -18,6 +18,7 @@ from conftest import EUROC_V101, KITTI_DATE, KITTI_SYNC
 
 from calq_common.errors import CalqError, SourceError
 from calq_common.images import read_image
+from calq_datagen.geometry.tolerance import labels_for
 from calq_datagen.odometry import groundtruth as gtm
 from calq_datagen.odometry import vocabulary as voc
 from calq_datagen.odometry.metrics import trajectory_errors
@@ -31,7 +32,11 @@ from calq_datagen.odometry.slam import (
     settings_text,
 )
 from calq_datagen.odometry.store import read_result, trial_path
-from calq_datagen.odometry.trial import sequence_path_length
+from calq_datagen.odometry.trial import (
+    TRIAL_GEOMETRY,
+    sequence_path_length,
+    trial_disturbance,
+)
 
 # -- vocabulary ----------------------------------------------------------------------------
 
@@ -442,6 +447,11 @@ def test_crashed_trial_is_a_failed_run(tmp_path, fake_worker):
     r = run_in_process(run, tmp_path, 1, timeout_s=60)
     assert r.status == "crashed" and not r.tracked and math.isnan(r.ate_rmse)
     assert r.wode == 0.8 and r.e_epi == 2.5 and math.isnan(r.predicted_wode)
+    d = trial_disturbance(run.settings, 1)  # the harm labels: from the calibration and d alone
+    labels = labels_for(run.settings.calib, d, TRIAL_GEOMETRY, alpha=run.settings.alpha)
+    assert TRIAL_GEOMETRY == "paper"  # the trials rectify with the believed calibration
+    assert (r.misalignment_px, r.depth_error) == (labels.misalignment_px, labels.depth_error)
+    assert r.misalignment_px > 0
     assert r.path_length == pytest.approx(sequence_path_length(run.gt))
     back = read_result(tmp_path, 1, run.settings.key())  # recorded: a resume keeps it
     assert back is not None and back.to_dict() == r.to_dict()

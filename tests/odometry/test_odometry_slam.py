@@ -12,10 +12,13 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from calq_datagen.cli import main
+from calq_datagen.geometry.tolerance import labels_for
 from calq_datagen.odometry.slam import slam_available
+from calq_datagen.odometry.store import load_run
 
 SLAM_OK, SLAM_WHY = slam_available()
 pytestmark = pytest.mark.skipif(not SLAM_OK, reason=SLAM_WHY)
@@ -67,7 +70,9 @@ def test_odometry_two_trials_and_resume(synthetic_pipeline, tmp_path, capsys):
     assert all(float(r["wode"]) > 0 for r in rows[1:])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["trials"] == 3 and summary["frames"] == FRAMES
-    assert set(summary["spearman"]) == {"wode", "e_epi"}
+    assert set(summary["spearman"]) == {"wode", "e_epi", "misalignment_px", "depth_error"}
+    assert float(u["misalignment_px"]) < 1e-9 and float(u["depth_error"]) < 1e-12
+    assert all(float(r["misalignment_px"]) > 0 for r in rows[1:])
     assert summary["wode_vs_e_epi"]["successful_runs"]["n"] == 3 and "r(wode) - r(e_epi)" in stdout
     assert math.isclose(summary["ate_limit_m"], 0.01 * float(u["path_length"]), rel_tol=1e-4)
     for name in ("ate_vs_wode.png", "ate_vs_e_epi.png", "success_by_wode.png"):
@@ -83,6 +88,29 @@ def test_odometry_two_trials_and_resume(synthetic_pipeline, tmp_path, capsys):
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     with open(out / "trials.csv", newline="") as f:
         assert list(csv.DictReader(f)) == rows
+
+    # Results written before the harm labels existed: a re-run recomputes them (and the
+    # summary) from the stored disturbances, without running ORB-SLAM3 again.
+    for p in stamps:
+        if not p.name.endswith(".labels.json"):
+            record = json.loads(p.read_text())
+            del record["misalignment_px"], record["depth_error"]
+            p.write_text(json.dumps(record))
+    slam_files = {p: p.stat().st_mtime_ns for p in (out / "trials").glob("trial-*.*")}
+    (out / "summary.json").unlink()
+    code, _, stderr = _cli(args, capsys)
+    assert code == 0, stderr
+    assert {p: p.stat().st_mtime_ns for p in slam_files} == slam_files
+    with open(out / "trials.csv", newline="") as f:
+        assert list(csv.DictReader(f)) == rows
+    run = load_run(out)
+    for r in rows[1:]:
+        d = np.array([float(r[k]) for k in ("x", "y", "z", "alpha", "beta", "gamma")])
+        labels = labels_for(run.settings.calib, d, "paper", alpha=run.settings.alpha)
+        assert float(r["misalignment_px"]) == pytest.approx(labels.misalignment_px, rel=1e-5)
+        assert float(r["depth_error"]) == pytest.approx(labels.depth_error, rel=1e-5)
+    again = json.loads((out / "summary.json").read_text())
+    assert again["spearman"]["depth_error"] == summary["spearman"]["depth_error"]
 
     # Other settings in the same folder are refused, in one line.
     other = ["odometry", str(synthetic_pipeline), "--trials", "2", "--d-thr", "0.003"]

@@ -202,3 +202,43 @@ def test_nan_becomes_null_once():
     assert d["e_epi"] is None and d["predicted_wode"] is None and d["wode"] == 0.0
     assert nan_to_none({"a": math.nan, "b": 1.0, "c": "x"}) == {"a": None, "b": 1.0, "c": "x"}
     assert TrialResult.from_dict(json.loads(json.dumps(d))).to_dict() == d
+
+
+def test_summary_and_csv_carry_the_harm_labels():
+    """The harm labels join the Spearman tables when the results have them; an infinite depth
+    error (no positive disparity left) ranks worst; results made before them leave them out."""
+    n = 12
+    results = [
+        replace(
+            _result(i, wode=float((7 * i) % n), e_epi=0.5, ate=0.1 + 0.05 * i),
+            misalignment_px=0.1 * ((5 * i) % n),
+            depth_error=0.01 * i,
+        )
+        for i in range(n)
+    ]
+    results[-1] = replace(results[-1], depth_error=math.inf)
+    s = summarize(results)
+    assert list(s["spearman"]) == ["wode", "e_epi", "misalignment_px", "depth_error"]
+    assert (
+        s["spearman"]["depth_error"]["r"] == pytest.approx(1.0)
+        and s["spearman"]["depth_error"]["n"] == n
+    )
+    assert s["spearman"]["misalignment_px"]["r"] < 0.9
+    assert s["spearman_all_runs"]["depth_error"]["r"] == pytest.approx(1.0)
+    json.dumps(s, allow_nan=False)
+    rows = [r.split(",") for r in csv_text(results, 1.0).splitlines()]
+    col = {c: i for i, c in enumerate(rows[0])}
+    assert rows[2][col["misalignment_px"]] == "0.5" and rows[3][col["depth_error"]] == "0.02"
+    assert rows[-1][col["depth_error"]] == "inf"
+    old = summarize([replace(r, misalignment_px=math.nan, depth_error=math.nan) for r in results])
+    assert list(old["spearman"]) == ["wode", "e_epi"]
+
+
+def test_trial_result_reads_records_without_harm_labels():
+    r = replace(_result(3, 0.2, 0.5, 0.3), misalignment_px=0.4, depth_error=0.03)
+    d = r.to_dict()
+    assert d["misalignment_px"] == 0.4 and d["depth_error"] == 0.03
+    assert TrialResult.from_dict(d).to_dict() == d
+    old = {k: v for k, v in d.items() if k not in ("misalignment_px", "depth_error")}
+    back = TrialResult.from_dict(old)
+    assert math.isnan(back.misalignment_px) and math.isnan(back.depth_error)
