@@ -10,6 +10,10 @@ Each subcommand runs calq's own command-line verbs, times them, and stores what 
 - ``python -m bench.long odometry``: ``calq-datagen odometry pipelines/synthetic_odometry.yaml``
   with N trials (default 100) on the 300-frame synthetic drive, optionally with the trained
   checkpoint: the Spearman table of ATE RMSE against WODE and ``e_epi`` (method section 8).
+- ``python -m bench.long relabel``: recompute the harm labels ``misalignment_px`` and
+  ``depth_error`` (method section 10) of the stored odometry runs from their stored
+  disturbances (they are functions of the calibration and ``d`` only: no ORB-SLAM3), their rows
+  of ``trials.csv`` and their Spearman with ATE, then rewrite the markdown.
 - ``python -m bench.long report``: rewrite the markdown from the stored results.
 
 The output folders (``data/``, ``runs/``) are ignored by git; the commands are printed and
@@ -19,6 +23,7 @@ stored so that anyone can rerun them.
 from __future__ import annotations
 
 import argparse
+import csv
 import datetime as dt
 import io
 import json
@@ -27,17 +32,28 @@ import shlex
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from calq_datagen.analysis.correlation import correlate
+from calq_datagen.geometry.tolerance import labels_for
+from calq_datagen.odometry.settings import TrialResult
+from calq_datagen.odometry.summary import csv_text, spearman
+from calq_datagen.odometry.trial import TRIAL_GEOMETRY
+from calq_datagen.run.config import load_config
+from calq_datagen.synthetic import default_calibration
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "long_results.json"
 BIN = REPO / ".venv" / "bin"
 DOF_ORDER = ("x", "y", "z", "alpha", "beta", "gamma")
 FIRST_TRIALS = 30  # the trials the method's table needs at least
-METRIC_ORDER = {"wode": 0, "predicted_wode": 1, "e_epi": 2}
+METRIC_ORDER = {"wode": 0, "predicted_wode": 1, "e_epi": 2, "misalignment_px": 3, "depth_error": 4}
+HARM_METRICS = ("wode", "e_epi", "misalignment_px", "depth_error")
+ODOMETRY_PIPELINE = "pipelines/synthetic_odometry.yaml"  # the documented runs' sequence
 
 
 def _now() -> str:
@@ -150,6 +166,61 @@ def run_odometry(args: argparse.Namespace) -> dict[str, Any]:
         "summary": summary,
         "trials_csv": (REPO / out / "trials.csv").read_text().splitlines(),
     }
+
+
+# -- harm labels of stored runs --------------------------------------------------------------
+
+
+def _number(text: str) -> float:
+    return float(text) if text else math.nan
+
+
+def results_from_csv(lines: list[str]) -> list[TrialResult]:
+    """The trial results of a stored ``trials.csv`` (its numbers at 6 significant digits)."""
+    rows = list(csv.DictReader(io.StringIO("\n".join(lines))))
+    return [
+        TrialResult(
+            trial=int(r["trial"]),
+            disturbance=tuple(_number(r[k]) for k in DOF_ORDER),
+            wode=_number(r["wode"]),
+            delta=_number(r["delta"]),
+            e_epi=_number(r["e_epi"]),
+            e_epi_matches=_number(r["e_epi_matches"]),
+            predicted_wode=_number(r.get("predicted_wode", "")),
+            tracked=r["tracked"] == "1",
+            tracked_fraction=_number(r["tracked_fraction"]),
+            first_lost=int(r["first_lost"]),
+            ate_rmse=_number(r["ate_rmse"]),
+            rpe=_number(r["rpe"]),
+            path_length=_number(r["path_length"]),
+            status=r["status"],
+            slam_seconds=_number(r["slam_seconds"]),
+        )
+        for r in rows
+    ]
+
+
+def relabel(record: dict[str, Any], pipeline: str = ODOMETRY_PIPELINE) -> dict[str, Any]:
+    """An odometry run's record with the harm labels of its trials recomputed: the rows of
+    ``trials.csv`` and the Spearman entries of the summary (the other entries stay as the run
+    wrote them). The trials are those of ``pipeline`` (the synthetic drive, rendered through the
+    synthetic source's calibration), rectified in the paper geometry at its ``alpha``."""
+    calib, alpha = default_calibration(), load_config(str(REPO / pipeline)).alpha
+    results = []
+    for r in results_from_csv(record["trials_csv"]):
+        labels = labels_for(calib, np.asarray(r.disturbance), TRIAL_GEOMETRY, alpha=alpha)
+        results.append(
+            replace(r, misalignment_px=labels.misalignment_px, depth_error=labels.depth_error)
+        )
+    s = record["summary"]
+    ate = np.array([r.ate_rmse for r in results])
+    ok = np.array([r.tracked for r in results]) & np.isfinite(ate)
+    ate_all = np.where(ok, ate, np.inf)
+    for name in ("misalignment_px", "depth_error"):
+        v = np.array([getattr(r, name) for r in results])
+        s["spearman"][name] = spearman(v[ok], ate[ok])
+        s["spearman_all_runs"][name] = spearman(v, ate_all)
+    return {**record, "trials_csv": csv_text(results, s["ate_limit_m"]).splitlines()}
 
 
 # -- report ---------------------------------------------------------------------------------
@@ -325,15 +396,50 @@ def _odometry_markdown(name: str, r: dict[str, Any]) -> list[str]:
     ]
 
 
+def harm_table(runs: dict[str, Any]) -> list[str]:
+    """One table of the odometry runs that have the harm labels: Spearman of ATE RMSE with
+    wode, e_epi, misalignment_px and depth_error per run (runs tracked to the end; r over all
+    runs, a failed run ranked worst, where some failed)."""
+    named = [
+        (name, r["summary"])
+        for name, r in runs.items()
+        if "summary" in r and "depth_error" in r["summary"]["spearman"]
+    ]
+    if not named:
+        return []
+    lines = [
+        "### Harm labels against ORB-SLAM3's ATE, the documented runs",
+        "",
+        "Spearman of ATE RMSE with each metric over the runs tracked to the end (`r`, its 95 %"
+        " bootstrap interval, `p`, `n`); `r all` ranks a failed run worst (all trials). "
+        "`misalignment_px` and `depth_error` (method section 10) are recomputed from each "
+        "trial's calibration and disturbance alone (paper geometry, as the trials are "
+        "rectified; `python -m bench.long relabel`).",
+        "",
+        "| run | `d_thr` | metric | r | 95 % CI | p | n | r all | n all |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, s in named:
+        d_thr = runs[name]["d_thr"]
+        for metric in HARM_METRICS:
+            v, a = s["spearman"][metric], s["spearman_all_runs"][metric]
+            lines.append(
+                f"| `{name}` | {d_thr} | {metric} | {_f(v['r'])} | {_ci(v.get('ci95'))} "
+                f"| {_p(v['p'])} | {v['n']} | {_f(a['r'])} | {a['n']} |"
+            )
+    return [*lines, ""]
+
+
 def markdown(runs: dict[str, Any]) -> list[str]:
-    """The markdown of the stored runs, in their order (training and odometry sections)."""
+    """The markdown of the stored runs, in their order (training and odometry sections), and
+    the harm labels' table of the odometry runs."""
     lines: list[str] = []
     for name, r in runs.items():
         if "eval" in r:
             lines += _train_markdown(name, r)
         elif "summary" in r:
             lines += _odometry_markdown(name, r)
-    return lines
+    return lines + harm_table(runs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -354,12 +460,17 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--d-thr", default="0.002")
     o.add_argument("--workers", type=int, default=2)
     o.add_argument("--checkpoint", default=None)
+    sub.add_parser("relabel", help="recompute the stored odometry runs' harm labels")
     sub.add_parser("report", help="rewrite the markdown from the stored results")
     args = ap.parse_args(argv)
     if args.what == "train":
         _store(args.name, run_train(args))
     elif args.what == "odometry":
         _store(args.name, run_odometry(args))
+    elif args.what == "relabel":
+        for name, record in _load()["runs"].items():
+            if "summary" in record:
+                _store(name, relabel(record))
     else:
         _store()
     print("\n".join(_load().get("markdown", [])))
