@@ -6,6 +6,11 @@ source:
   root: ${DATA_ROOT}
   sequences: [V1_01_easy]
 d_thr: 0.025                # metres / radians, the paper's EuRoC threshold
+# A per-DoF d_thr from what stereo can tolerate (drift geometry; 1 px rows, 2 % depth):
+#   calq-datagen threshold --calib ${DATA_ROOT}/V1_01_easy --format euroc \
+#     --max-misalignment-px 1.0 --max-depth-error 0.02
+# printed for this rig (cam0/cam1):
+# d_thr: [0.002159, 0.002984, 0.005088, 0.002073, 0.0007759, 0.004564]
 range_factor: 1.5
 samples_per_frame: 8
 seen_samples_per_frame: 2

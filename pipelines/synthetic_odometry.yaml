@@ -9,6 +9,11 @@ source:
   frames: 300
   seed: 0
 d_thr: 0.05
+# A per-DoF d_thr from what stereo can tolerate (drift geometry; 1 px rows, 2 % depth):
+#   calq-datagen threshold --calib data/synthetic_odometry/2011_09_26/calib_cam_to_cam.txt \
+#     --max-misalignment-px 1.0 --max-depth-error 0.02
+# printed for this rig (the same KITTI 2011_09_26 02/03 calibration as synthetic.yaml):
+# d_thr: [0.01045, 0.01444, 0.02975, 0.001001, 0.0003701, 0.002495]
 range_factor: 1.5
 samples_per_frame: 4
 seen_samples_per_frame: 1
