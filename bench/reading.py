@@ -45,7 +45,7 @@ def _loader_rate(root: Path, workers: int, batch_size: int, epochs: int = 3) -> 
         n = 0
         t0 = time.perf_counter()
         for batch in loader:
-            n += len(batch["wode"])
+            n += len(batch["target"])
         if epoch:
             best = max(best, n / (time.perf_counter() - t0))
     return best

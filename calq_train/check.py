@@ -5,11 +5,13 @@ A raw (unrectified) pair is rectified with the rig's stored calibration by
 with the
 output size, alpha and method the training shards were made with (kept in the checkpoint),
 then brought to the network input exactly as training samples were
-(:func:`calq_train.data.to_network_input`). CalQNet predicts WODE and the method's rule gives
-the verdict: "valid" when the prediction is below ``2 sigma``, "recalibrate" otherwise.
+(:func:`calq_train.data.to_network_input`). CalQNet predicts its labels (WODE, vertical
+misalignment in pixels, depth error) and :mod:`calq_train.verdict` judges each against the
+user's tolerance ("tolerance" rule: recalibrate / valid / uncertain), or WODE alone by the
+paper's rule ("paper": valid within 2 sigma of zero).
 
 Over a folder of pairs (``left/`` and ``right/`` with matching file names, or a sequence source)
-the verdict is taken on the median prediction, which one odd frame cannot swing.
+the verdict is taken on the median prediction per label, which one odd frame cannot swing.
 """
 
 from __future__ import annotations
@@ -26,11 +28,20 @@ import torch
 from calq_common.errors import CheckpointError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
-from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
+from calq_train.checkpoint import (
+    labels_of,
+    load_checkpoint,
+    model_from_checkpoint,
+    per_label,
+    thresholds_of,
+    tolerances_of,
+)
 from calq_train.data import to_network_input
 from calq_train.distributed import resolve_device
-from calq_train.evaluate import verdict
 from calq_train.model import CalQNet
+from calq_train.verdict import overall_verdict, paper_verdict, tolerance_verdict
+
+RULES = ("tolerance", "paper")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
@@ -49,7 +60,7 @@ class Predictor:
 
     Attributes:
         model: CalQNet in eval mode on ``device``.
-        sigma: the decision sigma (test split, new scenes), WODE units.
+        sigmas: the decision sigma per label (test split, new scenes), label units.
         calibration: the rig calibration the training shards were made with.
         output_size: ``(w, h)`` of the shards' rectified images, pixels.
         alpha, method: the rectification settings of the shards.
@@ -57,10 +68,13 @@ class Predictor:
         delta_thr: the WODE normalisation of the training shards (``delta`` at every DoF's
             ``d_thr``), so that a prediction converts to another ``d_thr``; None when the
             checkpoint does not store it.
+        labels, thresholds: the predicted labels in output order, and what each output is
+            multiplied by to give label units.
+        tolerances: the checkpoint's default tolerance per label, label units.
     """
 
     model: CalQNet
-    sigma: float
+    sigmas: dict[str, float]
     calibration: StereoCalibration
     output_size: tuple[int, int]
     alpha: float
@@ -69,10 +83,16 @@ class Predictor:
     device: torch.device
     checkpoint: Path
     delta_thr: float | None = None
+    labels: tuple[str, ...] = ("wode",)
+    thresholds: tuple[float, ...] = (1.0,)
+    tolerances: dict[str, float] = field(default_factory=dict)
 
     @property
-    def threshold(self) -> float:
-        return 2.0 * self.sigma
+    def sigma(self) -> float:
+        """WODE's decision sigma (the paper's rule, and the odometry trials)."""
+        if "wode" not in self.sigmas:
+            raise CheckpointError(f"{self.checkpoint}: the network does not predict wode")
+        return self.sigmas["wode"]
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: str = "cpu") -> Predictor:
@@ -81,8 +101,9 @@ class Predictor:
         ckpt = load_checkpoint(path)
         model = model_from_checkpoint(ckpt, path)
         data = ckpt["data"]
-        sigma = ckpt.get("sigma")
-        if sigma is None or not math.isfinite(float(sigma)) or float(sigma) <= 0:
+        labels = labels_of(ckpt)
+        sigmas = per_label(ckpt.get("sigma"), labels) or {}
+        if not all(_positive_or_none(sigmas.get(k)) for k in labels):
             raise CheckpointError(f"{path}: no decision sigma stored; run calq-train eval first")
         try:
             calib = StereoCalibration.from_json(data["calibration"], source=f"{path} [data]")
@@ -96,7 +117,7 @@ class Predictor:
         dev = resolve_device(device)
         return cls(
             model=model.to(dev),
-            sigma=float(sigma),
+            sigmas={k: sigmas[k] for k in labels},
             calibration=calib,
             output_size=(w, h),
             alpha=alpha,
@@ -105,6 +126,9 @@ class Predictor:
             device=dev,
             checkpoint=path,
             delta_thr=_positive_or_none(data.get("delta_thr")),
+            labels=labels,
+            thresholds=tuple(thresholds_of(ckpt).values()),
+            tolerances=tolerances_of(ckpt),
         )
 
     def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
@@ -135,42 +159,104 @@ class Predictor:
         )
 
     @torch.no_grad()
-    def predict(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> np.ndarray:
-        """WODE of prepared pairs (each (h, w, C) uint8), (n,) float64."""
+    def predict_labels(
+        self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]
+    ) -> np.ndarray:
+        """Every label of prepared pairs (each (h, w, C) uint8), (n, L) float64 in label
+        units (columns in the order of :attr:`labels`)."""
         out = []
         for s in range(0, len(lefts), 16):
             batch = [
                 torch.from_numpy(np.stack(x[s : s + 16])).to(self.device).permute(0, 3, 1, 2)
                 for x in (lefts, rights)
             ]
-            out.append(self.model(batch[0].float(), batch[1].float()).cpu().numpy())
-        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
+            p = self.model(batch[0].float(), batch[1].float()).cpu().numpy()
+            out.append(p.reshape(len(p), -1).astype(np.float64))
+        if not out:
+            return np.zeros((0, len(self.labels)))
+        return np.concatenate(out) * np.asarray(self.thresholds)
+
+    def predict(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> np.ndarray:
+        """WODE of prepared pairs (each (h, w, C) uint8), (n,) float64."""
+        if "wode" not in self.labels:
+            raise CheckpointError(f"{self.checkpoint}: the network does not predict wode")
+        return self.predict_labels(lefts, rights)[:, self.labels.index("wode")]
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """The verdict on one label: the median prediction over the frames and its sigma (label
+    units), the tolerance it was judged against (None under the paper's rule) and the verdict."""
+
+    label: str
+    median: float
+    sigma: float
+    tolerance: float | None
+    verdict: str
 
 
 @dataclass(frozen=True)
 class CheckResult:
-    """Per-frame predictions (name, WODE), their median, and the verdict on the median."""
+    """Per-frame predictions (name, (L,) label values), the judgement per label of the median,
+    the overall verdict, and which rule gave them."""
 
-    frames: tuple[tuple[str, float], ...]
-    sigma: float
-    threshold: float
-    median: float
+    frames: tuple[tuple[str, tuple[float, ...]], ...]
+    labels: tuple[str, ...]
+    judgements: tuple[Judgement, ...]
     verdict: str
+    rule: str = "tolerance"
     calibration: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "frames": [
-                {"frame": n, "wode": w, "verdict": verdict(w, self.sigma)} for n, w in self.frames
+                {"frame": n, **dict(zip(self.labels, v, strict=True))} for n, v in self.frames
             ],
-            "median_wode": self.median,
-            "sigma": self.sigma,
-            "threshold": self.threshold,
+            "labels": {
+                j.label: {
+                    "median": j.median,
+                    "sigma": j.sigma,
+                    "tolerance": j.tolerance,
+                    "verdict": j.verdict,
+                }
+                for j in self.judgements
+            },
+            "rule": self.rule,
             "verdict": self.verdict,
+            "note": "median is a prediction of CalQNet; sigma its error on new scenes",
             "calibration": self.calibration,
             **self.extra,
         }
+
+
+@dataclass(frozen=True)
+class Rule:
+    """How ``check`` judges: ``tolerance`` (against ``tolerances``, {label: value}; None values
+    and missing labels: the checkpoint's defaults) or ``paper`` (WODE within 2 sigma of 0)."""
+
+    name: str = "tolerance"
+    tolerances: dict[str, float | None] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.name not in RULES:
+            raise CheckpointError(f"rule: expected one of {', '.join(RULES)}, got {self.name!r}")
+
+
+def judge(p: Predictor, values: np.ndarray, rule: Rule) -> tuple[tuple[Judgement, ...], str]:
+    """The judgement per label of the medians of ``values`` (n, L) and the overall verdict."""
+    medians = np.median(np.asarray(values).reshape(len(values), -1), axis=0)
+    if rule.name == "paper":
+        m, s = float(medians[p.labels.index("wode")]), p.sigma
+        v = paper_verdict(m, s)
+        return (Judgement("wode", m, s, None, v),), v
+    given = {k: t for k, t in rule.tolerances.items() if t is not None}
+    out = []
+    for c, k in enumerate(p.labels):
+        tol = float(given.get(k, p.tolerances[k]))
+        m, s = float(medians[c]), p.sigmas[k]
+        out.append(Judgement(k, m, s, tol, tolerance_verdict(m, s, tol)))
+    return tuple(out), overall_verdict([j.verdict for j in out])
 
 
 def _check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalibration) -> None:
@@ -181,14 +267,18 @@ def _check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalib
             raise ImageError(f"{p}: image is {w}x{h}, the calibration expects {W}x{H}")
 
 
-def _result(p: Predictor, names: list[str], wode: np.ndarray, calib: StereoCalibration):
-    median = float(np.median(wode))
+def _result(
+    p: Predictor, names: list[str], values: np.ndarray, calib: StereoCalibration, rule: Rule
+) -> CheckResult:
+    judgements, overall = judge(p, values, rule)
     return CheckResult(
-        frames=tuple(zip(names, (float(v) for v in wode), strict=True)),
-        sigma=p.sigma,
-        threshold=p.threshold,
-        median=median,
-        verdict=verdict(median, p.sigma),
+        frames=tuple(
+            (n, tuple(float(x) for x in row)) for n, row in zip(names, values, strict=True)
+        ),
+        labels=p.labels,
+        judgements=judgements,
+        verdict=overall,
+        rule=rule.name,
         calibration=calib.source,
     )
 
@@ -199,15 +289,23 @@ def check_pair(
     right: str | Path,
     calib: StereoCalibration | None = None,
     device: str = "cpu",
+    rule: Rule = Rule(),
 ) -> CheckResult:
     """Verdict on one raw pair (files) rectified with ``calib`` (default: the trained rig's)."""
     p = Predictor.load(checkpoint, device)
+    _check_rule(p, rule)
     cal = p.resolve_calibration(calib)
     img_l, img_r = read_image(left), read_image(right)
     _check_pair_size(Path(left), Path(right), img_l, img_r, cal)
     x_l, x_r = p.prepare(img_l, img_r, cal)
-    wode = p.predict([x_l], [x_r])
-    return _result(p, [Path(left).name], wode, cal)
+    return _result(p, [Path(left).name], p.predict_labels([x_l], [x_r]), cal, rule)
+
+
+def _check_rule(p: Predictor, rule: Rule) -> None:
+    if rule.name == "paper" and "wode" not in p.labels:
+        raise CheckpointError(
+            f"{p.checkpoint}: the paper's rule judges wode, which this network does not predict"
+        )
 
 
 def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
@@ -241,6 +339,7 @@ def check_pairs(
     source: str | None = None,
     device: str = "cpu",
     limit: int | None = None,
+    rule: Rule = Rule(),
 ) -> CheckResult:
     """Verdict on the median WODE over many raw pairs.
 
@@ -250,6 +349,7 @@ def check_pairs(
     ``calib`` is given. ``limit`` keeps the first frames only.
     """
     p = Predictor.load(checkpoint, device)
+    _check_rule(p, rule)
     names: list[str] = []
     lefts: list[np.ndarray] = []
     rights: list[np.ndarray] = []
@@ -278,5 +378,4 @@ def check_pairs(
             lefts.append(x_l)
             rights.append(x_r)
             used = cal
-    wode = p.predict(lefts, rights)
-    return _result(p, names, wode, used)
+    return _result(p, names, p.predict_labels(lefts, rights), used, rule)

@@ -5,11 +5,17 @@ holding the weights (``model``), ``model_spec``, ``normalisation``, the training
 ``data`` (what the shards were and how their pairs were rectified, so that ``check`` can
 prepare a live pair exactly like the samples: :func:`rectify_settings`), the ``epoch``, and
 the optimiser, scheduler, scaler and RNG states that ``fit --resume`` continues from.
+
+Per label (in the order of the network's outputs): ``labels``, ``label_thresholds`` and
+``sigma`` (the decision sigma on the test split, label units) and ``tolerances`` (the user's
+defaults for ``check``), each ``{label: value}``. A checkpoint without ``labels`` is a WODE
+checkpoint, and its ``sigma`` a single number: :func:`labels_of`, :func:`per_label` read both.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,7 +24,7 @@ import torch
 
 from calq_common.atomic import atomic_path
 from calq_common.errors import CheckpointError, ConfigError
-from calq_train.config import TrainConfig, config_from_dict
+from calq_train.config import DEFAULT_TOLERANCES, TrainConfig, config_from_dict
 from calq_train.data import Normalisation
 from calq_train.model import CalQNet, ModelSpec
 
@@ -73,6 +79,42 @@ def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint")
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"{path}: model weights do not fit CalQNet ({first})") from None
     return model.eval()
+
+
+def labels_of(ckpt: Mapping[str, Any]) -> tuple[str, ...]:
+    """The labels a checkpoint's network predicts, in output order (none stored: wode)."""
+    return tuple(ckpt.get("labels") or ("wode",))
+
+
+def per_label(value: Any, labels: tuple[str, ...]) -> dict[str, float] | None:
+    """A stored per-label value as ``{label: float}``: a mapping as it is, a single number
+    (an old WODE checkpoint's sigma) for the one label; None when nothing is stored."""
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        return {str(k): float(v) for k, v in value.items()}
+    return {labels[0]: float(value)}
+
+
+def thresholds_of(ckpt: Mapping[str, Any]) -> dict[str, float]:
+    """``{label: threshold}`` the network's outputs are multiplied by (none stored: 1.0)."""
+    stored = ckpt.get("label_thresholds") or {}
+    return {k: float(stored.get(k, 1.0)) for k in labels_of(ckpt)}
+
+
+def tolerances_of(
+    ckpt: Mapping[str, Any], overrides: Mapping[str, float | None] | None = None
+) -> dict[str, float]:
+    """The user's tolerance per label of the checkpoint (label units): ``overrides`` (None
+    values ignored), else the stored ``tolerances``, else :data:`DEFAULT_TOLERANCES`."""
+    stored = ckpt.get("tolerances") or {}
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    out = {}
+    for k in labels_of(ckpt):
+        out[k] = float(given.get(k, stored.get(k, DEFAULT_TOLERANCES.get(k, math.nan))))
+        if not (math.isfinite(out[k]) and out[k] > 0):
+            raise ConfigError(f"tolerance of {k}: expected a positive number, got {out[k]}")
+    return out
 
 
 def update_checkpoint(path: str | Path, **values: Any) -> None:

@@ -55,6 +55,26 @@ _PATH = click.Path(path_type=Path)
 _DEVICE = click.Choice(["auto", "cpu", "cuda"])
 
 
+_TOLERANCES = {
+    "max_misalignment_px": ("misalignment_px", "vertical misalignment, px (default 1.0)"),
+    "max_depth_error": ("depth_error", "depth error, a fraction: 0.02 is 2 % (default 0.02)"),
+    "max_wode": ("wode", "WODE (default 1.0: every DoF at its d_thr)"),
+}
+
+
+def _tolerance_options(f):
+    """``--max-misalignment-px``, ``--max-depth-error``, ``--max-wode``: the user's tolerances
+    (default: the checkpoint's, from the training config)."""
+    for name, (_, what) in reversed(_TOLERANCES.items()):
+        flag = "--" + name.replace("_", "-")
+        f = click.option(flag, name, type=float, help=f"Tolerated {what}.")(f)
+    return f
+
+
+def _tolerances(values: dict) -> dict[str, float | None]:
+    return {_TOLERANCES[k][0]: v for k, v in values.items()}
+
+
 @click.group(name="calq-train", help=_pkg_doc)
 @click.version_option(package_name="calq", prog_name="calq-train")
 def cli() -> None:
@@ -112,9 +132,10 @@ def fit(
         result = fit_run(shards, out, config, resume=resume, progress=progress)
     if not main_rank:
         return
+    sigmas = ", ".join(f"{k} {v:.4f}" for k, v in result.best_sigma.items())
     click.echo(
         f"best epoch {result.best_epoch}: test loss {result.best_test_loss:.4f}, "
-        f"sigma {result.best_sigma:.4f} -> {Path(out) / 'best.pt'}"
+        f"sigma {sigmas} -> {Path(out) / 'best.pt'}"
     )
 
 
@@ -139,41 +160,81 @@ def fit(
 @click.option("--batch-size", type=int, default=64, show_default=True)
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
-def eval_cmd(checkpoint, shards, split, out, works_below, batch_size, workers, device) -> None:
+@_tolerance_options
+def eval_cmd(
+    checkpoint, shards, split, out, works_below, batch_size, workers, device, **tolerances
+) -> None:
     """Evaluate a checkpoint on a split; a test evaluation stores sigma in the checkpoint."""
     from calq_train.evaluate import EvalOptions, evaluate
 
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
-    options = EvalOptions(split, works_below, batch_size, workers, device)
+    tol = _tolerances(tolerances)
+    options = EvalOptions(split, works_below, batch_size, workers, device, tolerances=tol)
     r = evaluate(checkpoint, shards, out, options)
-    m, d = r.metrics, r.metrics["decision"]
+    click.echo(_format_eval(r.metrics, r.metrics_path))
 
-    def ratio(v: float) -> str:  # precision has no value when nothing is judged valid
-        return "n/a" if v != v else f"{v:.3f}"
 
-    click.echo(
-        f"{split} ({m['scene']} scenes): n {m['n']}, sigma {m['sigma']:.4f}, "
-        f"mae {m['mae']:.4f}, mse {m['mse']:.4f}, spearman {m['spearman']:.3f}; "
-        f"2-sigma rule: accuracy {ratio(d['accuracy'])}, precision {ratio(d['precision'])}, "
-        f"recall {ratio(d['recall'])} -> {r.metrics_path}"
+def _ratio(v: float) -> str:  # precision has no value when nothing is judged positive
+    return "n/a" if v != v else f"{v:.3f}"
+
+
+def _rule_text(r: dict) -> str:
+    return (
+        f"decided {_ratio(r['decided_share'])} ({r['uncertain']} uncertain), accuracy "
+        f"{_ratio(r['accuracy'])}, precision {_ratio(r['precision'])}, recall "
+        f"{_ratio(r['recall'])}"
     )
 
 
+def _format_eval(m: dict, path: Path) -> str:
+    """Per label its errors and the tolerance rule's scores; the paper's rule for WODE."""
+    rule = m["tolerance_rule"]
+    lines = [f"{m['split']} ({m['scene']} scenes), n {m['n']}:"]
+    for k, x in m["labels"].items():
+        lines.append(
+            f"  {k}: sigma {x['sigma']:.4f}, mae {x['mae']:.4f}, mse {x['mse']:.4g}, "
+            f"spearman {x['spearman']:.3f}; tolerance {rule['labels'][k]['tolerance']:g}: "
+            + _rule_text(rule["labels"][k])
+        )
+    lines.append(
+        f"  overall tolerance rule ({rule['overall']['positive']}): " + _rule_text(rule["overall"])
+    )
+    if "decision" in m:
+        d = m["decision"]
+        lines.append(
+            f"  paper's 2-sigma rule on wode ({d['positive']}): accuracy "
+            f"{_ratio(d['accuracy'])}, precision {_ratio(d['precision'])}, recall "
+            f"{_ratio(d['recall'])}"
+        )
+    lines.append(f"-> {path}")
+    return "\n".join(lines)
+
+
 def _format_check(result, as_json: bool) -> str:
+    from calq_train.verdict import PREDICTION_NOTE, verdict_line
+
     if as_json:
         return json.dumps(result.to_dict(), indent=2)
     lines = []
     if len(result.frames) > 1:
         width = max(len(n) for n, _ in result.frames)
-        lines += [f"{n:<{width}}  wode {w:.4f}" for n, w in result.frames]
-        head = f"median wode {result.median:.4f} over {len(result.frames)} pairs"
-    else:
-        head = f"wode {result.median:.4f}"
-    lines.append(
-        f"{head} (sigma {result.sigma:.4f}, threshold 2 sigma = {result.threshold:.4f}): "
-        f"{result.verdict}"
-    )
+        for n, values in result.frames:
+            cells = "  ".join(f"{k} {v:.4f}" for k, v in zip(result.labels, values, strict=True))
+            lines.append(f"{n:<{width}}  {cells}")
+        lines.append(f"median over {len(result.frames)} pairs:")
+    for j in result.judgements:
+        if j.tolerance is None:  # the paper's rule
+            lines.append(
+                f"WODE {j.median:.4f} +- {j.sigma:.4f} (paper's rule: valid below 2 sigma = "
+                f"{2 * j.sigma:.4f}): {j.verdict}"
+            )
+        else:
+            lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
+    if result.rule == "tolerance":
+        lines.append(f"({PREDICTION_NOTE})")
+        more = " (look at more frames)" if result.verdict == "uncertain" else ""
+        lines.append(f"overall: {result.verdict}{more}")
     return "\n".join(lines)
 
 
@@ -195,9 +256,21 @@ def _format_check(result, as_json: bool) -> str:
 @click.option("--limit", type=int, help="Use the first N pairs of --pairs only.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @click.option("--device", type=_DEVICE, default="cpu", show_default=True)
-def check(checkpoint, calib, left, right, pairs, source, limit, as_json, device) -> None:
-    """Verdict (valid / recalibrate) on a raw pair, or on the median over many pairs."""
-    from calq_train.check import check_pair, check_pairs
+@click.option(
+    "--rule",
+    type=click.Choice(["tolerance", "paper"]),
+    default="tolerance",
+    show_default=True,
+    help="tolerance: each label against your tolerance; paper: WODE within 2 sigma of 0.",
+)
+@_tolerance_options
+def check(
+    checkpoint, calib, left, right, pairs, source, limit, as_json, device, rule, **tolerances
+) -> None:
+    """Verdict (valid / recalibrate / uncertain) on a raw pair, or on the median over many
+    pairs: recalibrate when prediction - 2 sigma exceeds the tolerance, valid when
+    prediction + 2 sigma is below it."""
+    from calq_train.check import Rule, check_pair, check_pairs
 
     single = left is not None or right is not None
     if single == (pairs is not None) or (single and (left is None or right is None)):
@@ -211,10 +284,11 @@ def check(checkpoint, calib, left, right, pairs, source, limit, as_json, device)
         from calq_datagen.formats import load_calibration
 
         cal = load_calibration(calib)
+    how = Rule(rule, _tolerances(tolerances))
     if single:
-        result = check_pair(checkpoint, left, right, cal, device)
+        result = check_pair(checkpoint, left, right, cal, device, how)
     else:
-        result = check_pairs(checkpoint, pairs, cal, source, device, limit)
+        result = check_pairs(checkpoint, pairs, cal, source, device, limit, how)
     click.echo(_format_check(result, as_json))
 
 

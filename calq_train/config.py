@@ -8,7 +8,7 @@ dropout 0.5, photometric augmentation only (a geometric one would change the lab
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +20,13 @@ from calq_train.model import feature_map_size
 
 # Options that may change when a run is resumed; anything else must match the stored config.
 RESUMABLE_OVERRIDES = ("epochs", "workers", "device")
+# The labels a network can regress (method sections 5 and 10); e_epi is the baseline, not a
+# target (it has NaN where too few features match).
+TRAINABLE_LABELS = ("wode", "misalignment_px", "depth_error")
+# The user's tolerance per label when neither the config nor the command line gives one:
+# WODE 1 (every DoF at its d_thr), 1 px of vertical misalignment (where stereo matching
+# starts to fail), 2 % depth error.
+DEFAULT_TOLERANCES: dict[str, float] = {"wode": 1.0, "misalignment_px": 1.0, "depth_error": 0.02}
 
 
 @dataclass(frozen=True)
@@ -43,6 +50,10 @@ class TrainConfig:
     convert RGB shards to one channel. ``amp`` / ``pin_memory``: ``None`` means on for CUDA.
     ``max_train_samples`` / ``max_test_samples``: use an evenly spaced subset of the split.
     ``norm_samples``: how many train items the normalisation statistics are taken from.
+    ``labels``: the regressed labels (one network output each, in this order); ``label_weights``
+    ({label: weight}, missing: 1) weigh their terms of the MSE over normalised targets;
+    ``tolerances`` ({label: value}, missing: :data:`DEFAULT_TOLERANCES`) are the user's limits
+    that ``check`` judges against, in label units.
     """
 
     epochs: int = 60
@@ -65,12 +76,26 @@ class TrainConfig:
     max_test_samples: int | None = None
     eval_batch_size: int = 64
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    labels: tuple[str, ...] = ("wode",)
+    label_weights: Mapping[str, float] = field(default_factory=dict)
+    tolerances: Mapping[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         if d["input_size"] is not None:
             d["input_size"] = list(d["input_size"])
+        d["labels"] = list(self.labels)
+        d["label_weights"] = dict(self.label_weights)
+        d["tolerances"] = dict(self.tolerances)
         return d
+
+    def weights(self) -> tuple[float, ...]:
+        """The loss weight of each label, in the order of ``labels``."""
+        return tuple(float(self.label_weights.get(k, 1.0)) for k in self.labels)
+
+    def tolerance(self, label: str) -> float:
+        """The user's tolerance for ``label``, in label units."""
+        return float(self.tolerances.get(label, DEFAULT_TOLERANCES[label]))
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "config") -> TrainConfig:
@@ -104,6 +129,7 @@ _POS_INT = (lambda v: v >= 1, "an integer >= 1")
 _NONNEG_INT = (lambda v: v >= 0, "an integer >= 0")
 _NONNEG = (lambda v: math.isfinite(v) and v >= 0, "a number >= 0")
 _FRACTION = (lambda v: 0 <= v < 1, "a number in [0, 1)")
+_POSITIVE = (float, lambda v: math.isfinite(v) and v > 0, "a positive number", False)
 # key: (type, check, what is expected, may be null)
 _AUGMENT_RULES: dict[str, tuple[type, Callable[[Any], bool], str, bool]] = {
     "enabled": (bool, _ANY[0], "true or false", False),
@@ -185,7 +211,35 @@ def config_from_dict(data: Mapping[str, Any], where: str = "config") -> TrainCon
             feature_map_size(size)
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
-    return TrainConfig(input_size=size, augment=augment, **values)
+    labels = _labels(where, data.get("labels", list(defaults.labels)))
+    return TrainConfig(
+        input_size=size,
+        augment=augment,
+        labels=labels,
+        label_weights=_per_label(where, "label_weights", data.get("label_weights"), labels),
+        tolerances=_per_label(where, "tolerances", data.get("tolerances"), labels),
+        **values,
+    )
+
+
+def _labels(where: str, value: Any) -> tuple[str, ...]:
+    ok = isinstance(value, list | tuple) and len(value) > 0
+    ok = ok and all(isinstance(v, str) and v in TRAINABLE_LABELS for v in value)
+    if not ok or len(set(value)) != len(value):
+        raise ConfigError(
+            f"{where}: labels: expected a non-empty list of distinct labels out of "
+            f"{', '.join(TRAINABLE_LABELS)}, got {value!r}"
+        )
+    return tuple(value)
+
+
+def _per_label(where: str, key: str, value: Any, labels: Sequence[str]) -> dict[str, float]:
+    """A ``{label: positive number}`` mapping whose labels are among ``labels``."""
+    _known_keys(where, value if value is not None else {}, list(labels), f"{key}.")
+    out = {}
+    for label, v in (value or {}).items():
+        out[label] = _checked(where, f"{key}.{label}", v, _POSITIVE)
+    return out
 
 
 def load_config(path: str | Path | None, overrides: Mapping[str, Any] | None = None) -> TrainConfig:

@@ -37,6 +37,7 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_wor
 
 from calq_common.errors import ImageError, ShardError
 from calq_datagen.shards import SPLITS, ShardReader, read_manifest
+from calq_train.targets import label_thresholds
 
 _MAX_OPEN_READERS = 32
 
@@ -172,10 +173,15 @@ class ShardDataset(Dataset):
         positions: which samples of the split (positions 0..N-1) form the dataset, in order;
             ``None``: all of them.
         max_samples: keep at most this many of them, evenly spaced (``None``: all).
+        labels: the label datasets that form the target, in this order; every shard of the
+            split must hold them (read here, once: they are small).
 
-    An item is a dict: ``left``, ``right`` uint8 (h, w, C); ``wode`` float32 (); ``position``
-    int64 () (the sample's position in the split). :meth:`__getitems__` returns the same keys
-    batched, ``left``/``right`` (B, h, w, C); use :func:`collate_batch` as ``collate_fn``.
+    An item is a dict: ``left``, ``right`` uint8 (h, w, C); ``target`` float32 (L,) the labels in
+    label units; ``position`` int64 () (the sample's position in the split).
+    ``thresholds`` ({label: value}) are the shards' ``label_thresholds``, the value of each label
+    at ``d = d_thr`` that the network's targets are divided by. :meth:`__getitems__` returns
+    the same keys batched, ``left``/``right`` (B, h, w, C); use :func:`collate_batch` as
+    ``collate_fn``.
     """
 
     def __init__(
@@ -186,6 +192,7 @@ class ShardDataset(Dataset):
         channels: int | None = None,
         positions: Sequence[int] | np.ndarray | None = None,
         max_samples: int | None = None,
+        labels: Sequence[str] = ("wode",),
     ):
         self.index = split_index(root, split)
         self.attrs = read_attrs(self.index)
@@ -208,7 +215,10 @@ class ShardDataset(Dataset):
         if max_samples is not None:
             self.positions = self.positions[spaced_positions(self.positions.size, max_samples)]
         self._shard_of, self._local = self.index.locate(self.positions)
-        self._readers: OrderedDict[int, tuple[ShardReader, np.ndarray]] = OrderedDict()
+        self.label_names = tuple(labels)
+        self.targets = self._read_targets()
+        self.thresholds = label_thresholds(self.attrs, self.label_names, self.index.shards[0].path)
+        self._readers: OrderedDict[int, ShardReader] = OrderedDict()
 
     # -- worker-local state ---------------------------------------------------------------
 
@@ -219,27 +229,42 @@ class ShardDataset(Dataset):
 
     def close(self) -> None:
         """Close every reader this process opened."""
-        for reader, _ in self._readers.values():
+        for reader in self._readers.values():
             reader.close()
         self._readers.clear()
 
-    def _reader(self, k: int) -> tuple[ShardReader, np.ndarray]:
+    def _read_targets(self) -> np.ndarray:
+        """The requested labels of every item, (len, L) float32, shard by shard (each opened
+        and closed here); ShardError naming the shard when one lacks a label."""
+        out = np.empty((len(self), len(self.label_names)), dtype=np.float32)
+        for k in np.unique(self._shard_of):
+            entry = self.index.shards[int(k)]
+            with ShardReader(entry.path) as reader:
+                stored = reader.labels()
+            for c, name in enumerate(self.label_names):
+                if name not in stored:
+                    raise ShardError(f"{entry.path}: shard has no label {name!r} to train on")
+                values = np.asarray(stored[name], dtype=np.float32)
+                if len(values) != entry.count:
+                    raise ShardError(
+                        f"{entry.path}: holds {len(values)} samples, the manifest says "
+                        f"{entry.count}"
+                    )
+                sel = self._shard_of == k
+                out[sel, c] = values[self._local[sel]]
+        return out
+
+    def _reader(self, k: int) -> ShardReader:
         got = self._readers.get(k)
         if got is not None:
             self._readers.move_to_end(k)
             return got
         reader = ShardReader(self.index.shards[k].path)
-        wode = np.asarray(reader.labels()["wode"], dtype=np.float32)
-        if len(wode) != self.index.shards[k].count:
-            raise ShardError(
-                f"{reader.path}: holds {len(wode)} samples, the manifest says "
-                f"{self.index.shards[k].count}"
-            )
-        self._readers[k] = (reader, wode)
+        self._readers[k] = reader
         while len(self._readers) > _MAX_OPEN_READERS:
-            _, (old, _) = self._readers.popitem(last=False)
+            _, old = self._readers.popitem(last=False)
             old.close()
-        return reader, wode
+        return reader
 
     # -- access ---------------------------------------------------------------------------
 
@@ -260,7 +285,8 @@ class ShardDataset(Dataset):
         return {k: v[0] for k, v in batch.items()}
 
     def __getitems__(self, items: Sequence[int]) -> dict[str, torch.Tensor]:
-        """A batch of dataset items: left/right (B, h, w, C) uint8, wode (B,), position (B,)."""
+        """A batch of dataset items: left/right (B, h, w, C) uint8, target (B, L) float32,
+        position (B,)."""
         idx = np.asarray(items, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             raise IndexError(f"dataset index out of range 0..{len(self) - 1}")
@@ -268,32 +294,26 @@ class ShardDataset(Dataset):
         shape = (b, *self.image_shape)
         left, right = _uint8_buffer(shape), _uint8_buffer(shape)
         left_np, right_np = left.numpy(), right.numpy()
-        wode = np.empty(b, dtype=np.float32)
         transform = self.needs_transform()
         for p, i in enumerate(idx):
             k, j = int(self._shard_of[i]), int(self._local[i])
-            reader, labels = self._reader(k)
+            reader = self._reader(k)
             if transform:
                 img_left, img_right = reader.pair(j)
                 left_np[p] = to_network_input(img_left, self.input_size, self.channels)
                 right_np[p] = to_network_input(img_right, self.input_size, self.channels)
             else:  # straight from the file into the batch
                 reader.read_pair_into(j, left_np[p], right_np[p])
-            wode[p] = labels[j]
         return {
             "left": left,
             "right": right,
-            "wode": torch.from_numpy(wode),
+            "target": torch.from_numpy(self.targets[idx]),
             "position": torch.from_numpy(self.positions[idx]),
         }
 
     def labels(self) -> np.ndarray:
-        """WODE of every item, (len,) float32 (opens the shards in this process)."""
-        out = np.empty(len(self), dtype=np.float32)
-        for k in np.unique(self._shard_of):
-            sel = self._shard_of == k
-            out[sel] = self._reader(int(k))[1][self._local[sel]]
-        return out
+        """The target of every item, (len, L) float32 in label units."""
+        return self.targets.copy()
 
 
 def collate_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -470,10 +490,11 @@ def to_device(
     batch: dict[str, torch.Tensor], device: torch.device, channels_last: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A loader batch on ``device``: left, right float32 (B, C, h, w) in pixel units 0..255
-    (channels-last memory, as stored, unless ``channels_last`` is False), wode (B,) float32."""
+    (channels-last memory, as stored, unless ``channels_last`` is False), target (B, L) float32
+    in label units."""
     out = []
     for key in ("left", "right"):
         x = batch[key].to(device, non_blocking=True).permute(0, 3, 1, 2).float()
         out.append(x if channels_last else x.contiguous())
-    y = batch["wode"].to(device, non_blocking=True).float()
+    y = batch["target"].to(device, non_blocking=True).float()
     return out[0], out[1], y

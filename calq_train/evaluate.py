@@ -1,22 +1,30 @@
 """Evaluating a CalQNet checkpoint on a split: error statistics, the decision rule, a scatter.
 
-Method section 8. ``sigma`` is the standard deviation of the prediction error
-``pred - truth`` (population, ddof 0). Decision rule: the calibration is "valid" when the
-predicted WODE is below ``2 sigma``, else "recalibrate". Ground truth: the application "still
-works" when the true WODE is at most ``works_below`` (1 by default: every degree of freedom at
-its threshold). "Valid" is the positive class: precision is the share of "valid" verdicts
-whose rig still works, recall the share of working rigs called "valid".
+Method section 8, per label of the checkpoint (``wode``, ``misalignment_px``,
+``depth_error``). ``sigma`` is the standard deviation of the prediction error ``pred - truth``
+(population, ddof 0), in label units. ``metrics.json`` holds every label under ``labels``
+(n, mse, mae, bias, sigma, Spearman, the error per bin of the true label, bins of a quarter of
+the label's threshold) and, at the top level, the first label's, as before; ``metrics.csv``
+the same as rows (``bin`` ``all`` first); ``scatter.png`` one panel per label.
+
+Two rules. The tolerance rule (:mod:`calq_train.verdict`, positive = recalibrate) against the
+truth "the true label exceeds the tolerance", per label and overall. The paper's rule (WODE
+only): "valid" when the predicted WODE is below ``2 sigma``; ground truth "still works" when
+the true WODE is at most ``works_below`` (1 by default); positive = valid there, as in the
+paper: precision is the share of "valid" verdicts whose rig still works.
 
 The decision sigma is the one measured on the ``test`` split (new scenes): an evaluation of
-``test`` stores it in the checkpoint (``sigma``), evaluations of other splits apply the
-stored one.
+``test`` stores it in the checkpoint (``sigma``, per label), evaluations of other splits apply
+the stored one.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,27 +35,31 @@ from scipy import stats
 from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
-from calq_train.checkpoint import load_checkpoint, model_from_checkpoint, update_checkpoint
+from calq_train.checkpoint import (
+    labels_of,
+    load_checkpoint,
+    model_from_checkpoint,
+    per_label,
+    thresholds_of,
+    tolerances_of,
+    update_checkpoint,
+)
 from calq_train.data import LoaderSpec, ShardDataset, make_loader
 from calq_train.distributed import resolve_device
 from calq_train.loop import predict
+from calq_train.verdict import QUANTITIES, RECALIBRATE, VALID, Quantity, tolerance_rule_metrics
 
-VALID, RECALIBRATE = "valid", "recalibrate"
 DEFAULT_WORKS_BELOW = 1.0
-DEFAULT_BIN_WIDTH = 0.25
+DEFAULT_BIN_WIDTH = 0.25  # of the label's threshold
 SCENES = {"test": "new", "seen": "seen", "train": "training samples of seen"}
-
-
-def verdict(pred_wode: float, sigma: float) -> str:
-    """``"valid"`` when ``pred_wode < 2 sigma``, else ``"recalibrate"``."""
-    return VALID if pred_wode < 2.0 * sigma else RECALIBRATE
+CSV_COLUMNS = ("label", "bin_from", "bin_to", "n", "mse", "mae", "bias", "sigma", "spearman")
 
 
 def regression_metrics(
     pred: np.ndarray, truth: np.ndarray, bin_width: float = DEFAULT_BIN_WIDTH
 ) -> dict[str, Any]:
     """n, mse, mae, bias, sigma, Spearman rho of ``pred`` (n,) against ``truth`` (n,), and
-    the same per bin of true WODE (``[k w, (k + 1) w)``)."""
+    the same per bin of the true label (``[k w, (k + 1) w)``, ``by_bin``)."""
     pred = np.asarray(pred, dtype=np.float64)
     truth = np.asarray(truth, dtype=np.float64)
     err = pred - truth
@@ -70,8 +82,8 @@ def regression_metrics(
             e = err[k == b]
             bins.append(
                 {
-                    "wode_from": float(b * bin_width),
-                    "wode_to": float((b + 1) * bin_width),
+                    "from": float(b * bin_width),
+                    "to": float((b + 1) * bin_width),
                     "n": int(e.size),
                     "mae": float(np.mean(np.abs(e))),
                     "rmse": float(np.sqrt(np.mean(e**2))),
@@ -79,7 +91,7 @@ def regression_metrics(
                     "sigma": float(np.std(e)),
                 }
             )
-    out["by_wode_bin"] = bins
+    out["by_bin"] = bins
     return out
 
 
@@ -105,6 +117,7 @@ def decision_metrics(
         return a / b if b else math.nan
 
     return {
+        "positive": f"positive = {VALID} (the paper's convention)",
         "sigma": float(sigma),
         "threshold": 2.0 * float(sigma),
         "works_below": float(works_below),
@@ -119,18 +132,44 @@ def decision_metrics(
     }
 
 
-def plot_scatter(
-    pred: np.ndarray, truth: np.ndarray, sigma: float, path: str | Path, title: str
-) -> None:
-    """Predicted against true WODE with the identity line and its ±2 sigma band, as PNG."""
+@dataclass(frozen=True)
+class ScatterPanel:
+    """One panel of :func:`plot_scatter`: the label, predictions and truth (n,) in label
+    units, and the label's sigma."""
+
+    label: str
+    pred: np.ndarray
+    truth: np.ndarray
+    sigma: float
+
+
+def plot_scatter(panels: Sequence[ScatterPanel], path: str | Path, title: str) -> None:
+    """Predicted against true label, one panel per label, with the identity line and its
+    ±2 sigma band, as one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     p = Path(path)
-    hi = float(max(np.max(truth, initial=1.0), np.max(pred, initial=1.0))) * 1.05
-    fig, ax = plt.subplots(figsize=(5.5, 5.0), dpi=120)
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(5.0 * len(panels), 5.0), dpi=120, squeeze=False
+    )
+    for ax, panel in zip(axes[0], panels, strict=True):
+        _panel(ax, panel)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    try:
+        with atomic_path(p, fsync=False) as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
+
+
+def _panel(ax: Any, panel: ScatterPanel) -> None:
+    q = QUANTITIES.get(panel.label, Quantity(panel.label, ""))
+    pred, truth, sigma = panel.pred * q.factor, panel.truth * q.factor, panel.sigma * q.factor
+    hi = float(max(np.max(truth, initial=0.0), np.max(pred, initial=0.0))) * 1.05 or 1.0
     xs = np.array([0.0, hi])
     ax.fill_between(
         xs,
@@ -138,22 +177,16 @@ def plot_scatter(
         xs + 2 * sigma,
         color="tab:blue",
         alpha=0.15,
-        label=f"±2σ (σ = {sigma:.3f})",
+        label=f"±2σ (σ = {sigma:.3g})",
     )
     ax.plot(xs, xs, color="k", lw=1, label="identity")
     ax.scatter(truth, pred, s=6, alpha=0.6, color="tab:red", label=f"samples (n = {len(pred)})")
     ax.set_xlim(0, hi)
     ax.set_ylim(min(0.0, float(np.min(pred, initial=0.0))), hi)
-    ax.set_xlabel("true WODE")
-    ax.set_ylabel("predicted WODE")
-    ax.set_title(title)
+    unit = f" [{q.unit}]" if q.unit else ""
+    ax.set_xlabel(f"true {q.name}{unit}")
+    ax.set_ylabel(f"predicted {q.name}{unit}")
     ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    try:
-        with atomic_path(p, fsync=False) as tmp:
-            fig.savefig(tmp)
-    finally:
-        plt.close(fig)
 
 
 def _json_safe(x: Any) -> Any:
@@ -171,6 +204,24 @@ def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
     atomic_write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
 
 
+def write_csv(path: str | Path, by_label: Mapping[str, Mapping[str, Any]]) -> None:
+    """Per label one ``all`` row, then one row per bin of the true label (:data:`CSV_COLUMNS`;
+    no Spearman per bin)."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for label, m in by_label.items():
+        writer.writerow({"label": label, "bin_from": "all", "bin_to": "all", **_csv_values(m)})
+        for b in m["by_bin"]:
+            row = {"mse": b["rmse"] ** 2, **{k: b[k] for k in ("n", "mae", "bias", "sigma")}}
+            writer.writerow({"label": label, "bin_from": b["from"], "bin_to": b["to"], **row})
+    atomic_write_text(path, buf.getvalue(), fsync=False)
+
+
+def _csv_values(m: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: m[k] for k in ("n", "mse", "mae", "bias", "sigma", "spearman")}
+
+
 @dataclass(frozen=True)
 class EvalResult:
     """An evaluation: its metrics (as written to ``metrics.json``) and the files written."""
@@ -178,17 +229,21 @@ class EvalResult:
     metrics: dict[str, Any]
     metrics_path: Path
     scatter_path: Path
+    csv_path: Path
 
     @property
     def sigma(self) -> float:
+        """The first label's sigma (WODE's for a paper checkpoint)."""
         return float(self.metrics["sigma"])
 
 
 @dataclass(frozen=True)
 class EvalOptions:
     """How :func:`evaluate` runs: the split (``test``, ``seen`` or ``train``), the true WODE up
-    to which the rig still works, pairs per batch, loader workers, the device (``auto``, ``cpu``,
-    ``cuda``), and whether a ``test`` evaluation stores its sigma in the checkpoint."""
+    to which the rig still works (the paper's rule), pairs per batch, loader workers, the
+    device (``auto``, ``cpu``, ``cuda``), whether a ``test`` evaluation stores its sigma in the
+    checkpoint, and the user's tolerances ({label: value}, label units; missing: the
+    checkpoint's)."""
 
     split: str = "test"
     works_below: float = DEFAULT_WORKS_BELOW
@@ -196,6 +251,39 @@ class EvalOptions:
     workers: int = 2
     device: str = "auto"
     store_sigma: bool = True
+    tolerances: Mapping[str, float | None] | None = None
+
+
+def _predict_split(
+    ckpt: dict[str, Any],
+    checkpoint: str | Path,
+    shards: str | Path,
+    options: EvalOptions,
+    progress: Progress | None,
+) -> tuple[ShardDataset, np.ndarray, np.ndarray]:
+    """Predictions and truth (n, L), label units, of every sample of ``options.split``."""
+    model = model_from_checkpoint(ckpt, checkpoint)
+    spec, labels = model.spec, labels_of(ckpt)
+    dataset = ShardDataset(shards, options.split, spec.input_size, spec.in_channels, labels=labels)
+    dev = resolve_device(options.device)
+    model = model.to(dev)
+    channels_last = bool(ckpt["config"].get("channels_last", True))
+    loader = make_loader(dataset, LoaderSpec(options.batch_size, options.workers))
+    scale = tuple(thresholds_of(ckpt).values())
+    _, pred, truth = predict(model, loader, dev, False, channels_last, progress, scale)
+    dataset.close()
+    return dataset, pred, truth
+
+
+def _decision_sigma(
+    ckpt: dict[str, Any], split: str, measured: dict[str, float]
+) -> tuple[dict[str, float], str]:
+    """The sigma per label the rules apply: this evaluation's on ``test`` (or when nothing
+    usable is stored), else the checkpoint's."""
+    stored = per_label(ckpt.get("sigma"), labels_of(ckpt)) or {}
+    if split == "test" or not all(math.isfinite(stored.get(k, math.nan)) for k in measured):
+        return measured, f"this evaluation ({split})"
+    return {k: stored[k] for k in measured}, str(ckpt.get("sigma_source", "checkpoint"))
 
 
 def evaluate(
@@ -205,35 +293,33 @@ def evaluate(
     options: EvalOptions = EvalOptions(),
     progress: Progress | None = None,
 ) -> EvalResult:
-    """Predict every sample of ``options.split``, write ``out/metrics.json`` and
-    ``out/scatter.png``; ``progress`` gets 1 per batch.
+    """Predict every sample of ``options.split``, write ``out/metrics.json``,
+    ``out/metrics.csv`` and ``out/scatter.png``; ``progress`` gets 1 per batch.
 
-    For the ``test`` split (new scenes) the measured sigma becomes the checkpoint's decision
-    sigma (written back atomically) unless ``options.store_sigma`` is False.
+    For the ``test`` split (new scenes) the measured sigma per label becomes the checkpoint's
+    decision sigma (written back atomically) unless ``options.store_sigma`` is False.
     """
     split, works_below = options.split, options.works_below
     if not (math.isfinite(works_below) and works_below > 0):
         raise ConfigError(f"works_below: expected a positive number, got {works_below}")
     ckpt = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(ckpt, checkpoint)
-    spec = model.spec
-    dataset = ShardDataset(shards, split, spec.input_size, spec.in_channels)
-    dev = resolve_device(options.device)
-    model = model.to(dev)
-    channels_last = bool(ckpt["config"].get("channels_last", True))
-    loader = make_loader(dataset, LoaderSpec(options.batch_size, options.workers))
-    _, pred, truth = predict(
-        model, loader, dev, amp=False, channels_last=channels_last, progress=progress
-    )
-    dataset.close()
-    metrics = regression_metrics(pred, truth)
-    stored = ckpt.get("sigma")
-    if split == "test" or stored is None or not math.isfinite(float(stored)):
-        decision_sigma, source = metrics["sigma"], f"this evaluation ({split})"
-    else:
-        decision_sigma, source = float(stored), str(ckpt.get("sigma_source", "checkpoint"))
-    metrics["decision"] = decision_metrics(pred, truth, decision_sigma, works_below)
-    metrics["decision"]["sigma_source"] = source
+    labels, thresholds = labels_of(ckpt), thresholds_of(ckpt)
+    tolerances = tolerances_of(ckpt, options.tolerances)
+    dataset, pred, truth = _predict_split(ckpt, checkpoint, shards, options, progress)
+    by_label = {
+        k: regression_metrics(pred[:, c], truth[:, c], DEFAULT_BIN_WIDTH * thresholds[k])
+        for c, k in enumerate(labels)
+    }
+    sigma, source = _decision_sigma(ckpt, split, {k: m["sigma"] for k, m in by_label.items()})
+    metrics: dict[str, Any] = {**by_label[labels[0]], "labels": by_label}
+    metrics["tolerance_rule"] = {
+        "sigma_source": source,
+        **tolerance_rule_metrics(labels, pred, truth, sigma, tolerances),
+    }
+    if "wode" in labels:
+        c = labels.index("wode")
+        metrics["decision"] = decision_metrics(pred[:, c], truth[:, c], sigma["wode"], works_below)
+        metrics["decision"]["sigma_source"] = source
     metrics.update(
         {
             "split": split,
@@ -243,26 +329,51 @@ def evaluate(
             "shards": str(shards),
             "same_data_as_training": dataset.index.manifest_sha256
             == ckpt["data"].get("manifest_sha256"),
-            "input_size": list(spec.input_size),
+            "input_size": list(ckpt["model_spec"]["input_size"]),
         }
     )
-    out_dir = Path(out)
+    result = _write_outputs(Path(out), metrics, pred, truth)
+    if options.store_sigma:
+        _store_sigma(checkpoint, ckpt, split, shards, {k: m["sigma"] for k, m in by_label.items()})
+    return result
+
+
+def _write_outputs(
+    out_dir: Path, metrics: dict[str, Any], pred: np.ndarray, truth: np.ndarray
+) -> EvalResult:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CalqError(f"{out_dir}: cannot create the output folder ({exc.strerror})") from None
-    metrics_path, scatter_path = out_dir / "metrics.json", out_dir / "scatter.png"
-    write_json(metrics_path, metrics)
-    title = (
-        f"CalQNet on {SCENES[split]} scenes ({split}): "
-        f"σ = {metrics['sigma']:.3f}, ρ = {metrics['spearman']:.3f}"
+    paths = EvalResult(
+        metrics, out_dir / "metrics.json", out_dir / "scatter.png", out_dir / "metrics.csv"
     )
-    plot_scatter(pred, truth, metrics["sigma"], scatter_path, title)
-    if options.store_sigma:
-        by_split = dict(ckpt.get("sigma_by_split") or {})
-        by_split[split] = metrics["sigma"]
-        values: dict[str, Any] = {"sigma_by_split": by_split}
-        if split == "test":
-            values.update(sigma=metrics["sigma"], sigma_source=f"eval: test split of {shards}")
-        update_checkpoint(checkpoint, **values)
-    return EvalResult(metrics, metrics_path, scatter_path)
+    write_json(paths.metrics_path, metrics)
+    write_csv(paths.csv_path, metrics["labels"])
+    split = metrics["split"]
+    summary = ", ".join(
+        f"{k}: σ = {m['sigma']:.3g}, ρ = {m['spearman']:.3f}" for k, m in metrics["labels"].items()
+    )
+    title = f"CalQNet on {SCENES[split]} scenes ({split}): {summary}"
+    panels = [
+        ScatterPanel(k, pred[:, c], truth[:, c], m["sigma"])
+        for c, (k, m) in enumerate(metrics["labels"].items())
+    ]
+    plot_scatter(panels, paths.scatter_path, title)
+    return paths
+
+
+def _store_sigma(
+    checkpoint: str | Path,
+    ckpt: dict[str, Any],
+    split: str,
+    shards: str | Path,
+    sigma: dict[str, float],
+) -> None:
+    """Record this split's sigma per label; a ``test`` evaluation's becomes the decision sigma."""
+    by_split = dict(ckpt.get("sigma_by_split") or {})
+    by_split[split] = sigma
+    values: dict[str, Any] = {"sigma_by_split": by_split}
+    if split == "test":
+        values.update(sigma=sigma, sigma_source=f"eval: test split of {shards}")
+    update_checkpoint(checkpoint, **values)

@@ -39,7 +39,9 @@ from calq_train.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     atomic_torch_save,
+    labels_of,
     load_checkpoint,
+    per_label,
     rectify_settings,
 )
 from calq_train.config import TrainConfig, config_diff, config_from_dict
@@ -59,6 +61,7 @@ from calq_train.distributed import (
 )
 from calq_train.loop import TrainStep, predict, train_epoch
 from calq_train.model import CalQNet, ModelSpec, describe, parameter_count
+from calq_train.targets import Targets
 
 METRICS_COLUMNS = (
     "epoch",
@@ -72,16 +75,28 @@ METRICS_COLUMNS = (
 )
 
 
+def metrics_columns(labels: tuple[str, ...]) -> tuple[str, ...]:
+    """The columns of ``metrics.csv``: :data:`METRICS_COLUMNS` for one label; with several,
+    ``test_sigma_<label>`` and ``test_mae_<label>`` (label units) for each instead of
+    ``test_sigma`` and ``test_mae``. ``train_loss`` and ``test_loss`` are the weighted MSE over
+    the normalised targets."""
+    if len(labels) == 1:
+        return METRICS_COLUMNS
+    per_label = [f"test_{m}_{k}" for k in labels for m in ("sigma", "mae")]
+    return ("epoch", "train_loss", "test_loss", *per_label, "lr", "seconds", "train_samples_per_s")
+
+
 @dataclass(frozen=True)
 class FitResult:
     """What :func:`fit` leaves behind: run folder, epochs done, best test loss and its epoch,
-    sigma of that model on the test split, the per-epoch history and the parameter count."""
+    sigma of that model on the test split per label (label units), the per-epoch history and
+    the parameter count."""
 
     run_dir: Path
     epochs: int
     best_epoch: int
     best_test_loss: float
-    best_sigma: float
+    best_sigma: dict[str, float]
     history: tuple[dict[str, float], ...]
     parameters: int
 
@@ -141,13 +156,16 @@ class _Run:
 
 @dataclass(frozen=True)
 class _Data:
-    """The two splits at the network's input size, the network's spec, and the checkpoint's
-    ``data`` entry (which shards, how their pairs were rectified)."""
+    """The two splits at the network's input size, the network's spec, the checkpoint's
+    ``data`` entry (which shards, how their pairs were rectified), the labels and how they
+    become targets."""
 
     train: ShardDataset
     test: ShardDataset
     spec: ModelSpec
     meta: dict[str, Any]
+    labels: tuple[str, ...]
+    targets: Targets
 
     def close(self) -> None:
         self.train.close()
@@ -172,13 +190,13 @@ class _Training:
 @dataclass
 class _Record:
     """The run so far: per-epoch rows, epochs done, and the best test loss, its epoch (0:
-    none yet) and the test sigma then."""
+    none yet) and the test sigma per label then."""
 
     history: list[dict[str, float]] = field(default_factory=list)
     epochs_done: int = 0
     best_loss: float = math.inf
     best_epoch: int = 0
-    best_sigma: float = math.nan
+    best_sigma: dict[str, float] = field(default_factory=dict)
 
 
 def _fit(run: _Run, resume: bool) -> FitResult:
@@ -205,16 +223,26 @@ def _fit(run: _Run, resume: bool) -> FitResult:
 
 
 def _open_data(shards: Path, config: TrainConfig) -> _Data:
-    """Both splits, read at ``config.input_size`` (default: the shards' size) and channels."""
-    train_set = ShardDataset(shards, "train", max_samples=config.max_train_samples)
+    """Both splits, read at ``config.input_size`` (default: the shards' size) and channels,
+    with the labels of ``config.labels``."""
+    labels = tuple(config.labels)
+    train_set = ShardDataset(shards, "train", max_samples=config.max_train_samples, labels=labels)
     H, W, C = train_set.shard_image_shape
-    spec = ModelSpec(config.input_size or (W, H), 1 if config.grayscale else C, config.dropout)
+    channels = 1 if config.grayscale else C
+    size = config.input_size or (W, H)
+    spec = ModelSpec(size, channels, config.dropout, n_outputs=len(labels))
     train_set = ShardDataset(
-        shards, "train", spec.input_size, spec.in_channels, train_set.positions
+        shards, "train", spec.input_size, spec.in_channels, train_set.positions, labels=labels
     )
     test_set = ShardDataset(
-        shards, "test", spec.input_size, spec.in_channels, max_samples=config.max_test_samples
+        shards,
+        "test",
+        spec.input_size,
+        spec.in_channels,
+        max_samples=config.max_test_samples,
+        labels=labels,
     )
+    thresholds = train_set.thresholds
     meta = {
         "shards": str(shards),
         "manifest_sha256": train_set.index.manifest_sha256,
@@ -223,7 +251,8 @@ def _open_data(shards: Path, config: TrainConfig) -> _Data:
         "test_samples": len(test_set),
         **rectify_settings(train_set.attrs),
     }
-    return _Data(train_set, test_set, spec, meta)
+    targets = Targets(tuple(thresholds[k] for k in labels), config.weights())
+    return _Data(train_set, test_set, spec, meta, labels, targets)
 
 
 def _restore(run: _Run, data: _Data) -> dict[str, Any]:
@@ -297,7 +326,7 @@ def _resume(run: _Run, training: _Training, ckpt: dict[str, Any]) -> _Record:
         epochs_done=int(ckpt["epoch"]),
         best_loss=float(ckpt.get("best_test_loss", math.inf)),
         best_epoch=int(ckpt.get("best_epoch", 0)),
-        best_sigma=float(ckpt.get("best_sigma", math.nan)),
+        best_sigma=per_label(ckpt.get("best_sigma"), labels_of(ckpt)) or {},
     )
     run.log(f"resuming {run.last_path} after epoch {record.epochs_done}")
     return record
@@ -332,24 +361,28 @@ def _epoch(run: _Run, data: _Data, training: _Training, loaders: _Loaders, recor
     t0 = time.perf_counter()
     loaders.train.batch_sampler.sampler.set_epoch(epoch)  # type: ignore[union-attr]
     lr = training.optimizer.param_groups[0]["lr"]
-    step = TrainStep(training.net, training.optimizer, training.scaler, rt, config.channels_last)
+    step = TrainStep(
+        training.net, training.optimizer, training.scaler, rt, config.channels_last, data.targets
+    )
     train_loss, n_train = train_epoch(
         step, loaders.train, config.augment, training.generator, run.progress
     )
     t_train = time.perf_counter() - t0
     training.scheduler.step()
     pos, pred, truth = predict(
-        training.model, loaders.test, rt.device, rt.amp, config.channels_last
+        training.model,
+        loaders.test,
+        rt.device,
+        rt.amp,
+        config.channels_last,
+        scale=data.targets.scale,
     )
     pred, truth = gather_predictions(rt, pos, pred, truth)
-    err = pred.astype(np.float64) - truth.astype(np.float64)
-    test_loss, sigma = float(np.mean(err**2)), float(np.std(err))
+    test_loss, sigma, row = _test_row(data, pred, truth)
     row = {
         "epoch": epoch + 1,
         "train_loss": train_loss,
-        "test_loss": test_loss,
-        "test_sigma": sigma,
-        "test_mae": float(np.mean(np.abs(err))),
+        **row,
         "lr": lr,
         "seconds": round(time.perf_counter() - t0, 3),
         "train_samples_per_s": round(n_train / max(t_train, 1e-9), 3),
@@ -365,20 +398,49 @@ def _epoch(run: _Run, data: _Data, training: _Training, loaders: _Loaders, recor
         atomic_torch_save(state, run.last_path)
         if improved:
             atomic_torch_save(state, run.best_path)
-        _write_metrics(run.out / "metrics.csv", record.history)
+        _write_metrics(run.out / "metrics.csv", record.history, metrics_columns(data.labels))
+        sigmas = ", ".join(f"{v:.4f}" for v in sigma.values())
+        names = "" if len(sigma) == 1 else f" ({', '.join(sigma)})"
         run.log(
             f"epoch {epoch + 1}/{config.epochs}: train loss {train_loss:.4f}, "
-            f"test loss {test_loss:.4f}, sigma {sigma:.4f}"
+            f"test loss {test_loss:.4f}, sigma{names} {sigmas}"
             f"{' (best)' if improved else ''}, {row['train_samples_per_s']:.1f} samples/s"
         )
+
+
+def _test_row(
+    data: _Data, pred: np.ndarray, truth: np.ndarray
+) -> tuple[float, dict[str, float], dict[str, float]]:
+    """The test split's weighted MSE over normalised targets, sigma per label (label units),
+    and the test columns of a ``metrics.csv`` row; ``pred``, ``truth`` (n, L) label units."""
+    err = pred.astype(np.float64) - truth.astype(np.float64)
+    scale, weights = np.asarray(data.targets.scale), np.asarray(data.targets.weights)
+    mse = [float(np.mean((err[:, c] / scale[c]) ** 2)) for c in range(len(data.labels))]
+    test_loss = float(np.sum(np.asarray(mse) * weights) / np.sum(weights))
+    sigma = {k: float(np.std(err[:, c])) for c, k in enumerate(data.labels)}
+    mae = {k: float(np.mean(np.abs(err[:, c]))) for c, k in enumerate(data.labels)}
+    if len(data.labels) == 1:
+        (k,) = data.labels
+        return (
+            test_loss,
+            sigma,
+            {"test_loss": test_loss, "test_sigma": sigma[k], "test_mae": mae[k]},
+        )
+    row = {"test_loss": test_loss}
+    for k in data.labels:
+        row[f"test_sigma_{k}"], row[f"test_mae_{k}"] = sigma[k], mae[k]
+    return test_loss, sigma, row
 
 
 def _checkpoint(
     run: _Run, data: _Data, training: _Training, record: _Record, rngs: list[Any]
 ) -> dict[str, Any]:
     """The stored fields of a checkpoint after the last epoch of ``record``."""
-    last = record.history[-1]
     epoch = record.epochs_done
+    last_sigma = {
+        k: record.history[-1]["test_sigma" if len(data.labels) == 1 else f"test_sigma_{k}"]
+        for k in data.labels
+    }
     return {
         "format": CHECKPOINT_FORMAT,
         "format_version": CHECKPOINT_VERSION,
@@ -398,19 +460,22 @@ def _checkpoint(
         "best_test_loss": record.best_loss,
         "best_epoch": record.best_epoch,
         "best_sigma": record.best_sigma,
-        "test_loss": last["test_loss"],
-        "sigma": last["test_sigma"],
+        "test_loss": record.history[-1]["test_loss"],
+        "labels": list(data.labels),
+        "label_thresholds": dict(zip(data.labels, data.targets.scale, strict=True)),
+        "tolerances": {k: run.config.tolerance(k) for k in data.labels},
+        "sigma": last_sigma,
         "sigma_source": f"fit: test split after epoch {epoch}",
         "world_size": run.rt.world_size,
     }
 
 
-def _write_metrics(path: Path, history: list[dict[str, float]]) -> None:
+def _write_metrics(path: Path, history: list[dict[str, float]], columns: tuple[str, ...]) -> None:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=METRICS_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     for row in history:
-        writer.writerow({k: row[k] for k in METRICS_COLUMNS})
+        writer.writerow({k: row[k] for k in columns})
     atomic_write_text(path, buf.getvalue(), fsync=False)
 
 

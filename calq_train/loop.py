@@ -1,16 +1,18 @@
 """The training loop: photometric augmentation, the one training step, an epoch, prediction,
 and the step throughput.
 
-Method section 7: mean squared error on ``wode``, Adam. Images arrive as float (B, C, H, W)
-in pixel units 0..255 (:func:`calq_train.data.to_device`); the network normalises them
-itself. On CUDA with AMP the forward pass runs in float16 under a gradient scaler.
+Method section 7: mean squared error on ``wode``, Adam; with several labels (section 10) the
+weighted MSE over each label divided by its threshold value (:class:`Targets`). Images
+arrive as float (B, C, H, W) in pixel units 0..255 (:func:`calq_train.data.to_device`);
+the network normalises them itself. On CUDA with AMP the forward pass runs in float16
+under a gradient scaler.
 """
 
 from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,6 +24,7 @@ from calq_train.config import AugmentConfig
 from calq_train.data import to_device
 from calq_train.distributed import Runtime, all_reduce_sum, resolve_device
 from calq_train.model import DEFAULT_INPUT_SIZE, CalQNet, ModelSpec
+from calq_train.targets import Targets
 
 
 def augment_images(x: torch.Tensor, aug: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
@@ -55,24 +58,28 @@ def _autocast(rt: Runtime):
 @dataclass(frozen=True)
 class TrainStep:
     """What one optimisation step needs: the network (DDP-wrapped under torchrun), its
-    optimiser, the gradient scaler, the runtime (device, AMP) and whether batches are kept in
-    channels-last memory."""
+    optimiser, the gradient scaler, the runtime (device, AMP), whether batches are kept in
+    channels-last memory, and how labels become targets."""
 
     net: nn.Module
     optimizer: torch.optim.Optimizer
     scaler: torch.amp.GradScaler
     rt: Runtime
     channels_last: bool = True
+    targets: Targets = field(default_factory=Targets)
 
 
 def train_step(
     step: TrainStep, left: torch.Tensor, right: torch.Tensor, y: torch.Tensor
 ) -> torch.Tensor:
-    """One optimisation step on float pairs (B, C, H, W) and labels (B,): forward under
-    autocast, MSE, scaled backward, Adam; the loss (a scalar tensor)."""
+    """One optimisation step on float pairs (B, C, H, W) and labels (B, L) in label units:
+    forward under autocast, weighted MSE on normalised targets, scaled backward, Adam; the
+    loss (a scalar tensor)."""
+    y = y.reshape(y.shape[0], -1)
     with _autocast(step.rt):
         pred = step.net(left, right)
-    loss = nn.functional.mse_loss(pred.float(), y)
+    pred = pred.float().reshape(y.shape)
+    loss = step.targets.loss(pred, step.targets.normalise(y))
     step.optimizer.zero_grad(set_to_none=True)
     step.scaler.scale(loss).backward()
     step.scaler.step(step.optimizer)
@@ -115,25 +122,29 @@ def predict(
     amp: bool = False,
     channels_last: bool = True,
     progress: Progress | None = None,
+    scale: tuple[float, ...] = (1.0,),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Predictions over a loader: (positions (n,) int64, predicted (n,), true wode (n,)).
-    ``progress`` gets 1 per batch."""
+    """Predictions over a loader: (positions (n,) int64, predicted (n, L), true labels (n, L)),
+    both in label units (the network's outputs multiplied by the label thresholds ``scale``
+    (L,)). ``progress`` gets 1 per batch."""
     was_training = model.training
     model.eval()
     pos, preds, truth = [], [], []
     ctx = torch.autocast("cuda", dtype=torch.float16) if amp else contextlib.nullcontext()
+    factor = np.asarray(scale, dtype=np.float32)
     for batch in loader:
         left, right, y = to_device(batch, device, channels_last)
         with ctx:
             p = model(left, right)
-        preds.append(p.float().cpu().numpy())
-        truth.append(y.cpu().numpy())
+        preds.append(p.float().cpu().numpy().reshape(y.shape[0], -1) * factor)
+        truth.append(y.cpu().numpy().reshape(y.shape[0], -1))
         pos.append(batch["position"].numpy())
         if progress is not None:
             progress(1)
     model.train(was_training)
     if not preds:
-        return np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        empty = np.zeros((0, len(scale)), np.float32)
+        return np.zeros(0, np.int64), empty, empty.copy()
     return np.concatenate(pos), np.concatenate(preds), np.concatenate(truth)
 
 

@@ -49,12 +49,14 @@ def feature_map_size(input_size: tuple[int, int]) -> tuple[int, int]:
 class ModelSpec:
     """What it takes to rebuild a CalQNet: input size ``(width, height)`` in pixels, channels.
 
-    ``dropout`` is the head's dropout probability (0.5 in the method).
+    ``dropout`` is the head's dropout probability (0.5 in the method); ``n_outputs`` the
+    number of regressed labels (1: the paper's WODE-only network).
     """
 
     input_size: tuple[int, int]
     in_channels: int
     dropout: float = 0.5
+    n_outputs: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "input_size", tuple(int(v) for v in self.input_size))
@@ -62,6 +64,8 @@ class ModelSpec:
             raise ConfigError(f"in_channels: expected 1 or 3, got {self.in_channels}")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"dropout: expected a probability in [0, 1), got {self.dropout}")
+        if self.n_outputs < 1:
+            raise ConfigError(f"n_outputs: expected an integer >= 1, got {self.n_outputs}")
         feature_map_size(self.input_size)
 
     def to_dict(self) -> dict[str, Any]:
@@ -69,6 +73,7 @@ class ModelSpec:
             "input_size": list(self.input_size),
             "in_channels": self.in_channels,
             "dropout": self.dropout,
+            "n_outputs": self.n_outputs,
         }
 
     @classmethod
@@ -77,6 +82,7 @@ class ModelSpec:
             input_size=tuple(d["input_size"]),
             in_channels=int(d["in_channels"]),
             dropout=float(d.get("dropout", 0.5)),
+            n_outputs=int(d.get("n_outputs", 1)),
         )
 
 
@@ -106,7 +112,8 @@ class CalQNet(nn.Module):
     """Siamese WODE regressor.
 
     ``forward(left, right)``: both float (B, C, H, W) in pixel units (0..255) with ``(W, H)`` equal
-    to ``spec.input_size``; returns predicted WODE, (B,) float. ``mean`` and ``std`` are the
+    to ``spec.input_size``; returns predicted WODE, (B,) float, or with ``spec.n_outputs`` > 1
+    one column per label, (B, n_outputs). ``mean`` and ``std`` are the
     per-channel normalisation statistics (C,), in pixel units, applied inside the network.
     """
 
@@ -140,7 +147,7 @@ class CalQNet(nn.Module):
             nn.Dropout(spec.dropout),
             nn.Linear(HEAD_UNITS[0], HEAD_UNITS[1]),
             nn.ReLU(inplace=True),
-            nn.Linear(HEAD_UNITS[1], 1),
+            nn.Linear(HEAD_UNITS[1], spec.n_outputs),
         )
         self.reset_parameters()
 
@@ -164,7 +171,8 @@ class CalQNet(nn.Module):
         b = left.shape[0]
         # One backbone call on both images: the same weights, half the kernel launches.
         f = self.features(torch.cat([left, right], dim=0))
-        return self.head(torch.cat([f[:b], f[b:]], dim=1)).squeeze(1)
+        out = self.head(torch.cat([f[:b], f[b:]], dim=1))
+        return out.squeeze(1) if self.spec.n_outputs == 1 else out
 
 
 def parameter_count(model: nn.Module) -> int:

@@ -2,7 +2,9 @@
 
 The images are smooth random textures; the right image is the left one shifted down by
 ``s`` pixels and the label is ``wode = s / 2``, a learnable function of the pair (a vertical
-misalignment, like a drifted rig's). Only :mod:`calq_datagen.shards` writes HDF5.
+misalignment, like a drifted rig's). With ``harm_labels`` the shards also hold
+``misalignment_px = s`` and ``depth_error = 0.01 s^2`` and their ``label_thresholds``
+(:data:`THRESHOLDS`). Only :mod:`calq_datagen.shards` writes HDF5.
 """
 
 from __future__ import annotations
@@ -25,6 +27,12 @@ from calq_datagen.shards import (
 )
 
 MAX_SHIFT = 4
+THRESHOLDS = {"wode": 1.0, "misalignment_px": 2.0, "depth_error": 0.04}
+
+
+def harm_values(shift: int) -> dict[str, float]:
+    """The synthetic harm labels of a pair shifted by ``shift`` px."""
+    return {"misalignment_px": float(shift), "depth_error": 0.01 * shift**2}
 
 
 def pinhole_calibration(size: tuple[int, int]) -> StereoCalibration:
@@ -66,6 +74,7 @@ def write_shards(
     calibration: StereoCalibration | None = None,
     compression: str | None = None,
     pipeline: dict | None = None,
+    harm_labels: bool = False,
 ) -> Path:
     """A dataset folder with ``counts[split]`` samples per split and its manifest."""
     root = Path(root)
@@ -81,6 +90,10 @@ def write_shards(
         "output_size": list(size),
         "pipeline": config,
     }
+    extra: tuple[str, ...] = ()
+    if harm_labels:
+        attrs["label_thresholds"] = THRESHOLDS
+        extra = ("misalignment_px", "depth_error")
     rng = np.random.default_rng(seed)
     entries, start = [], 0
     w, h = size
@@ -90,7 +103,7 @@ def write_shards(
             path = root / split / shard_name(k)
             with ShardWriter(
                 path,
-                ShardLayout((h, w, channels), compression),
+                ShardLayout((h, w, channels), compression, extra),
                 capacity=m,
                 attrs={**attrs, "split": split},
             ) as writer:
@@ -108,6 +121,7 @@ def write_shards(
                             crop=(0, 0, w, h),
                             frame=f"{split}/{s0 + i:04d}",
                             sample_index=start + i,
+                            extra=harm_values(shift) if harm_labels else {},
                         )
                     )
             entries.append(

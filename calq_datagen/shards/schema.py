@@ -24,6 +24,8 @@ LABEL_WIDTHS = {"disturbance": 6, "weights": 6, "crop": 4}
 EXTRA_LABEL_DTYPES: dict[str, np.dtype] = {
     "e_epi": np.dtype(np.float64),
     "matches": np.dtype(np.int32),
+    "misalignment_px": np.dtype(np.float64),
+    "depth_error": np.dtype(np.float64),
 }
 REQUIRED_ATTRS = (
     "calibration",

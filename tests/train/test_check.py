@@ -14,9 +14,9 @@ from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import make_sample
-from calq_train.check import Predictor, check_pair, check_pairs, folder_pairs
+from calq_train.check import Predictor, Rule, check_pair, check_pairs, folder_pairs
 from calq_train.checkpoint import update_checkpoint
-from calq_train.evaluate import verdict
+from calq_train.verdict import paper_verdict, tolerance_verdict
 
 FRAMES = [f"00000000{n:02d}.png" for n in range(5, 10)]
 
@@ -38,7 +38,7 @@ def test_predictor_takes_the_settings_of_the_shards(run):
     assert p.output_size == (348, 128) and p.alpha == 0.0 and p.method == "fast"
     assert p.calibration == load_calibration(KITTI_CALIB)
     assert p.shard_channels == 3 and p.model.spec.input_size == (348, 128)
-    assert p.sigma > 0 and p.threshold == pytest.approx(2 * p.sigma)
+    assert p.sigma > 0 and p.sigmas == {"wode": p.sigma} and p.labels == ("wode",)
 
 
 def test_live_pair_is_prepared_like_a_zero_disturbance_sample(run):
@@ -52,15 +52,23 @@ def test_live_pair_is_prepared_like_a_zero_disturbance_sample(run):
 
 
 def test_check_one_pair(run):
-    result = check_pair(run / "best.pt", *_raw(FRAMES[0]), load_calibration(KITTI_CALIB))
+    paper = Rule("paper")
+    result = check_pair(
+        run / "best.pt", *_raw(FRAMES[0]), load_calibration(KITTI_CALIB), rule=paper
+    )
     assert len(result.frames) == 1
-    (name, wode), sigma = result.frames[0], result.sigma
-    assert name == FRAMES[0] and np.isfinite(wode)
+    (name, (wode,)), (j,) = result.frames[0], result.judgements
+    assert name == FRAMES[0] and np.isfinite(wode) and j.median == wode and j.tolerance is None
+    sigma = j.sigma
     assert (
-        result.verdict == verdict(wode, sigma) == ("valid" if wode < 2 * sigma else "recalibrate")
+        result.verdict
+        == paper_verdict(wode, sigma)
+        == ("valid" if wode < 2 * sigma else "recalibrate")
     )
     default = check_pair(run / "best.pt", *_raw(FRAMES[0]))  # the trained rig's calibration
-    assert default.median == pytest.approx(wode, abs=1e-6)
+    (t,) = default.judgements
+    assert t.median == pytest.approx(wode, abs=1e-6) and t.tolerance == 1.0
+    assert default.verdict == tolerance_verdict(t.median, t.sigma, 1.0) == t.verdict
 
 
 def test_check_a_folder_and_a_source(run, tmp_path):
@@ -69,15 +77,16 @@ def test_check_a_folder_and_a_source(run, tmp_path):
         for name in FRAMES:
             shutil.copy(KITTI_EXTRACT / cam / "data" / name, tmp_path / side / name)
     folder = check_pairs(run / "best.pt", tmp_path)
-    values = np.array([w for _, w in folder.frames])
-    assert len(values) == 5 and folder.median == pytest.approx(float(np.median(values)))
-    assert folder.verdict == verdict(folder.median, folder.sigma)
+    values = np.array([w for _, (w,) in folder.frames])
+    (j,) = folder.judgements
+    assert len(values) == 5 and j.median == pytest.approx(float(np.median(values)))
+    assert folder.verdict == tolerance_verdict(j.median, j.sigma, 1.0)
     single = check_pair(run / "best.pt", *_raw(FRAMES[2]))
-    assert values[2] == pytest.approx(single.median, abs=1e-6)
+    assert values[2] == pytest.approx(single.judgements[0].median, abs=1e-6)
     source = check_pairs(run / "best.pt", KITTI_ROOT, source="kitti", limit=3)
     assert [n.split("/")[-1] for n, _ in source.frames] == [f[:-4] for f in FRAMES[:3]]
-    np.testing.assert_allclose([w for _, w in source.frames], values[:3], atol=1e-6)
-    assert source.to_dict()["frames"][0]["verdict"] in ("valid", "recalibrate")
+    np.testing.assert_allclose([w for _, (w,) in source.frames], values[:3], atol=1e-6)
+    assert source.to_dict()["labels"]["wode"]["verdict"] in ("valid", "recalibrate", "uncertain")
 
 
 def test_errors(run, tmp_path):

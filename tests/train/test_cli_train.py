@@ -64,22 +64,31 @@ def test_eval_check_export_on_generated_kitti_shards(capsys, tmp_path_factory, t
     )  # fmt: skip
     assert code == 0, err
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
-    assert f"sigma {metrics['sigma']:.4f}" in out
+    assert f"wode: sigma {metrics['sigma']:.4f}" in out and "positive = recalibrate" in out
     assert (tmp_path / "eval" / "scatter.png").is_file()
-    assert load_checkpoint(ckpt)["sigma"] == pytest.approx(metrics["sigma"])
+    assert load_checkpoint(ckpt)["sigma"] == {"wode": pytest.approx(metrics["sigma"])}
+    assert (tmp_path / "eval" / "metrics.csv").read_text().startswith("label,bin_from,")
 
     code, out, err = run_cli(
         capsys, "check", "--checkpoint", ckpt, "--calib", KITTI_CALIB, "--left", LEFT,
-        "--right", RIGHT, "--json",
+        "--right", RIGHT, "--json", "--rule", "paper",
     )  # fmt: skip
     assert code == 0, err
     result = json.loads(out)
-    assert result["sigma"] == pytest.approx(metrics["sigma"])
-    assert result["verdict"] == (
-        "valid" if result["median_wode"] < 2 * result["sigma"] else "recalibrate"
+    wode = result["labels"]["wode"]
+    assert wode["sigma"] == pytest.approx(metrics["sigma"]) and result["rule"] == "paper"
+    assert result["verdict"] == ("valid" if wode["median"] < 2 * wode["sigma"] else "recalibrate")
+    code, out, _ = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--left", LEFT, "--right", RIGHT, "--rule", "paper"
     )
-    code, out, _ = run_cli(capsys, "check", "--checkpoint", ckpt, "--left", LEFT, "--right", RIGHT)
     assert code == 0 and out.strip().endswith(result["verdict"]) and "2 sigma" in out
+    code, out, _ = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--left", LEFT, "--right", RIGHT, "--max-wode", 0.5
+    )
+    assert (
+        code == 0 and f"WODE {wode['median']:.3f} +- {wode['sigma']:.3f} (tolerance 0.500)" in out
+    )
+    assert "prediction +- its error sigma" in out and "overall: " in out
 
     for fmt, name in (("torchscript", "m.pt"), ("onnx", "m.onnx")):
         code, out, err = run_cli(

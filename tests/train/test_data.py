@@ -65,11 +65,11 @@ def test_items_equal_the_shards_in_any_order(dataset_root):
     assert batch["left"].dtype == torch.uint8 and batch["left"].shape == (7, 128, 160, 3)
     np.testing.assert_array_equal(batch["left"].numpy(), left[order])
     np.testing.assert_array_equal(batch["right"].numpy(), right[order])
-    np.testing.assert_array_equal(batch["wode"].numpy(), wode[order])
+    np.testing.assert_array_equal(batch["target"].numpy()[:, 0], wode[order])
     assert batch["position"].tolist() == order
     one = ds[5]
     np.testing.assert_array_equal(one["left"].numpy(), left[5])
-    np.testing.assert_allclose(ds.labels(), wode)
+    np.testing.assert_allclose(ds.labels()[:, 0], wode)
     ds.close()
 
 
@@ -81,7 +81,7 @@ def test_subset_resize_and_grayscale(dataset_root):
     gray = cv2.cvtColor(left[4], cv2.COLOR_RGB2GRAY)
     expected = cv2.resize(gray, (128, 128), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(batch["left"][0, :, :, 0].numpy(), expected)
-    np.testing.assert_array_equal(batch["wode"].numpy(), wode[[4, 1]])
+    np.testing.assert_array_equal(batch["target"].numpy()[:, 0], wode[[4, 1]])
     assert batch["position"].tolist() == [4, 1]
 
 
@@ -177,7 +177,7 @@ def test_errors_name_the_problem(dataset_root, tmp_path, monkeypatch):
 def test_make_loader_from_a_folder(dataset_root):
     loader = make_loader(dataset_root, LoaderSpec(4, workers=0), "test")
     batches = list(loader)
-    assert [len(b["wode"]) for b in batches] == [4, 2]
+    assert [len(b["target"]) for b in batches] == [4, 2]
     assert batches[0]["left"].shape == (4, 128, 160, 3)
     with pytest.raises(ShardError, match="needs a split"):
         make_loader(dataset_root, LoaderSpec(4))

@@ -17,8 +17,8 @@ from calq_train.evaluate import (
     decision_metrics,
     evaluate,
     regression_metrics,
-    verdict,
 )
+from calq_train.verdict import paper_verdict
 
 PRED = np.array([0.1, 0.4, 1.2, 2.0])
 TRUTH = np.array([0.0, 0.5, 1.0, 1.6])
@@ -32,8 +32,8 @@ def test_regression_metrics_golden():
     assert m["bias"] == pytest.approx(0.15)
     assert m["sigma"] == pytest.approx(math.sqrt(0.0325))
     assert m["spearman"] == pytest.approx(1.0)
-    bins = m["by_wode_bin"]
-    assert [b["wode_from"] for b in bins] == [0.0, 0.5, 1.0, 1.5]
+    bins = m["by_bin"]
+    assert [b["from"] for b in bins] == [0.0, 0.5, 1.0, 1.5]
     assert [b["n"] for b in bins] == [1, 1, 1, 1]
     assert bins[3]["mae"] == pytest.approx(0.4) and bins[1]["bias"] == pytest.approx(-0.1)
 
@@ -53,7 +53,7 @@ def test_decision_rule_golden():
     assert d["recall"] == pytest.approx(2 / 3)
     strict = decision_metrics(PRED, TRUTH, sigma=0.3, works_below=0.25)
     assert strict["confusion_matrix"]["counts"] == [[1, 0], [1, 2]]
-    assert verdict(0.59, 0.3) == "valid" and verdict(0.6, 0.3) == "recalibrate"
+    assert paper_verdict(0.59, 0.3) == "valid" and paper_verdict(0.6, 0.3) == "recalibrate"
 
 
 def test_evaluate_writes_files_and_stores_sigma(tmp_path_factory, tmp_path):
@@ -68,12 +68,12 @@ def test_evaluate_writes_files_and_stores_sigma(tmp_path_factory, tmp_path):
     saved = json.loads(r.metrics_path.read_text())
     assert saved["n"] == 6 and saved["split"] == "test" and saved["scene"] == "new"
     assert saved["same_data_as_training"] is True
-    assert {"mse", "mae", "sigma", "spearman", "by_wode_bin", "decision"} <= set(saved)
+    assert {"mse", "mae", "sigma", "spearman", "by_bin", "decision", "labels"} <= set(saved)
     assert r.scatter_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     after = load_checkpoint(ckpt_path)
-    assert after["sigma"] == pytest.approx(saved["sigma"])
+    assert after["sigma"] == {"wode": pytest.approx(saved["sigma"])}
     # The fit-time sigma of the same model on the same split is the same number.
-    assert before["sigma"] == pytest.approx(saved["sigma"], rel=1e-5)
+    assert before["sigma"]["wode"] == pytest.approx(saved["sigma"], rel=1e-5)
     assert after["sigma_source"].startswith("eval: test")
     assert after["model"].keys() == before["model"].keys()
 

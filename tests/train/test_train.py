@@ -130,7 +130,8 @@ def test_fit_writes_metrics_and_checkpoints(tiny_root, tmp_path):
     assert last["data"]["manifest_sha256"] and last["data"]["output_size"] == [128, 128]
     assert last["data"]["alpha"] == 0.0 and last["data"]["method"] == "fast"
     assert len(last["normalisation"]["mean"]) == 1
-    assert last["sigma"] == pytest.approx(float(rows[-1]["test_sigma"]))
+    assert last["sigma"] == {"wode": pytest.approx(float(rows[-1]["test_sigma"]))}
+    assert last["labels"] == ["wode"] and last["label_thresholds"] == {"wode": 1.0}
     assert not list((tmp_path / "run").glob("*.tmp-*"))
     model = model_from_checkpoint(best)
     assert model.spec == ModelSpec((128, 128), 1, 0.5)
