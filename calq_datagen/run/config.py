@@ -37,9 +37,21 @@ A pipeline file, with the defaults of the optional keys::
     samples_per_shard: 256
     compression: none               # none | lzf | blosc-lz4
     seed: 0                         # disturbance seed: sample k draws from default_rng([seed, k])
-    labels: [wode]                  # or [wode, e_epi]
+    labels: [wode]                  # wode first, then any of misalignment_px, depth_error, e_epi
     method: fast                    # fast | reference
     max_frames: null                # use only the first N frames of the source
+    geometry: paper                 # paper (re-rectification) | drift (method section 9)
+    disparities_px: [8, 16, 32, 64] # the harm labels' disparities, full-size rectified pixels
+    depth: null                     # drift geometry: exact | sgbm | folder (default: exact on
+                                    # the synthetic source, sgbm otherwise)
+    depth_folder: null              # depth: folder: per frame a 16-bit PNG of the raw right
+                                    # camera's inverse depth, round(16384 / Z[m]), 0 = unknown
+    drift_split: null               # synthetic source: {samples_per_frame: N}, the test frames
+                                    # rendered with the right camera truly drifted
+
+Keys added after the first release (``geometry``, ``disparities_px`` at their defaults, and the
+unset ``depth``, ``depth_folder``, ``drift_split``) are left out of the config JSON, so that
+older configs keep their hashes.
 
 The canonical JSON of the resolved config (:meth:`PipelineConfig.to_json`) and its SHA-256
 (:meth:`PipelineConfig.config_hash`) identify a dataset.
@@ -49,9 +61,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-import os
-import re
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -60,10 +69,23 @@ from typing import Any
 import yaml
 
 from calq_common.errors import ConfigError
+from calq_datagen.run.checks import (
+    Checker,
+    d_thr_value,
+    disparities_value,
+    labels_value,
+    output_size_value,
+    size_value,
+    substitute,
+)
 
 SOURCE_KINDS = ("kitti", "euroc", "folder", "rosbag", "synthetic")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
-LABEL_SETS = (("wode",), ("wode", "e_epi"))
+LABELS = ("wode", "misalignment_px", "depth_error", "e_epi")
+HARM_LABELS = ("misalignment_px", "depth_error")
+GEOMETRIES = ("paper", "drift")
+DEPTH_MODES = ("exact", "sgbm", "folder")
+DEFAULT_DISPARITIES_PX = (8.0, 16.0, 32.0, 64.0)
 METHODS = ("fast", "reference")
 PREFER = ("extract", "sync")
 CALIBRATION_UNITS = ("m", "cm", "mm")
@@ -75,8 +97,14 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
 PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
-_VAR = re.compile(r"\$\{([^}]*)\}")
 _OPTIONAL_SOURCE_KEYS = ("bags", "left_topic", "right_topic", "every", "units")
+_OPTIONAL_KEYS: dict[str, Any] = {
+    "geometry": "paper",
+    "disparities_px": list(DEFAULT_DISPARITIES_PX),
+    "depth": None,
+    "depth_folder": None,
+    "drift_split": None,
+}  # left out of the config JSON at these values (their defaults)
 
 
 @dataclass(frozen=True)
@@ -125,6 +153,14 @@ class SplitConfig:
 
 
 @dataclass(frozen=True)
+class DriftSplitConfig:
+    """The ``drift`` split (synthetic source): test frames rendered with the right camera truly
+    drifted and rectified with the stored calibration; ``samples_per_frame`` per test frame."""
+
+    samples_per_frame: int
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """A resolved pipeline; see the module docstring for the meaning of each field."""
 
@@ -143,6 +179,11 @@ class PipelineConfig:
     labels: tuple[str, ...] = ("wode",)
     method: str = "fast"
     max_frames: int | None = None
+    geometry: str = "paper"
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
+    depth: str | None = None
+    depth_folder: str | None = None
+    drift_split: DriftSplitConfig | None = None
 
     @property
     def d_thr_vector(self) -> tuple[float, ...]:
@@ -155,14 +196,29 @@ class PipelineConfig:
     def with_e_epi(self) -> bool:
         return "e_epi" in self.labels
 
+    @property
+    def harm_labels(self) -> tuple[str, ...]:
+        """The harm labels asked for (``misalignment_px``, ``depth_error``), in ``labels`` order."""
+        return tuple(k for k in self.labels if k in HARM_LABELS)
+
+    @property
+    def depth_mode(self) -> str:
+        """``depth``, else its default: ``exact`` on the synthetic source, ``sgbm`` otherwise."""
+        if self.depth is not None:
+            return self.depth
+        return "exact" if self.source.kind == "synthetic" else "sgbm"
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists); source keys added after the first
-        release (the rosbag keys, ``units``) only when set, so that older configs (and their
-        hashes) are what they were."""
+        release (the rosbag keys, ``units``) only when set, and the keys of wave 2 only away from
+        their defaults, so that older configs (and their hashes) are what they were."""
         d = json.loads(json.dumps(asdict(self)))
         for key in _OPTIONAL_SOURCE_KEYS:
             if d["source"][key] is None:
                 del d["source"][key]
+        for key, default in _OPTIONAL_KEYS.items():
+            if d[key] == default:
+                del d[key]
         return d
 
     def to_json(self) -> str:
@@ -182,87 +238,7 @@ class PipelineConfig:
         return from_dict(data, where="config")
 
 
-# -- value checks ---------------------------------------------------------------------------
-
-
-class _Checker:
-    """Builds errors of the form ``<where>: <key>: expected <what>, got <value>``."""
-
-    def __init__(self, where: str) -> None:
-        self.where = where
-
-    def fail(self, key: str, expected: str, value: Any) -> ConfigError:
-        return ConfigError(f"{self.where}: {key}: expected {expected}, got {value!r}")
-
-    def keys(self, data: Any, known: tuple[str, ...], required: tuple[str, ...], prefix: str):
-        name = prefix.rstrip(".") or "pipeline"
-        if not isinstance(data, Mapping):
-            raise self.fail(name, "a mapping of keys", data)
-        for key in data:
-            if key not in known:
-                raise ConfigError(
-                    f"{self.where}: unknown key {prefix}{key!r}; expected one of {', '.join(known)}"
-                )
-        for key in required:
-            if data.get(key) is None:
-                raise ConfigError(f"{self.where}: missing required key {prefix}{key}")
-
-    def integer(self, key: str, value: Any, minimum: int | None = None) -> int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-        if not ok or (minimum is not None and value < minimum):
-            what = "an integer" if minimum is None else f"an integer >= {minimum}"
-            raise self.fail(key, what, value)
-        return int(value)
-
-    def number(self, key: str, value: Any, *, positive: bool = False, lo=None, hi=None) -> float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        ok = ok and math.isfinite(value)
-        ok = ok and (not positive or value > 0)
-        ok = ok and (lo is None or value >= lo) and (hi is None or value <= hi)
-        if not ok:
-            what = "a positive number" if positive else "a number"
-            if lo is not None and hi is not None:
-                what = f"a number in [{lo}, {hi}]"
-            raise self.fail(key, what, value)
-        return float(value)
-
-    def choice(self, key: str, value: Any, choices: tuple[str, ...]) -> str:
-        if value not in choices:
-            raise self.fail(key, f"one of {', '.join(choices)}", value)
-        return str(value)
-
-    def string(self, key: str, value: Any) -> str:
-        if not isinstance(value, str) or not value.strip():
-            raise self.fail(key, "a non-empty string", value)
-        return value
-
-    def strings(self, key: str, value: Any) -> tuple[str, ...]:
-        if isinstance(value, str):
-            value = [value]
-        if not isinstance(value, list | tuple) or not value:
-            raise self.fail(key, "a non-empty list of strings", value)
-        return tuple(self.string(key, v) for v in value)
-
-
-def _substitute(c: _Checker, key: str, value: str, data_root: str | None) -> str:
-    def one(match: re.Match[str]) -> str:
-        name = match.group(1)
-        if name != "DATA_ROOT":
-            raise ConfigError(
-                f"{c.where}: {key}: unknown variable ${{{name}}}; only ${{DATA_ROOT}}"
-            )
-        root = data_root if data_root is not None else os.environ.get("DATA_ROOT")
-        if not root:
-            raise ConfigError(
-                f"{c.where}: {key} uses ${{DATA_ROOT}} but no data root was given "
-                "(pass --data-root DIR, or DATA_ROOT=DIR to make)"
-            )
-        return str(root).rstrip("/") or "/"
-
-    return _VAR.sub(one, value)
-
-
-def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
+def _source(c: Checker, data: Any, data_root: str | None) -> SourceConfig:
     known = tuple(f.name for f in SourceConfig.__dataclass_fields__.values())
     c.keys(data, known, ("kind", "root"), "source.")
     kind = c.choice("source.kind", data["kind"], SOURCE_KINDS)
@@ -273,7 +249,7 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
                 f"{c.where}: source.{key}: not an option of a {kind} source (expected some of "
                 f"{', '.join(allowed)})"
             )
-    root = _substitute(c, "source.root", c.string("source.root", data["root"]), data_root)
+    root = substitute(c, "source.root", c.string("source.root", data["root"]), data_root)
     opt: dict[str, Any] = {}
     for key in ("drives", "sequences", "bags"):
         if data.get(key) is not None:
@@ -296,7 +272,7 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
     if data.get("seed") is not None:
         opt["seed"] = c.integer("source.seed", data["seed"], 0)
     if data.get("image_size") is not None:
-        opt["image_size"] = _size(c, "source.image_size", data["image_size"])
+        opt["image_size"] = size_value(c, "source.image_size", data["image_size"])
     for key in ("name", "left_topic", "right_topic"):
         if data.get(key) is not None:
             opt[key] = c.string(f"source.{key}", data[key])
@@ -304,53 +280,13 @@ def _source(c: _Checker, data: Any, data_root: str | None) -> SourceConfig:
         opt["every"] = c.integer("source.every", data["every"], 1)
     if data.get("calibration") is not None:
         path = c.string("source.calibration", data["calibration"])
-        opt["calibration"] = _substitute(c, "source.calibration", path, data_root)
+        opt["calibration"] = substitute(c, "source.calibration", path, data_root)
     if data.get("units") is not None:
         opt["units"] = c.choice("source.units", data["units"], CALIBRATION_UNITS)
     return SourceConfig(kind=kind, root=root, **opt)
 
 
-def _d_thr(c: _Checker, value: Any) -> float | tuple[float, ...]:
-    expected = "a positive number or a list of 6 positive numbers"
-    if isinstance(value, list | tuple):
-        if len(value) != 6:
-            raise c.fail("d_thr", expected, value)
-        try:
-            return tuple(c.number("d_thr", v, positive=True) for v in value)
-        except ConfigError:
-            raise c.fail("d_thr", expected, value) from None
-    try:
-        return c.number("d_thr", value, positive=True)
-    except ConfigError:
-        raise c.fail("d_thr", expected, value) from None
-
-
-def _size(c: _Checker, key: str, value: Any) -> tuple[int, int]:
-    expected = "[w, h] (or WxH), two positive integers"
-    if isinstance(value, str):
-        try:
-            value = [int(v) for v in value.lower().split("x")]
-        except ValueError:
-            raise c.fail(key, expected, value) from None
-    ok = isinstance(value, list | tuple) and len(value) == 2
-    ok = ok and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-    if not ok:
-        raise c.fail(key, expected, value)
-    return (int(value[0]), int(value[1]))
-
-
-def _output_size(c: _Checker, value: Any) -> tuple[int, int] | None:
-    if value is None:
-        return None
-    try:
-        return _size(c, "output_size", value)
-    except ConfigError:
-        raise c.fail(
-            "output_size", "[w, h] (or WxH), two positive integers, or null", value
-        ) from None
-
-
-def _split(c: _Checker, value: Any) -> SplitConfig:
+def _split(c: Checker, value: Any) -> SplitConfig:
     if value is None:
         return SplitConfig()
     c.keys(value, ("ratio", "seed", "test_sequences"), (), "split.")
@@ -362,6 +298,39 @@ def _split(c: _Checker, value: Any) -> SplitConfig:
     return SplitConfig(ratio=ratio, seed=seed, test_sequences=tests)
 
 
+def _depth(
+    c: Checker, data: Mapping[str, Any], source: SourceConfig, data_root: str | None
+) -> tuple[str | None, str | None]:
+    """``depth`` and ``depth_folder``: exact only on the synthetic source; a folder iff folder."""
+    depth = data.get("depth")
+    if depth is not None:
+        depth = c.choice("depth", depth, DEPTH_MODES)
+    if depth == "exact" and source.kind != "synthetic":
+        raise c.fail("depth", "sgbm or folder (exact needs the synthetic source)", depth)
+    folder = data.get("depth_folder")
+    if folder is not None:
+        path = c.string("depth_folder", folder)
+        folder = substitute(c, "depth_folder", path, data_root)
+    if (depth == "folder") != (folder is not None):
+        raise ConfigError(
+            f"{c.where}: depth_folder: expected a folder exactly when depth is folder, got "
+            f"depth {depth!r} and depth_folder {folder!r}"
+        )
+    return depth, folder
+
+
+def _drift_split(c: Checker, value: Any, source: SourceConfig) -> DriftSplitConfig | None:
+    if value is None:
+        return None
+    c.keys(value, ("samples_per_frame",), ("samples_per_frame",), "drift_split.")
+    if source.kind != "synthetic":
+        raise c.fail(
+            "drift_split", f"no drift split on a {source.kind} source (synthetic only)", value
+        )
+    n = c.integer("drift_split.samples_per_frame", value["samples_per_frame"], 1)
+    return DriftSplitConfig(samples_per_frame=n)
+
+
 def from_dict(
     data: Mapping[str, Any], where: str = "config", data_root: str | None = None
 ) -> PipelineConfig:
@@ -370,23 +339,24 @@ def from_dict(
     Raises :class:`ConfigError` for an unknown key (naming it) or a bad value (naming the key and
     what was expected). ``where`` prefixes every message (the file name).
     """
-    c = _Checker(where)
+    c = Checker(where)
     known = tuple(f.name for f in PipelineConfig.__dataclass_fields__.values())
     c.keys(data, known, ("name", "source", "d_thr", "samples_per_frame"), "")
-    labels = c.strings("labels", data.get("labels", ["wode"]))
-    if labels not in LABEL_SETS:
-        raise c.fail("labels", "[wode] or [wode, e_epi]", list(labels))
+    labels = labels_value(c, data.get("labels", ["wode"]), LABELS)
     max_frames = data.get("max_frames")
+    source = _source(c, data["source"], data_root)
+    geometry = c.choice("geometry", data.get("geometry", "paper"), GEOMETRIES)
+    depth, depth_folder = _depth(c, data, source, data_root)
     return PipelineConfig(
         name=c.string("name", data["name"]),
-        source=_source(c, data["source"], data_root),
-        d_thr=_d_thr(c, data["d_thr"]),
+        source=source,
+        d_thr=d_thr_value(c, data["d_thr"]),
         range_factor=c.number("range_factor", data.get("range_factor", 1.5), positive=True),
         samples_per_frame=c.integer("samples_per_frame", data["samples_per_frame"], 1),
         seen_samples_per_frame=c.integer(
             "seen_samples_per_frame", data.get("seen_samples_per_frame", 0), 0
         ),
-        output_size=_output_size(c, data.get("output_size")),
+        output_size=output_size_value(c, data.get("output_size")),
         alpha=c.number("alpha", data.get("alpha", 0.0), lo=-1.0, hi=1.0),
         split=_split(c, data.get("split")),
         samples_per_shard=c.integer("samples_per_shard", data.get("samples_per_shard", 256), 1),
@@ -395,6 +365,11 @@ def from_dict(
         labels=labels,
         method=c.choice("method", data.get("method", "fast"), METHODS),
         max_frames=None if max_frames is None else c.integer("max_frames", max_frames, 1),
+        geometry=geometry,
+        disparities_px=disparities_value(c, data.get("disparities_px", DEFAULT_DISPARITIES_PX)),
+        depth=depth,
+        depth_folder=depth_folder,
+        drift_split=_drift_split(c, data.get("drift_split"), source),
     )
 
 

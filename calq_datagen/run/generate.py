@@ -41,6 +41,7 @@ from calq_common.errors import ConfigError, SourceError
 from calq_common.progress import Progress
 from calq_datagen import __version__
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.backends import BACKENDS, execute
 from calq_datagen.run.config import PipelineConfig
@@ -53,7 +54,7 @@ from calq_datagen.run.output import (
     remove_temporaries,
 )
 from calq_datagen.run.plan import Plan, ShardJob, plan_jobs, samples_per_frame_of, split_frames_for
-from calq_datagen.run.worker import RunSpec
+from calq_datagen.run.worker import RunSpec, label_attrs, label_spec
 from calq_datagen.shards import SCHEMA_VERSION, SPLITS
 from calq_datagen.sources.base import single_calibration
 
@@ -191,6 +192,9 @@ def _run_spec(
         "split": "",
         "output_size": [int(w), int(hgt)],
         "pipeline": config.to_json(),
+        **label_attrs(
+            config, calib, RectificationSpec(config.output_size, config.alpha, config.method)
+        ),
     }
     return RunSpec(
         out=str(out.resolve()),
@@ -205,6 +209,7 @@ def _run_spec(
         image_shape=(int(hgt), int(w), channels),
         attrs=attrs,
         skip_bad=skip_bad,
+        labels=label_spec(config),
     )
 
 
@@ -300,8 +305,9 @@ def run_prepared(run: PreparedRun, *, progress: Progress | None = None) -> Gener
 
 def _manifest(run: PreparedRun, shards: Sequence[ShardResult]) -> dict[str, Any]:
     """The manifest of a finished run: config, hash, every shard, totals, what was left out."""
-    totals = {s: sum(r.count for r in shards if r.split == s) for s in SPLITS}
-    totals["all"] = sum(totals[s] for s in SPLITS)
+    splits = [s for s in SPLITS if s in run.plan.frames]
+    totals = {s: sum(r.count for r in shards if r.split == s) for s in splits}
+    totals["all"] = sum(totals[s] for s in splits)
     skipped = sorted({f for r in shards for f in r.skipped_frames})
     return {
         "schema_version": SCHEMA_VERSION,
@@ -310,7 +316,7 @@ def _manifest(run: PreparedRun, shards: Sequence[ShardResult]) -> dict[str, Any]
         "config_hash": run.config.config_hash(),
         "image_shape": list(run.spec.image_shape),
         "delta_thr": run.delta_thr,
-        "frames": {s: len(run.plan.frames[s]) for s in SPLITS},
+        "frames": {s: len(run.plan.frames[s]) for s in splits},
         "shards": [r.entry() for r in shards],
         "totals": totals,
         "skipped_frames": skipped,

@@ -1,8 +1,9 @@
 """The plan of a run (pure, no I/O): frames per split, shard jobs of consecutive global sample
 indices, their fingerprints, and the seeding of each sample's disturbance.
 
-Global sample indices run ``train``, then ``test``, then ``seen``, grouped by frame; each split
-is cut into shards of ``samples_per_shard`` consecutive indices. The disturbance of global
+Global sample indices run ``train``, then ``test``, then ``seen`` (then ``drift``, the test
+frames again, when the pipeline has a drift split), grouped by frame; each split is cut into
+shards of ``samples_per_shard`` consecutive indices. The disturbance of global
 sample ``k`` is drawn from ``np.random.default_rng([seed, k])`` alone, so the content does not
 depend on the number of workers, the backend or the order in which shards finish.
 """
@@ -20,7 +21,7 @@ import numpy as np
 
 from calq_datagen.geometry.disturbance import sample_disturbance
 from calq_datagen.run.config import PipelineConfig
-from calq_datagen.shards import SPLITS, shard_name
+from calq_datagen.shards import SCHEMA_VERSION, SPLITS, shard_name
 from calq_datagen.sources import split_by_sequence, split_frames
 
 
@@ -54,7 +55,7 @@ class ShardJob:
 
 @dataclass(frozen=True)
 class Plan:
-    """Frames per split and the shard jobs, in global sample order."""
+    """Frames per split (the splits the run makes) and the shard jobs, in global sample order."""
 
     frames: dict[str, tuple[Any, ...]]
     jobs: tuple[ShardJob, ...]
@@ -66,7 +67,8 @@ def _fingerprint(config_hash: str, path: str, groups: Iterable[FrameSamples]) ->
         [g.frame.frame_id, str(g.frame.left_path), str(g.frame.right_path), list(g.sample_indices)]
         for g in groups
     ]
-    text = json.dumps([config_hash, path, items], separators=(",", ":"))
+    # the schema version enters so that a resumed run remakes the shards of an older version
+    text = json.dumps([config_hash, SCHEMA_VERSION, path, items], separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
@@ -79,15 +81,18 @@ def plan_jobs(
     """Cut every split into shard jobs of consecutive global sample indices.
 
     Args:
-        frames_by_split: frames of ``train``, ``test`` and ``seen`` (``seen`` = train frames).
-        samples_per_frame: samples per frame of each split.
+        frames_by_split: frames of ``train``, ``test`` and ``seen`` (``seen`` = train frames),
+            and ``drift`` when the run has that split.
+        samples_per_frame: samples per frame of each split; the splits it names are made (in
+            :data:`~calq_datagen.shards.SPLITS` order).
         samples_per_shard: shard capacity.
         config_hash: enters each job's fingerprint.
     """
     jobs: list[ShardJob] = []
     totals: dict[str, int] = {}
     offset = 0
-    for split in SPLITS:
+    splits = [s for s in SPLITS if s in samples_per_frame]
+    for split in splits:
         frames = tuple(frames_by_split.get(split, ()))
         K = samples_per_frame.get(split, 0)
         n = len(frames) * K
@@ -106,7 +111,7 @@ def plan_jobs(
             jobs.append(ShardJob(path, split, offset + a, offset + b, groups, fp))
         offset += n
     totals["all"] = offset
-    return Plan({s: tuple(frames_by_split.get(s, ())) for s in SPLITS}, tuple(jobs), totals)
+    return Plan({s: tuple(frames_by_split.get(s, ())) for s in splits}, tuple(jobs), totals)
 
 
 def disturbance_for(seed: int, k: int, d_thr: Sequence[float], range_factor: float) -> np.ndarray:
@@ -116,21 +121,29 @@ def disturbance_for(seed: int, k: int, d_thr: Sequence[float], range_factor: flo
 
 
 def split_frames_for(config: PipelineConfig, frames: Sequence[Any]) -> dict[str, list[Any]]:
-    """``{"train", "test", "seen"}`` frame lists: the configured split; seen = train frames."""
+    """``{"train", "test", "seen"}`` frame lists: the configured split; seen = train frames;
+    with a drift split also ``drift`` = the test frames."""
     sp = config.split
     if sp.test_sequences is not None:
         parts = split_by_sequence(list(frames), list(sp.test_sequences))
     else:
         parts = split_frames(list(frames), ratio=sp.ratio, seed=sp.seed)
     train, test = list(parts["train"]), list(parts["test"])
-    return {"train": train, "test": test, "seen": train}
+    out = {"train": train, "test": test, "seen": train}
+    if config.drift_split is not None:
+        out["drift"] = test
+    return out
 
 
 def samples_per_frame_of(config: PipelineConfig) -> dict[str, int]:
     """Samples per frame of each split: ``samples_per_frame`` for train and test,
-    ``seen_samples_per_frame`` for seen."""
-    return {
+    ``seen_samples_per_frame`` for seen, ``drift_split.samples_per_frame`` for drift (only when
+    the pipeline has a drift split)."""
+    out = {
         "train": config.samples_per_frame,
         "test": config.samples_per_frame,
         "seen": config.seen_samples_per_frame,
     }
+    if config.drift_split is not None:
+        out["drift"] = config.drift_split.samples_per_frame
+    return out

@@ -1,9 +1,15 @@
 """One shard task (runs in a worker process): read each frame's images once, make its samples,
-write the shard through a temporary name, record its sidecar, return the small record."""
+write the shard through a temporary name, record its sidecar, return the small record.
+
+Paper geometry is made here; a task of ``geometry: drift`` (or of the ``drift`` split) goes to
+:func:`make_drift_samples`. :func:`label_spec` and :func:`label_attrs` say which labels the
+samples get and what the shards record of them (``geometry``, ``labels``, ``label_thresholds``,
+``disparities_px``)."""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import resource
 import time
 from dataclasses import dataclass
@@ -13,13 +19,74 @@ from typing import Any
 import cv2
 import numpy as np
 
-from calq_common.errors import ImageError
+from calq_common.errors import ConfigError, ImageError
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.rectify import RectificationSpec
-from calq_datagen.geometry.sample import Sample, make_sample
+from calq_datagen.geometry.sample import (
+    FrameContext,
+    Sample,
+    label_thresholds,
+    make_sample,
+    paper_threshold_rig,
+)
+from calq_datagen.run.config import DEFAULT_DISPARITIES_PX, PipelineConfig
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob, disturbance_for
 from calq_datagen.shards import SampleRecord, ShardLayout, ShardWriter
+from calq_datagen.synthetic.depthmap import read_frame_inverse_depth
+
+
+@dataclass(frozen=True)
+class LabelSpec:
+    """Which labels a run's samples get beyond WODE (and ``e_epi``, :attr:`RunSpec.with_e_epi`).
+
+    Attributes:
+        geometry: ``"paper"`` or ``"drift"``.
+        harm: the harm labels asked for (``misalignment_px``, ``depth_error``).
+        disparities_px: their disparities, full-size rectified pixels.
+        exact: also their ``*_exact`` forms from each frame's rendered depth (synthetic source).
+    """
+
+    geometry: str = "paper"
+    harm: tuple[str, ...] = ()
+    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
+    exact: bool = False
+
+    @property
+    def extra_labels(self) -> tuple[str, ...]:
+        """The harm label datasets of a shard, in the order they are listed."""
+        return (*self.harm, *(f"{k}_exact" for k in self.harm if self.exact))
+
+
+def label_spec(config: PipelineConfig) -> LabelSpec:
+    """The :class:`LabelSpec` of a pipeline: exact labels on the synthetic source."""
+    harm = config.harm_labels
+    return LabelSpec(
+        geometry=config.geometry,
+        harm=harm,
+        disparities_px=config.disparities_px,
+        exact=bool(harm) and config.source.kind == "synthetic",
+    )
+
+
+def label_attrs(
+    config: PipelineConfig, calib: StereoCalibration, spec: RectificationSpec
+) -> dict[str, Any]:
+    """The shard attributes of the labels: ``geometry``, ``labels`` (the label datasets),
+    ``label_thresholds`` (at ``d = +d_thr`` in every DoF, in the dataset's geometry) and
+    ``disparities_px``."""
+    labels = label_spec(config)
+    if config.geometry != "paper":
+        raise ConfigError("geometry: drift is not available")
+    rig, crop = paper_threshold_rig(calib, np.asarray(config.d_thr_vector), spec)
+    names = [*config.labels, *(k for k in labels.extra_labels if k.endswith("_exact"))]
+    return {
+        "geometry": config.geometry,
+        "labels": json.dumps(names),
+        "label_thresholds": label_thresholds(rig, crop, config.labels, config.disparities_px),
+        "disparities_px": list(config.disparities_px),
+    }
 
 
 @dataclass(frozen=True)
@@ -38,6 +105,7 @@ class RunSpec:
     image_shape: tuple[int, int, int]
     attrs: dict[str, Any]
     skip_bad: bool
+    labels: LabelSpec = LabelSpec()
 
 
 def _reset_peak_rss() -> bool:
@@ -61,9 +129,9 @@ def _peak_rss_mb() -> float:
 
 
 def _make(
-    left: np.ndarray, right: np.ndarray, frame: Any, k: int, spec: RunSpec, cache: dict
+    left: np.ndarray, right: np.ndarray, frame: Any, k: int, spec: RunSpec, ctx: FrameContext
 ) -> Sample:
-    """Global sample ``k`` of ``frame``; ``cache`` holds the frame's prefiltered raw images."""
+    """Global sample ``k`` of ``frame``; ``ctx`` holds what the frame's samples share."""
     d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
     return make_sample(
         left,
@@ -72,17 +140,34 @@ def _make(
         d,
         np.asarray(spec.d_thr, dtype=np.float64),
         RectificationSpec(spec.output_size, spec.alpha, spec.method),
-        prefiltered=cache,
+        ctx,
     )
 
 
-def _record(frame: Any, k: int, s: Sample, with_e_epi: bool) -> SampleRecord:
+def _frame_context(frame: Any, labels: LabelSpec) -> FrameContext:
+    """A fresh per-frame context: the harm labels' disparities, the rendered left depth."""
+    if not labels.harm:
+        return FrameContext()
+    depth = read_frame_inverse_depth(frame.left_path) if labels.exact else None
+    return FrameContext(disparities_px=labels.disparities_px, inv_depth_left=depth)
+
+
+def _harm_extra(s: Sample, labels: LabelSpec) -> dict[str, float | int]:
+    """The harm label values of sample ``s`` by dataset name (those of ``labels``)."""
+    out: dict[str, float | int] = {}
+    for source, suffix in ((s.harm, ""), (s.harm_exact, "_exact")):
+        if source is not None:
+            out.update({f"{k}{suffix}": float(getattr(source, k)) for k in labels.harm})
+    return out
+
+
+def _record(frame: Any, k: int, s: Sample, spec: RunSpec) -> SampleRecord:
     """What the shard stores of sample ``k`` (with its epipolar error when asked)."""
-    extra: dict[str, float | int] = {}
-    if with_e_epi:
+    extra = _harm_extra(s, spec.labels)
+    if spec.with_e_epi:
         e = epipolar_error(s.left, s.right)
-        extra = {"e_epi": e.e_epi, "matches": e.matches}
-    label = s.label
+        extra.update({"e_epi": e.e_epi, "matches": e.matches})
+    label, rect = s.label, s.rectification
     return SampleRecord(
         left=s.left,
         right=s.right,
@@ -94,7 +179,17 @@ def _record(frame: Any, k: int, s: Sample, with_e_epi: bool) -> SampleRecord:
         frame=str(frame.frame_id),
         sample_index=k,
         extra=extra,
+        R1=rect.R1,
+        R2=rect.R2,
+        P1=rect.P1,
+        P2=rect.P2,
     )
+
+
+def make_drift_samples(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> bool:
+    """Write one frame's samples in drift geometry, or of the ``drift`` split (method section
+    9); False when its images are bad and ``spec.skip_bad``. Not available yet."""
+    raise ConfigError("geometry: drift is not available")
 
 
 def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> bool:
@@ -102,17 +197,22 @@ def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> boo
     frame, (k0, *rest) = group.frame, group.sample_indices
     try:
         left, right = frame.load()
-        cache: dict = {}  # this frame's prefiltered raw images, shared by its samples
-        first = _make(left, right, frame, k0, spec, cache)  # checks the image sizes
+        ctx = _frame_context(frame, spec.labels)  # shared by the frame's samples
+        first = _make(left, right, frame, k0, spec, ctx)  # checks the image sizes
     except ImageError:
         if not spec.skip_bad:
             raise
         return False
-    writer.append(_record(frame, k0, first, spec.with_e_epi))
+    writer.append(_record(frame, k0, first, spec))
     del first
     for k in rest:
-        writer.append(_record(frame, k, _make(left, right, frame, k, spec, cache), spec.with_e_epi))
+        writer.append(_record(frame, k, _make(left, right, frame, k, spec, ctx), spec))
     return True
+
+
+def _is_drift(job: ShardJob, spec: RunSpec) -> bool:
+    """Whether ``job`` is made in drift geometry or belongs to the ``drift`` split."""
+    return spec.labels.geometry == "drift" or job.split == "drift"
 
 
 def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
@@ -130,8 +230,10 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
     layout = ShardLayout(
         spec.image_shape,
         spec.compression,
-        ("e_epi", "matches") if spec.with_e_epi else (),
+        (*spec.labels.extra_labels, *(("e_epi", "matches") if spec.with_e_epi else ())),
+        rectification=True,
     )
+    write = make_drift_samples if _is_drift(job, spec) else _write_group
     writer = ShardWriter(
         out / job.path,
         layout,
@@ -140,7 +242,7 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
         fsync=False,  # resume re-verifies each kept shard's sha256 instead (see ShardWriter)
     )
     with writer:
-        skipped = [str(g.frame.frame_id) for g in job.groups if not _write_group(writer, g, spec)]
+        skipped = [str(g.frame.frame_id) for g in job.groups if not write(writer, g, spec)]
     result = ShardResult(
         path=job.path,
         split=job.split,

@@ -11,28 +11,45 @@ Layout of a dataset folder::
       train/shard-00000.h5        one HDF5 file per contiguous range of global sample indices
       test/shard-00000.h5
       seen/shard-00000.h5
+      drift/shard-00000.h5        the drifted-rig test split (synthetic source, when configured)
 
 Datasets of a shard with ``N`` samples of ``(H, W, C)`` images (``C = 1`` for grayscale):
 
-==============  ===========  =========================================================
-name            dtype        shape and meaning
-==============  ===========  =========================================================
-left, right     uint8        (N, H, W, C) rectified, cropped, resized pair; one chunk
-                             per sample
-wode            float32      (N,) the label, ``delta / delta_thr``
-delta           float64      (N,) WODE before normalisation
-disturbance     float64      (N, 6) ``(x, y, z, alpha, beta, gamma)``, metres, radians
-weights         float64      (N, 6) per-DoF WODE weights ``w_i(d_i)``, radians
-crop            int32        (N, 4) ``(x, y, w, h)`` in the full-size rectified image
-frame           UTF-8 str    (N,) frame id of the source frame
-sample_index    int64        (N,) global sample index (the disturbance seed)
-e_epi           float64      (N,) optional: epipolar error, pixels (NaN: too few matches)
-matches         int32        (N,) optional: SIFT matches behind ``e_epi``
-==============  ===========  =========================================================
+=====================  =======  ==================================================================
+name                   dtype    shape and meaning
+=====================  =======  ==================================================================
+left, right            uint8    (N, H, W, C) rectified, cropped, resized pair; one chunk per sample
+wode                   float32  (N,) the label, ``delta / delta_thr``
+delta                  float64  (N,) WODE before normalisation
+disturbance            float64  (N, 6) ``(x, y, z, alpha, beta, gamma)``, metres, radians
+weights                float64  (N, 6) per-DoF WODE weights ``w_i(d_i)``, radians
+crop                   int32    (N, 4) ``(x, y, w, h)`` in the full-size rectified image
+frame                  UTF-8    (N,) frame id of the source frame
+sample_index           int64    (N,) global sample index (the disturbance seed)
+R1, R2                 float64  (N, 3, 3) v2: rectifying rotations the sample was made with
+P1, P2                 float64  (N, 3, 4) v2: rectified projections the sample was made with
+                                (paper geometry: the disturbed calibration's)
+misalignment_px        float64  (N,) v2, when in ``labels``: RMS vertical misalignment, full-size
+                                rectified pixels (method section 10)
+depth_error            float64  (N,) v2, when in ``labels``: median relative depth error
+misalignment_px_exact  float64  (N,) v2, synthetic source with the harm labels: the same over
+depth_error_exact               the rendered depths at the label grid (NaN: no depth)
+e_epi                  float64  (N,) optional: epipolar error, pixels (NaN: too few matches)
+matches                int32    (N,) optional: SIFT matches behind ``e_epi``
+=====================  =======  ==================================================================
 
 Root attributes: ``schema_version`` (int), ``calibration`` (JSON of the true calibration),
 ``d_thr`` (6 floats), ``delta_thr``, ``range_factor``, ``seed``, ``split``, ``output_size``
-(``[w, h]``), ``pipeline`` (the resolved config as JSON), ``calq_version``.
+(``[w, h]``), ``pipeline`` (the resolved config as JSON), ``calq_version``; version 2 adds
+``geometry`` (``"paper"`` | ``"drift"``), ``labels`` (JSON list of the label datasets, ``wode``
+first), ``label_thresholds`` (JSON ``{label: value at d = +d_thr in every DoF}`` in the dataset's
+geometry; ``wode`` 1.0) and ``disparities_px`` (the harm labels' disparities); drift datasets
+also ``drift_crop`` (``[x, y, w, h]``).
+
+Version 1 shards (no rectification, no harm labels) still read: :class:`ShardReader` gives them
+``geometry`` ``"paper"``, ``label_thresholds`` ``{"wode": 1.0}`` and an empty
+:meth:`ShardReader.rectification`. The manifest reader accepts both versions; a resumed run
+regenerates the shards of an older version (the version enters every shard's fingerprint).
 
 Files are reproducible byte for byte: no timestamps (``track_times=False``), a fixed HDF5
 ``libver``, attributes written in sorted order, label datasets written once at the end. A
@@ -52,10 +69,13 @@ from calq_datagen.shards.reader import ShardReader, check_shard, iter_readers, s
 from calq_datagen.shards.schema import (
     COMPRESSIONS,
     EXTRA_LABEL_DTYPES,
+    GEOMETRIES,
     IMAGE_DATASETS,
     LABEL_DTYPES,
     LABEL_WIDTHS,
     MANIFEST_NAME,
+    READABLE_VERSIONS,
+    RECTIFICATION_SHAPES,
     REQUIRED_ATTRS,
     SCHEMA_VERSION,
     SPLITS,
@@ -65,10 +85,13 @@ from calq_datagen.shards.writer import SampleRecord, ShardLayout, ShardWriter
 __all__ = [
     "COMPRESSIONS",
     "EXTRA_LABEL_DTYPES",
+    "GEOMETRIES",
     "IMAGE_DATASETS",
     "LABEL_DTYPES",
     "LABEL_WIDTHS",
     "MANIFEST_NAME",
+    "READABLE_VERSIONS",
+    "RECTIFICATION_SHAPES",
     "REQUIRED_ATTRS",
     "SCHEMA_VERSION",
     "SPLITS",

@@ -11,7 +11,7 @@ from typing import Any
 
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import ShardError
-from calq_datagen.shards.schema import MANIFEST_NAME, SCHEMA_VERSION
+from calq_datagen.shards.schema import MANIFEST_NAME, READABLE_VERSIONS
 
 _HASH_BLOCK = 1 << 22
 
@@ -66,9 +66,10 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
     for key in ("schema_version", "config", "config_hash", "shards", "totals"):
         if key not in manifest:
             raise ShardError(f"{path}: missing key {key!r}")
-    if manifest["schema_version"] != SCHEMA_VERSION:
+    if manifest["schema_version"] not in READABLE_VERSIONS:
         raise ShardError(
-            f"{path}: schema_version {manifest['schema_version']!r}, expected {SCHEMA_VERSION}"
+            f"{path}: schema_version {manifest['schema_version']!r}, expected "
+            + " or ".join(str(v) for v in READABLE_VERSIONS)
         )
     shards = manifest["shards"]
     if not isinstance(shards, list) or not all(

@@ -18,15 +18,25 @@ from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards.manifest import manifest_path, read_manifest
 from calq_datagen.shards.schema import (
     EXTRA_LABEL_DTYPES,
+    GEOMETRIES,
     IMAGE_DATASETS,
+    JSON_ATTRS,
     LABEL_DTYPES,
     LABEL_WIDTHS,
+    READABLE_VERSIONS,
+    RECTIFICATION_SHAPES,
     REQUIRED_ATTRS,
-    SCHEMA_VERSION,
     SPLITS,
 )
 
 _SHARD_RE = re.compile(r"^shard-\d{5}\.h5$")
+_LABEL_NAMES = (
+    "misalignment_px",
+    "depth_error",
+    "e_epi",
+    "misalignment_px_exact",
+    "depth_error_exact",
+)
 
 
 def _decode_attr(value: Any) -> Any:
@@ -71,9 +81,10 @@ class ShardReader:
         except OSError as exc:
             raise ShardError(f"{self.path}: not a readable HDF5 shard ({exc})") from exc
         version = _decode_attr(f.attrs.get("schema_version"))
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_VERSIONS:
             f.close()
-            raise ShardError(f"{self.path}: schema_version {version!r}, expected {SCHEMA_VERSION}")
+            expected = " or ".join(str(v) for v in READABLE_VERSIONS)
+            raise ShardError(f"{self.path}: schema_version {version!r}, expected {expected}")
         missing = [n for n in (*IMAGE_DATASETS, *LABEL_DTYPES, "frame") if n not in f]
         if missing:
             f.close()
@@ -113,11 +124,29 @@ class ShardReader:
 
     @property
     def attrs(self) -> dict[str, Any]:
-        """Root attributes: JSON strings stay ``str``, arrays become lists, scalars Python."""
+        """Root attributes: arrays become lists, scalars Python; ``labels`` (list) and
+        ``label_thresholds`` (dict) are decoded from JSON, the other JSON strings (``pipeline``,
+        ``calibration``) stay ``str``.
+
+        Defaults where a shard lacks them (version 1): ``geometry`` ``"paper"``, ``labels`` the
+        label datasets present (``wode`` first), ``label_thresholds`` ``{"wode": 1.0}``.
+        """
         if self._attrs is None:
             f = self._h5()
-            self._attrs = {k: _decode_attr(f.attrs[k]) for k in sorted(f.attrs)}
+            attrs = {k: _decode_attr(f.attrs[k]) for k in sorted(f.attrs)}
+            for key in JSON_ATTRS:
+                if isinstance(attrs.get(key), str):
+                    attrs[key] = json.loads(attrs[key])
+            attrs.setdefault("geometry", "paper")
+            attrs.setdefault("labels", ["wode", *(k for k in _LABEL_NAMES if k in f)])
+            attrs.setdefault("label_thresholds", {"wode": 1.0})
+            self._attrs = attrs
         return self._attrs
+
+    @property
+    def geometry(self) -> str:
+        """``"paper"`` or ``"drift"`` (version 1 shards: ``"paper"``)."""
+        return str(self.attrs["geometry"])
 
     @property
     def split(self) -> str:
@@ -212,8 +241,9 @@ class ShardReader:
         return f["left"][start:stop], f["right"][start:stop]
 
     def labels(self) -> dict[str, np.ndarray]:
-        """Every label array: wode (N,), delta (N,), disturbance (N, 6), weights (N, 6),
-        crop (N, 4), frame (N,) str, sample_index (N,), and e_epi / matches when stored."""
+        """Every label array present: wode (N,), delta (N,), disturbance (N, 6), weights
+        (N, 6), crop (N, 4), frame (N,) str, sample_index (N,), and when stored e_epi /
+        matches, misalignment_px / depth_error and their ``*_exact`` forms (N,)."""
         f = self._h5()
         out: dict[str, np.ndarray] = {}
         for key in (*LABEL_DTYPES, *EXTRA_LABEL_DTYPES):
@@ -222,6 +252,14 @@ class ShardReader:
         frames = f["frame"].asstr()[()]
         out["frame"] = np.array(list(frames), dtype=str) if len(frames) else np.zeros(0, str)
         return out
+
+    def rectification(self) -> dict[str, np.ndarray]:
+        """The rectification each sample was made with: ``R1``, ``R2`` (N, 3, 3) and ``P1``,
+        ``P2`` (N, 3, 4) float64; empty for shards without it (version 1)."""
+        f = self._h5()
+        if not all(k in f for k in RECTIFICATION_SHAPES):
+            return {}
+        return {k: f[k][()] for k in RECTIFICATION_SHAPES}
 
 
 # -- schema check ---------------------------------------------------------------------------
@@ -271,6 +309,9 @@ def check_shard(path: str | Path) -> list[str]:
             problems.append(f"frame must be UTF-8 strings ({n},)")
         if ("e_epi" in f) != ("matches" in f):
             problems.append("e_epi and matches must be stored together")
+        problems += _rectification_problems(f, n)
+        if attrs.get("geometry") not in GEOMETRIES:
+            problems.append(f"attribute geometry must be one of {', '.join(GEOMETRIES)}")
         if not problems and n:
             reader.pair(n - 1)
             labels = reader.labels()
@@ -281,6 +322,21 @@ def check_shard(path: str | Path) -> list[str]:
     finally:
         reader.close()
     return [f"{p}: {m}" for m in problems]
+
+
+def _rectification_problems(f: h5py.File, n: int) -> list[str]:
+    """Problems of the ``R1, R2, P1, P2`` datasets: all or none, float64 ``(N, *shape)``."""
+    present = [k for k in RECTIFICATION_SHAPES if k in f]
+    if not present:
+        return []
+    if len(present) != len(RECTIFICATION_SHAPES):
+        return [f"R1, R2, P1, P2 must be stored together, got {', '.join(present)}"]
+    problems = []
+    for key, shape in RECTIFICATION_SHAPES.items():
+        d = f[key]
+        if d.shape != (n, *shape) or d.dtype != np.float64:
+            problems.append(f"{key} must be float64 {(n, *shape)}, got {d.dtype} {d.shape}")
+    return problems
 
 
 def _split_of(path: Path) -> str:

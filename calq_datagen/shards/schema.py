@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Schema versions the reader reads (1: no rectification, no harm labels, paper geometry)."""
 MANIFEST_NAME = "manifest.json"
-SPLITS = ("train", "test", "seen")
+SPLITS = ("train", "test", "seen", "drift")
+GEOMETRIES = ("paper", "drift")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LIBVER = ("v110", "v110")
 
@@ -24,7 +27,20 @@ LABEL_WIDTHS = {"disturbance": 6, "weights": 6, "crop": 4}
 EXTRA_LABEL_DTYPES: dict[str, np.dtype] = {
     "e_epi": np.dtype(np.float64),
     "matches": np.dtype(np.int32),
+    "misalignment_px": np.dtype(np.float64),
+    "depth_error": np.dtype(np.float64),
+    "misalignment_px_exact": np.dtype(np.float64),
+    "depth_error_exact": np.dtype(np.float64),
 }
+RECTIFICATION_SHAPES: dict[str, tuple[int, int]] = {
+    "R1": (3, 3),
+    "R2": (3, 3),
+    "P1": (3, 4),
+    "P2": (3, 4),
+}
+"""Per-sample rectification datasets (float64, ``(N, *shape)``), schema version 2."""
+JSON_ATTRS = ("labels", "label_thresholds")
+"""Root attributes stored as JSON text that :attr:`ShardReader.attrs` decodes."""
 REQUIRED_ATTRS = (
     "calibration",
     "d_thr",

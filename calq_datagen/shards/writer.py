@@ -22,9 +22,11 @@ from calq_datagen.shards.schema import (
     COMPRESSIONS,
     EXTRA_LABEL_DTYPES,
     IMAGE_DATASETS,
+    JSON_ATTRS,
     LABEL_DTYPES,
     LABEL_WIDTHS,
     LIBVER,
+    RECTIFICATION_SHAPES,
     REQUIRED_ATTRS,
     SCHEMA_VERSION,
 )
@@ -41,12 +43,17 @@ class ShardLayout:
     Args:
         image_shape: ``(H, W, C)`` of every image, ``C`` 1 or 3.
         compression: ``None``/``"none"``, ``"lzf"`` or ``"blosc-lz4"`` (needs hdf5plugin).
-        extra_labels: optional label datasets, a subset of ``("e_epi", "matches")``.
+        extra_labels: optional label datasets, names of
+            :data:`~calq_datagen.shards.schema.EXTRA_LABEL_DTYPES` (``e_epi`` with ``matches``,
+            the harm labels ``misalignment_px``, ``depth_error`` and their ``*_exact`` forms).
+        rectification: whether every sample carries its rectification ``R1, R2, P1, P2`` (the
+            generator's shards always do; a shard without them reads like version 1's).
     """
 
     image_shape: tuple[int, int, int]
     compression: str | None = None
     extra_labels: tuple[str, ...] = ()
+    rectification: bool = False
 
 
 @dataclass(frozen=True)
@@ -62,8 +69,11 @@ class SampleRecord:
         crop: ``(x, y, w, h)`` in the full-size rectified image, pixels.
         frame: frame id of the source frame.
         sample_index: global sample index (the disturbance seed).
-        extra: the shard's extra labels by name (``e_epi`` pixels, ``matches``), exactly those of
-            its :attr:`ShardLayout.extra_labels`.
+        extra: the shard's extra labels by name (``e_epi`` and ``misalignment_px`` pixels,
+            ``matches``, ``depth_error`` relative), exactly those of its
+            :attr:`ShardLayout.extra_labels`.
+        R1, R2, P1, P2: the rectification the sample was made with, (3, 3), (3, 3), (3, 4),
+            (3, 4); required when the layout stores it, else left ``None``.
     """
 
     left: np.ndarray
@@ -76,6 +86,14 @@ class SampleRecord:
     frame: str
     sample_index: int
     extra: Mapping[str, float | int] = field(default_factory=dict)
+    R1: np.ndarray | None = None
+    R2: np.ndarray | None = None
+    P1: np.ndarray | None = None
+    P2: np.ndarray | None = None
+
+    def rectification(self) -> dict[str, np.ndarray | None]:
+        """``{"R1": ..., "R2": ..., "P1": ..., "P2": ...}`` as given (``None`` when absent)."""
+        return {"R1": self.R1, "R2": self.R2, "P1": self.P1, "P2": self.P2}
 
 
 def _compression_kwargs(compression: str | None) -> dict[str, Any]:
@@ -99,7 +117,7 @@ def _compression_kwargs(compression: str | None) -> dict[str, Any]:
 def _encode_attr(key: str, value: Any) -> Any:
     if isinstance(value, str):
         return value
-    if isinstance(value, Mapping):
+    if isinstance(value, Mapping) or key in JSON_ATTRS:
         return json.dumps(value, sort_keys=True, separators=(",", ":"))
     if isinstance(value, bool | np.bool_):
         return np.int64(int(value))
@@ -136,7 +154,8 @@ class ShardWriter:
         layout: image shape, compression and extra labels of the shard.
         capacity: the most samples this shard will hold (it may end with fewer).
         attrs: root attributes; must hold :data:`REQUIRED_ATTRS`. ``schema_version`` and
-            ``calq_version`` are added. Mappings are stored as JSON, lists as arrays.
+            ``calq_version`` are added. Mappings (and :data:`JSON_ATTRS`, e.g. ``labels``) are
+            stored as JSON, other lists as arrays.
         batch_size: samples per write when compressed.
         fsync: sync the file to disk before the rename (default). A shard is a few hundred MB
             at full size and syncing it costs more than making its samples; the generator
@@ -175,6 +194,7 @@ class ShardWriter:
         self.compression = None if compression in (None, "none") else compression
         self._filter = _compression_kwargs(compression)
         self.extra_labels = extra_labels
+        self.rectification = bool(layout.rectification)
         self.batch_size = max(1, int(batch_size))
         self.fsync = bool(fsync)
         self.tmp_path = temp_sibling(self.path)
@@ -211,7 +231,8 @@ class ShardWriter:
             )
             if self.compression is not None:
                 self._buffer[name] = np.empty((self.batch_size, H, W, C), dtype=np.uint8)
-        self._labels = {k: [] for k in (*LABEL_DTYPES, "frame", *self.extra_labels)}
+        rect = RECTIFICATION_SHAPES if self.rectification else {}
+        self._labels = {k: [] for k in (*LABEL_DTYPES, "frame", *self.extra_labels, *rect)}
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -270,6 +291,7 @@ class ShardWriter:
             "sample_index": int(sample.sample_index),
             "frame": str(sample.frame),
             **extra,
+            **self._rectification(sample),
         }
         for key, width in LABEL_WIDTHS.items():
             shape = np.shape(values[key])
@@ -288,6 +310,24 @@ class ShardWriter:
         self.count += 1
         if self._buffered == self.batch_size:
             self._flush()
+
+    def _rectification(self, sample: SampleRecord) -> dict[str, np.ndarray]:
+        """The sample's ``R1, R2, P1, P2`` as float64 arrays, checked against the layout."""
+        given = sample.rectification()
+        present = [k for k, v in given.items() if v is not None]
+        if not self.rectification:
+            if present:
+                raise ShardError(f"{self.path}: the layout stores no rectification, got {present}")
+            return {}
+        out = {}
+        for key, shape in RECTIFICATION_SHAPES.items():
+            value = given[key]
+            a = None if value is None else np.asarray(value, dtype=np.float64)
+            if a is None or a.shape != shape:
+                got = "nothing" if a is None else a.shape
+                raise ShardError(f"{self.path}: {key} must be a {shape} matrix, got {got}")
+            out[key] = a
+        return out
 
     def _flush(self) -> None:
         """Write the buffered samples ``count - buffered .. count`` (compressed shards)."""
@@ -312,6 +352,10 @@ class ShardWriter:
             shape = (n,) if width is None else (n, width)
             data = np.asarray(self._labels[key], dtype=dtype).reshape(shape)
             f.create_dataset(key, data=data, track_times=False)
+        for key, mshape in RECTIFICATION_SHAPES.items():
+            if key in self._labels:
+                data = np.asarray(self._labels[key], dtype=np.float64).reshape((n, *mshape))
+                f.create_dataset(key, data=data, track_times=False)
         frames = np.array(self._labels["frame"], dtype=object)
         f.create_dataset("frame", shape=(n,), dtype=_STR, data=frames, track_times=False)
         f.flush()

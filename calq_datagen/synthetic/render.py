@@ -21,7 +21,7 @@ from calq_datagen.synthetic import street as st
 from calq_datagen.synthetic.raycast import CORNER_BITS, CameraRays, camera_rays, trace
 from calq_datagen.synthetic.texture import hash2
 
-RENDERER_VERSION = 1
+RENDERER_VERSION = 2  # 2: the sequence also holds each frame's inverse depth
 FRAME_RATE_HZ = 10.0
 MAX_DISTANCE_M = 220.0
 BLUR_SIGMA_PX = 0.35

@@ -21,6 +21,8 @@ Output (KITTI raw layout, read back by :class:`~calq_datagen.sources.kitti.Kitti
             image_02/timestamps.txt           "2011-09-26 12:00:00.000000000", 10 Hz
             image_03/data/...                 right
             image_03/timestamps.txt
+            depth_02/data/0000000000.png ...  left inverse depth, 16-bit, round(16384 / Z[m]),
+            depth_03/data/...                 0 = sky (:mod:`.depthmap`); right
             poses.txt                         KITTI odometry: 12 numbers (3x4 row-major) per
                                               line, left camera -> frame-0 left camera
             synthetic.json                    what was rendered (seed, frames, calibration)
@@ -47,6 +49,7 @@ from calq_common.errors import SourceError
 from calq_common.images import write_image
 from calq_common.progress import Progress
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.synthetic.depthmap import write_inverse_depth
 from calq_datagen.synthetic.render import (
     FRAME_RATE_HZ,
     RENDERER_VERSION,
@@ -151,7 +154,15 @@ def _render_chunk(
         left, right = renderer.render_pair(i)
         write_image(base / "image_02" / "data" / f"{i:010d}.png", left)
         write_image(base / "image_03" / "data" / f"{i:010d}.png", right)
+        _write_depths(renderer, i, base)
     return stop - start, time.perf_counter() - t0
+
+
+def _write_depths(renderer: StereoRenderer, index: int, drive: Path) -> None:
+    """Frame ``index``'s inverse depth of both raw cameras, ``depth_NN/data/<index>.png``."""
+    for cam, side in zip(CAMERAS, ("left", "right"), strict=True):
+        inv = renderer.inverse_depth(index, side)
+        write_inverse_depth(drive / f"depth_{cam}" / "data" / f"{index:010d}.png", inv)
 
 
 _RENDERERS: dict[tuple[str, int], StereoRenderer] = {}
@@ -242,6 +253,7 @@ def render_sequence(
         drive = date_dir / DRIVE
         for cam in CAMERAS:
             (drive / f"image_{cam}" / "data").mkdir(parents=True)
+            (drive / f"depth_{cam}" / "data").mkdir(parents=True)
         calib_path = write_kitti_cam_to_cam(date_dir / "calib_cam_to_cam.txt", calib, CAMERAS)
         rendered = load_calibration(calib_path, format="kitti", cameras=CAMERAS)
         _render_all(rendered, seed, frames, drive, workers, progress)
@@ -304,10 +316,10 @@ def synthetic_status(root: str | Path, frames: int, seed: int, calib: StereoCali
             return f"different {key}"
     if not (Path(root) / DATE / "calib_cam_to_cam.txt").is_file():
         return "no calibration file"
-    for cam in CAMERAS:
-        n = sum(1 for _ in (drive / f"image_{cam}" / "data").glob("*.png"))
+    for folder in (f"{kind}_{cam}" for kind in ("image", "depth") for cam in CAMERAS):
+        n = sum(1 for _ in (drive / folder / "data").glob("*.png"))
         if n != frames:
-            return f"image_{cam} holds {n} of {frames} frames"
+            return f"{folder} holds {n} of {frames} frames"
     return "current"
 
 

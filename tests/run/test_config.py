@@ -100,7 +100,7 @@ def test_unknown_keys_are_named(tmp_path):
         ("range_factor", 0, "range_factor: expected a positive number"),
         ("alpha", 2.0, r"alpha: expected a number in \[-1.0, 1.0\]"),
         ("compression", "gzip", "compression: expected one of none, lzf, blosc-lz4"),
-        ("labels", ["e_epi"], r"labels: expected \[wode\] or \[wode, e_epi\]"),
+        ("labels", ["e_epi"], r"labels: expected \[wode\] or wode first, then any of"),
         ("method", "slow", "method: expected one of fast, reference"),
         ("split", {"ratio": 1.5}, r"split.ratio: expected a number in \[0.0, 1.0\]"),
         ("seed", True, "seed: expected an integer"),

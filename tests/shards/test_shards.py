@@ -345,8 +345,8 @@ def test_manifest_round_trip_and_errors(tmp_path):
     path.write_text("{ broken")
     with pytest.raises(ShardError, match="not a readable manifest"):
         read_manifest(tmp_path)
-    path.write_text(json.dumps({**manifest, "schema_version": 2}))
-    with pytest.raises(ShardError, match="schema_version 2"):
+    path.write_text(json.dumps({**manifest, "schema_version": 3}))
+    with pytest.raises(ShardError, match="schema_version 3, expected 1 or 2"):
         read_manifest(tmp_path)
     path.write_text(json.dumps({k: v for k, v in manifest.items() if k != "totals"}))
     with pytest.raises(ShardError, match="missing key 'totals'"):

@@ -1,0 +1,125 @@
+"""The pipeline keys of wave 2 (geometry, labels, disparities_px, depth, depth_folder,
+drift_split): parsed, validated in one line (exit 2 through the CLI), and left out of the config
+JSON at their defaults so that existing hashes stay."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from calq_common.errors import ConfigError
+from calq_datagen.cli import main
+from calq_datagen.run.config import DriftSplitConfig, from_dict, load_config
+
+KITTI = {
+    "name": "unit",
+    "source": {"kind": "kitti", "root": "/data"},
+    "d_thr": 0.05,
+    "samples_per_frame": 4,
+}
+SYNTHETIC = {**KITTI, "source": {"kind": "synthetic", "root": "frames", "frames": 3}}
+
+
+def test_defaults_and_the_unchanged_hash() -> None:
+    cfg = from_dict(KITTI)
+    assert (cfg.geometry, cfg.labels, cfg.disparities_px) == ("paper", ("wode",), (8, 16, 32, 64))
+    assert (cfg.depth, cfg.depth_folder, cfg.drift_split) == (None, None, None)
+    assert cfg.depth_mode == "sgbm" and from_dict(SYNTHETIC).depth_mode == "exact"
+    d = cfg.to_dict()
+    for key in ("geometry", "disparities_px", "depth", "depth_folder", "drift_split"):
+        assert key not in d
+    explicit = {**KITTI, "geometry": "paper", "disparities_px": [8, 16, 32, 64]}
+    assert from_dict(explicit).config_hash() == cfg.config_hash()
+
+
+def test_the_new_keys_parse_and_round_trip() -> None:
+    data = {
+        **SYNTHETIC,
+        "geometry": "drift",
+        "labels": ["wode", "depth_error", "misalignment_px", "e_epi"],
+        "disparities_px": [4, 12.5],
+        "depth": "folder",
+        "depth_folder": "/depths",
+        "drift_split": {"samples_per_frame": 5},
+    }
+    cfg = from_dict(data)
+    assert cfg.geometry == "drift" and cfg.harm_labels == ("depth_error", "misalignment_px")
+    assert cfg.disparities_px == (4.0, 12.5) and cfg.with_e_epi
+    assert (cfg.depth, cfg.depth_folder) == ("folder", "/depths")
+    assert cfg.drift_split == DriftSplitConfig(samples_per_frame=5)
+    assert from_dict(cfg.to_dict()) == cfg
+    assert cfg.config_hash() != from_dict(SYNTHETIC).config_hash()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ({"geometry": "field"}, "geometry: expected one of paper, drift, got 'field'"),
+        ({"labels": ["misalignment_px"]}, r"labels: expected \[wode\] or wode first"),
+        ({"labels": ["wode", "wode"]}, r"labels: expected .*\(each once\)"),
+        ({"labels": ["wode", "ate"]}, "labels: expected .*misalignment_px, depth_error, e_epi"),
+        ({"disparities_px": [8, -1]}, "disparities_px: expected a non-empty list of positive"),
+        ({"disparities_px": []}, "disparities_px: expected a non-empty list"),
+        ({"depth": "lidar"}, "depth: expected one of exact, sgbm, folder"),
+        ({"depth": "exact"}, "depth: expected sgbm or folder .exact needs the synthetic source"),
+        ({"depth": "folder"}, "depth_folder: expected a folder exactly when depth is folder"),
+        ({"depth_folder": "/d"}, "depth_folder: expected a folder exactly when depth is folder"),
+        (
+            {"drift_split": {"samples_per_frame": 2}},
+            "drift_split: expected no drift split on a kitti",
+        ),
+    ],
+)
+def test_bad_values_are_one_line(extra: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message) as info:
+        from_dict({**KITTI, **extra})
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ({"drift_split": {"samples_per_frame": 0}}, "drift_split.samples_per_frame: expected an"),
+        ({"drift_split": {"size": 3}}, "unknown key drift_split.'size'"),
+        ({"drift_split": 4}, "drift_split: expected a mapping"),
+    ],
+)
+def test_bad_drift_split_is_one_line(extra: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message) as info:
+        from_dict({**SYNTHETIC, **extra})
+    assert "\n" not in str(info.value)
+
+
+def _cli(capsys, tmp_path: Path, data: dict) -> tuple[int, str]:
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(SystemExit) as exc:
+        main(["generate", str(path), "--out", str(tmp_path / "out"), "--no-progress"])
+    return int(exc.value.code or 0), capsys.readouterr().err
+
+
+def test_the_cli_says_one_line_and_exits_2(capsys, tmp_path: Path) -> None:
+    code, err = _cli(capsys, tmp_path, {**KITTI, "geometry": "field"})
+    assert code == 2 and "geometry: expected one of paper, drift" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    code, err = _cli(capsys, tmp_path, {**KITTI, "labels": ["wode", "depth"]})
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "labels: expected" in err
+
+
+def test_a_drift_config_reaches_the_drift_seam(capsys, tmp_path: Path, monkeypatch) -> None:
+    """geometry: drift passes validation and stops where the drift geometry is made."""
+    monkeypatch.chdir(tmp_path)  # the synthetic source renders into ./frames
+    data = {**SYNTHETIC, "source": {**SYNTHETIC["source"], "image_size": [116, 43]}}
+    cfg = load_config(_write_yaml(tmp_path, {**data, "geometry": "drift"}))
+    assert cfg.geometry == "drift"
+    code, err = _cli(capsys, tmp_path, {**data, "geometry": "drift"})
+    assert code == 2 and "geometry: drift is not available" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def _write_yaml(tmp_path: Path, data: dict) -> Path:
+    path = tmp_path / "q.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
