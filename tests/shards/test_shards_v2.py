@@ -104,16 +104,17 @@ def test_version_2_round_trip(tmp_path: Path) -> None:
         assert isinstance(f.attrs["labels"], str) and json.loads(f.attrs["labels"]) == labels
 
 
+def _write_one(path: Path, layout: ShardLayout, record: SampleRecord) -> None:
+    with ShardWriter(path, layout, capacity=1, attrs=_attrs()) as w:
+        w.append(record)
+
+
 def test_rectification_is_all_or_nothing(tmp_path: Path) -> None:
     layout = ShardLayout((H, W, 3), rectification=True)
     with pytest.raises(ShardError, match=r"P2 must be a \(3, 4\) matrix, got nothing"):
-        with ShardWriter(tmp_path / "a.h5", layout, capacity=1, attrs=_attrs()) as w:
-            w.append(_record(0, {}, {**_rect(0), "P2": None}))
+        _write_one(tmp_path / "a.h5", layout, _record(0, {}, {**_rect(0), "P2": None}))
     with pytest.raises(ShardError, match="stores no rectification"):
-        with ShardWriter(
-            tmp_path / "b.h5", ShardLayout((H, W, 3)), capacity=1, attrs=_attrs()
-        ) as w:
-            w.append(_record(0, {}, _rect(0)))
+        _write_one(tmp_path / "b.h5", ShardLayout((H, W, 3)), _record(0, {}, _rect(0)))
     assert not list(tmp_path.glob("*.h5*"))
     path = tmp_path / "c.h5"
     with ShardWriter(path, layout, capacity=1, attrs=_attrs()) as w:
