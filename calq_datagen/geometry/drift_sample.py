@@ -140,6 +140,7 @@ class DriftSample:
         label: :func:`~calq_datagen.geometry.wode.wode_label` of ``(C, d)``.
         harm: harm labels of the drift rig (``S = C``, ``T = C + d``) over ``crop``.
         rectification: ``C``'s stored rectification (``R1, R2, P1, P2``), the one used.
+        harm_exact: the harm labels over the scene's own depths, when the frame has them.
     """
 
     left: Image
@@ -149,6 +150,7 @@ class DriftSample:
     label: WodeLabel
     harm: HarmLabels
     rectification: Rectification
+    harm_exact: HarmLabels | None = None
 
 
 def drift_right_maps(dplan: DriftPlan, d: F64, inv_depth: F32) -> RemapMaps:
@@ -183,8 +185,14 @@ def label_drift(
 ) -> tuple[WodeLabel, HarmLabels]:
     """WODE of ``(C, d)`` and the harm labels of the drift rig (method section 10): images
     rectified with ``rect`` (``C``'s), formed with ``C + d``'s extrinsics, over ``crop``."""
+    return wode_label(calib, d, d_thr), harm_labels(drift_rig(calib, rect, d), crop, disparities_px)
+
+
+def drift_rig(calib: StereoCalibration, rect: Rectification, d: F64) -> RectifiedRig:
+    """Drift geometry's rig (method section 10): ``rect`` (the stored ``C``'s), formed with the
+    extrinsics of ``C + d``."""
     true = apply_disturbance(calib, d)
-    rig = RectifiedRig(
+    return RectifiedRig(
         R1=rect.R1,
         R2=rect.R2,
         P1=rect.P1,
@@ -192,7 +200,6 @@ def label_drift(
         R_true=np.asarray(true.R_right_left, dtype=np.float64),
         T_true=np.asarray(true.T_right_left, dtype=np.float64),
     )
-    return wode_label(calib, d, d_thr), harm_labels(rig, crop, disparities_px)
 
 
 def _left(plan: RectifyPlan, left: Image, cache: PrefilterCache | None) -> Image:

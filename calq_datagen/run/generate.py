@@ -41,6 +41,7 @@ from calq_common.errors import ConfigError, SourceError
 from calq_common.progress import Progress
 from calq_datagen import __version__
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.backends import BACKENDS, execute
 from calq_datagen.run.config import PipelineConfig
@@ -54,7 +55,7 @@ from calq_datagen.run.output import (
     remove_temporaries,
 )
 from calq_datagen.run.plan import Plan, ShardJob, plan_jobs, samples_per_frame_of, split_frames_for
-from calq_datagen.run.worker import RunSpec
+from calq_datagen.run.worker import RunSpec, label_attrs, label_spec
 from calq_datagen.shards import SCHEMA_VERSION, SPLITS
 from calq_datagen.sources.base import single_calibration
 
@@ -192,6 +193,9 @@ def _run_spec(
         "split": "",
         "output_size": [int(w), int(hgt)],
         "pipeline": config.to_json(),
+        **label_attrs(
+            config, calib, RectificationSpec(config.output_size, config.alpha, config.method)
+        ),
     }
     return RunSpec(
         out=str(out.resolve()),
@@ -208,10 +212,13 @@ def _run_spec(
         skip_bad=skip_bad,
         drift=DriftSettings(
             geometry=config.geometry,
-            depth="exact" if config.source.kind == "synthetic" else "sgbm",
+            depth=config.depth_mode,
             source_kind=config.source.kind,
             source_seed=config.source.seed or 0,
+            depth_folder=config.depth_folder,
+            disparities_px=config.disparities_px,
         ),
+        labels=label_spec(config),
     )
 
 
@@ -307,7 +314,7 @@ def run_prepared(run: PreparedRun, *, progress: Progress | None = None) -> Gener
 
 def _manifest(run: PreparedRun, shards: Sequence[ShardResult]) -> dict[str, Any]:
     """The manifest of a finished run: config, hash, every shard, totals, what was left out."""
-    splits = [s for s in SPLITS if s != "drift" or run.config.drift_split is not None]
+    splits = [s for s in SPLITS if s in run.plan.frames]
     totals = {s: sum(r.count for r in shards if r.split == s) for s in splits}
     totals["all"] = sum(totals[s] for s in splits)
     skipped = sorted({f for r in shards for f in r.skipped_frames})

@@ -77,7 +77,7 @@ def test_drift_split_needs_a_synthetic_source():
         "samples_per_frame": 1,
         "drift_split": {"samples_per_frame": 2},
     }
-    with pytest.raises(ConfigError, match="drift_split: expected a synthetic source"):
+    with pytest.raises(ConfigError, match="drift_split: expected no drift split on a kitti source"):
         from_dict(data)
 
 
