@@ -30,7 +30,7 @@ from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
 from calq_train.data import to_network_input
 from calq_train.distributed import resolve_device
 from calq_train.evaluate import verdict
-from calq_train.model import CalQNet
+from calq_train.model import PixelModel
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
@@ -48,7 +48,7 @@ class Predictor:
     """A loaded checkpoint ready for live pairs.
 
     Attributes:
-        model: CalQNet in eval mode on ``device``.
+        model: the network in eval mode on ``device``.
         sigma: the decision sigma (test split, new scenes), WODE units.
         calibration: the rig calibration the training shards were made with.
         output_size: ``(w, h)`` of the shards' rectified images, pixels.
@@ -59,7 +59,7 @@ class Predictor:
             checkpoint does not store it.
     """
 
-    model: CalQNet
+    model: PixelModel
     sigma: float
     calibration: StereoCalibration
     output_size: tuple[int, int]
@@ -143,7 +143,7 @@ class Predictor:
                 torch.from_numpy(np.stack(x[s : s + 16])).to(self.device).permute(0, 3, 1, 2)
                 for x in (lefts, rights)
             ]
-            out.append(self.model(batch[0].float(), batch[1].float()).cpu().numpy())
+            out.append(self.model(batch[0].float(), batch[1].float())[:, 0].cpu().numpy())
         return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
 
 

@@ -20,7 +20,7 @@ from calq_common.atomic import atomic_path
 from calq_common.errors import CheckpointError, ConfigError
 from calq_train.config import TrainConfig, config_from_dict
 from calq_train.data import Normalisation
-from calq_train.model import CalQNet, ModelSpec
+from calq_train.model import ModelSpec, PixelModel, build_from_spec
 
 CHECKPOINT_FORMAT = "calq-train-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -62,16 +62,19 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
-def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> CalQNet:
-    """The CalQNet of a loaded checkpoint, in eval mode on CPU."""
+def model_from_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> PixelModel:
+    """The network of a loaded checkpoint (its ``model_spec`` names the arch; one without is
+    a calqnet), in eval mode on CPU."""
+    stored = ckpt["model_spec"]
+    arch = stored.get("arch", "calqnet") if isinstance(stored, dict) else "calqnet"
     try:
         spec = ModelSpec.from_dict(ckpt["model_spec"])
         norm = Normalisation.from_dict(ckpt["normalisation"])
-        model = CalQNet(spec, norm.mean, norm.std)
+        model = build_from_spec(spec, norm.mean, norm.std)
         model.load_state_dict(ckpt["model"])
     except (KeyError, TypeError, RuntimeError, ConfigError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise CheckpointError(f"{path}: model weights do not fit CalQNet ({first})") from None
+        raise CheckpointError(f"{path}: model weights do not fit {arch} ({first})") from None
     return model.eval()
 
 

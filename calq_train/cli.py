@@ -68,6 +68,7 @@ def cli() -> None:
 @click.option("--batch-size", type=int, help="Samples per step and process (default 16).")
 @click.option("--lr", type=float, help="Adam learning rate (default 1e-4).")
 @click.option("--input-size", type=_Size(), help="Network input WxH (default: the shards').")
+@click.option("--arch", help="Network: calqnet (default), left-only, correlation, early-fusion.")
 @click.option("--workers", type=int, help="DataLoader worker processes (default 2).")
 @click.option("--device", type=_DEVICE, help="auto (CUDA when available), cpu or cuda.")
 @click.option("--out", type=_PATH, help="Run folder (default runs/<shards folder name>).")
@@ -80,6 +81,7 @@ def fit(
     batch_size,
     lr,
     input_size,
+    arch,
     workers,
     device,
     out,
@@ -97,6 +99,7 @@ def fit(
         "batch_size": batch_size,
         "lr": lr,
         "input_size": input_size,
+        "arch": arch,
         "workers": workers,
         "device": device,
     }

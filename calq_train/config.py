@@ -16,7 +16,7 @@ from typing import Any
 import yaml
 
 from calq_common.errors import ConfigError
-from calq_train.model import feature_map_size
+from calq_train.model import ARCHS, feature_map_size
 
 # Options that may change when a run is resumed; anything else must match the stored config.
 RESUMABLE_OVERRIDES = ("epochs", "workers", "device")
@@ -52,6 +52,7 @@ class TrainConfig:
     lr_gamma: float = 0.5
     weight_decay: float = 0.0
     dropout: float = 0.5
+    arch: str = "calqnet"
     input_size: tuple[int, int] | None = None
     grayscale: bool = False
     seed: int = 0
@@ -119,6 +120,7 @@ _RULES: dict[str, tuple[type, Callable[[Any], bool], str, bool]] = {
     "lr_gamma": (float, lambda v: 0 < v <= 1, "a number in (0, 1]", False),
     "weight_decay": (float, *_NONNEG, False),
     "dropout": (float, *_FRACTION, False),
+    "arch": (str, lambda v: v in ARCHS, f"one of {', '.join(ARCHS)}", False),
     "grayscale": (bool, _ANY[0], "true or false", False),
     "seed": (int, *_NONNEG_INT, False),
     "workers": (int, *_NONNEG_INT, False),

@@ -1,9 +1,11 @@
-"""Exporting a trained CalQNet to TorchScript or ONNX, checked against PyTorch.
+"""Exporting a trained network (any ``arch``) to TorchScript or ONNX, checked against PyTorch.
 
 The exported model takes ``left`` and ``right`` float32 (B, C, H, W) in pixel units (0..255),
-normalises them itself (the statistics are baked in) and returns WODE (B,). The batch size is
-free. After writing, the file is loaded back (TorchScript by torch, ONNX by onnxruntime) and
-its output on a fixed random pair must match PyTorch's within ``tolerance`` (1e-4).
+normalises them itself (the statistics are baked in) and returns ``outputs`` (B, n_outputs),
+one column per label of the checkpoint (``wode`` first). The batch size is free. The ONNX
+graph of ``left-only`` has the one input ``left`` (the exporter drops the unused ``right``). After
+writing, the file is loaded back (TorchScript by torch, ONNX by onnxruntime) and its output on
+a fixed random pair must match PyTorch's within ``tolerance`` (1e-4).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import torch
 from calq_common.atomic import atomic_path
 from calq_common.errors import CheckpointError, ConfigError
 from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
-from calq_train.model import CalQNet
+from calq_train.model import PixelModel
 
 FORMATS = ("torchscript", "onnx")
 TOLERANCE = 1e-4
@@ -33,7 +35,7 @@ class ExportResult:
     max_abs_diff: float
 
 
-def example_inputs(model: CalQNet, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
+def example_inputs(model: PixelModel, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
     """A fixed random pair (B, C, H, W) float32 in pixel units for tracing and checking."""
     w, h = model.spec.input_size
     g = torch.Generator().manual_seed(seed)
@@ -41,7 +43,9 @@ def example_inputs(model: CalQNet, batch: int = 2, seed: int = 0) -> tuple[torch
     return tuple(torch.rand(shape, generator=g) * 255.0 for _ in range(2))
 
 
-def _export_torchscript(model: CalQNet, inputs: tuple[torch.Tensor, ...], tmp: Path) -> np.ndarray:
+def _export_torchscript(
+    model: PixelModel, inputs: tuple[torch.Tensor, ...], tmp: Path
+) -> np.ndarray:
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(model, inputs, check_trace=False)
@@ -53,7 +57,7 @@ def _export_torchscript(model: CalQNet, inputs: tuple[torch.Tensor, ...], tmp: P
         return loaded(*check).numpy()
 
 
-def _export_onnx(model: CalQNet, inputs: tuple[torch.Tensor, ...], tmp: Path) -> np.ndarray:
+def _export_onnx(model: PixelModel, inputs: tuple[torch.Tensor, ...], tmp: Path) -> np.ndarray:
     try:
         import onnxruntime as ort
     except ImportError as exc:
@@ -67,14 +71,17 @@ def _export_onnx(model: CalQNet, inputs: tuple[torch.Tensor, ...], tmp: Path) ->
             inputs,
             str(tmp),
             input_names=["left", "right"],
-            output_names=["wode"],
-            dynamic_axes={"left": {0: "batch"}, "right": {0: "batch"}, "wode": {0: "batch"}},
+            output_names=["outputs"],
+            dynamic_axes={"left": {0: "batch"}, "right": {0: "batch"}, "outputs": {0: "batch"}},
             opset_version=17,
             dynamo=False,
         )
     session = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
-    check = [torch.cat([x, x.flip(0)]).numpy() for x in inputs]
-    return session.run(["wode"], {"left": check[0], "right": check[1]})[0]
+    left, right = (torch.cat([x, x.flip(0)]).numpy() for x in inputs)
+    check = {"left": left, "right": right}
+    # left-only ignores `right`, and the exporter drops an unused input from the graph.
+    feed = {i.name: check[i.name] for i in session.get_inputs()}
+    return session.run(["outputs"], feed)[0]
 
 
 def export_model(
@@ -89,7 +96,17 @@ def export_model(
     if fmt not in FORMATS:
         raise ConfigError(f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     ckpt = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(ckpt, checkpoint).float().eval()
+    return export_network(model_from_checkpoint(ckpt, checkpoint), fmt, out, tolerance)
+
+
+def export_network(
+    model: PixelModel, fmt: str, out: str | Path, tolerance: float = TOLERANCE
+) -> ExportResult:
+    """Write ``model`` (any arch, put in eval mode in float32) as ``fmt`` to ``out`` and check
+    it against PyTorch; the errors of :func:`export_model`."""
+    if fmt not in FORMATS:
+        raise ConfigError(f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    model = model.float().eval()
     inputs = example_inputs(model)
     with torch.no_grad():
         reference = model(*(torch.cat([x, x.flip(0)]) for x in inputs)).numpy()

@@ -58,7 +58,7 @@ from calq_train.distributed import (
     runtime,
 )
 from calq_train.loop import TrainStep, predict, train_epoch
-from calq_train.model import CalQNet, ModelSpec, describe, parameter_count
+from calq_train.model import ModelSpec, PixelModel, build_from_spec, describe, parameter_count
 
 METRICS_COLUMNS = (
     "epoch",
@@ -159,7 +159,7 @@ class _Training:
     """The model (``net``: the same, DDP-wrapped under torchrun), its optimiser, schedule,
     gradient scaler, augmentation generator and input normalisation."""
 
-    model: CalQNet
+    model: PixelModel
     net: nn.Module
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.StepLR
@@ -208,7 +208,8 @@ def _open_data(shards: Path, config: TrainConfig) -> _Data:
     """Both splits, read at ``config.input_size`` (default: the shards' size) and channels."""
     train_set = ShardDataset(shards, "train", max_samples=config.max_train_samples)
     H, W, C = train_set.shard_image_shape
-    spec = ModelSpec(config.input_size or (W, H), 1 if config.grayscale else C, config.dropout)
+    size, channels = config.input_size or (W, H), 1 if config.grayscale else C
+    spec = ModelSpec(size, channels, config.dropout, config.arch)
     train_set = ShardDataset(
         shards, "train", spec.input_size, spec.in_channels, train_set.positions
     )
@@ -260,7 +261,7 @@ def _build(run: _Run, data: _Data, ckpt: dict[str, Any] | None) -> _Training:
         norm = compute_normalisation(data.train, config.norm_samples)
     else:
         norm = Normalisation.from_dict(ckpt["normalisation"])
-    model = CalQNet(data.spec, norm.mean, norm.std)
+    model = build_from_spec(data.spec, norm.mean, norm.std)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
     model = model.to(rt.device)
@@ -384,6 +385,7 @@ def _checkpoint(
         "format_version": CHECKPOINT_VERSION,
         "calq_version": calq_version,
         "model_spec": data.spec.to_dict(),
+        "arch": data.spec.arch,
         "model": {k: v.detach().cpu() for k, v in training.model.state_dict().items()},
         "normalisation": training.norm.to_dict(),
         "parameters": training.parameters,

@@ -21,7 +21,7 @@ from calq_common.progress import Progress
 from calq_train.config import AugmentConfig
 from calq_train.data import to_device
 from calq_train.distributed import Runtime, all_reduce_sum, resolve_device
-from calq_train.model import DEFAULT_INPUT_SIZE, CalQNet, ModelSpec
+from calq_train.model import DEFAULT_INPUT_SIZE, build_model
 
 
 def augment_images(x: torch.Tensor, aug: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
@@ -72,7 +72,7 @@ def train_step(
     autocast, MSE, scaled backward, Adam; the loss (a scalar tensor)."""
     with _autocast(step.rt):
         pred = step.net(left, right)
-    loss = nn.functional.mse_loss(pred.float(), y)
+    loss = nn.functional.mse_loss(pred.float().reshape(y.shape), y)
     step.optimizer.zero_grad(set_to_none=True)
     step.scaler.scale(loss).backward()
     step.scaler.step(step.optimizer)
@@ -126,7 +126,7 @@ def predict(
         left, right, y = to_device(batch, device, channels_last)
         with ctx:
             p = model(left, right)
-        preds.append(p.float().cpu().numpy())
+        preds.append(p.float().reshape(y.shape).cpu().numpy())
         truth.append(y.cpu().numpy())
         pos.append(batch["position"].numpy())
         if progress is not None:
@@ -144,13 +144,14 @@ def predict(
 class StepWorkload:
     """The batches a throughput measurement steps on: network input ``(w, h)`` pixels, pairs
     per batch, image channels, AMP (``None``: on for CUDA, as :func:`fit` does) and
-    channels-last memory."""
+    channels-last memory, and the network (``arch``)."""
 
     input_size: tuple[int, int] = DEFAULT_INPUT_SIZE
     batch_size: int = 16
     channels: int = 3
     amp: bool | None = None
     channels_last: bool = True
+    arch: str = "calqnet"
 
 
 def benchmark_steps(
@@ -167,7 +168,7 @@ def benchmark_steps(
     amp = workload.amp
     use_amp = dev.type == "cuda" if amp is None else (amp and dev.type == "cuda")
     torch.manual_seed(seed)
-    model = CalQNet(ModelSpec(workload.input_size, workload.channels)).to(dev)
+    model = build_model(workload.arch, workload.input_size, in_channels=workload.channels).to(dev)
     fmt = torch.channels_last if workload.channels_last else torch.contiguous_format
     model = model.to(memory_format=fmt)  # type: ignore[call-overload]  # torch's stub lacks it
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)

@@ -37,7 +37,8 @@ def test_onnx_round_trip(tmp_path_factory, tmp_path):
     model = model_from_checkpoint(load_checkpoint(ckpt))
     session = ort.InferenceSession(str(r.path), providers=["CPUExecutionProvider"])
     left, right = _fresh_pair(batch=5)
-    (got,) = session.run(["wode"], {"left": left.numpy(), "right": right.numpy()})
+    (got,) = session.run(["outputs"], {"left": left.numpy(), "right": right.numpy()})
+    assert got.shape == (5, 1)
     with torch.no_grad():
         np.testing.assert_allclose(got, model(left, right).numpy(), atol=1e-4)
     assert not list(tmp_path.glob("*.tmp-*"))

@@ -1,4 +1,4 @@
-"""CalQNet: shapes, parameter counts, initialisation, the input-size limit."""
+"""CalQNet: shapes, parameter counts, initialisation, the input-size limit, the spec."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def test_smoke_forward_shape():
     model = CalQNet(ModelSpec((128, 128), 1)).eval()
     x = torch.rand(3, 1, 128, 128) * 255
     y = model(x, x.flip(0))
-    assert y.shape == (3,)
+    assert y.shape == (3, 1)
     assert torch.isfinite(y).all()
 
 
@@ -88,7 +88,7 @@ def test_branches_share_weights():
     fa, fb = model.features(a), model.features(b)
     with torch.no_grad():
         y = model(a, b)
-        direct = model.head(torch.cat([fa, fb], dim=1)).squeeze(1)
+        direct = model.head(torch.cat([fa, fb], dim=1))
     assert torch.allclose(y, direct, atol=1e-6)
     assert sum(isinstance(m, torch.nn.Conv2d) for m in model.modules()) == 14
 
@@ -106,7 +106,25 @@ def test_normalisation_is_inside_the_network():
 
 
 def test_spec_round_trip_and_bad_channels():
-    spec = ModelSpec((348, 128), 3, 0.25)
+    spec = ModelSpec((348, 128), 3, 0.25, "correlation", 3)
     assert ModelSpec.from_dict(spec.to_dict()) == spec
     with pytest.raises(ConfigError, match="in_channels"):
         ModelSpec((128, 128), 2)
+    with pytest.raises(ConfigError, match="n_outputs"):
+        ModelSpec((128, 128), 1, n_outputs=0)
+
+
+def test_a_spec_stored_before_arch_is_a_one_output_calqnet():
+    spec = ModelSpec.from_dict({"input_size": [348, 128], "in_channels": 3, "dropout": 0.5})
+    assert spec == ModelSpec((348, 128), 3, 0.5, "calqnet", 1)
+
+
+def test_more_outputs_change_only_the_last_layer():
+    """``n_outputs`` widens the last dense layer; the one-output weights keep their names
+    and shapes (checkpoints written before multi-label outputs still load)."""
+    one = CalQNet(ModelSpec((128, 128), 1)).state_dict()
+    three = CalQNet(ModelSpec((128, 128), 1, n_outputs=3)).state_dict()
+    assert one.keys() == three.keys()
+    changed = {k for k in one if one[k].shape != three[k].shape}
+    assert changed == {"head.5.weight", "head.5.bias"} and one["head.5.weight"].shape == (1, 128)
+    assert three["head.5.weight"].shape == (3, 128)
