@@ -166,6 +166,29 @@ def _training(tr: dict[str, Any]) -> list[str]:
             ],
         ),
         "",
+        *_archs(tr.get("archs", [])),
+    ]
+
+
+def _archs(rows: list[dict[str, Any]]) -> list[str]:
+    if not rows:
+        return []
+    return [
+        "Per architecture (`--arch`), 348x128x3, one output: the training step as above and "
+        "the no-grad eval forward (`bench/training.py`).",
+        "",
+        _table(
+            rows,
+            [
+                ("arch", "arch", ""),
+                ("device", "device", ""),
+                ("batch_size", "batch", "d"),
+                ("parameters", "parameters", ","),
+                ("train_samples_per_s", "samples/s (train step)", ".1f"),
+                ("infer_samples_per_s", "samples/s (inference)", ".1f"),
+            ],
+        ),
+        "",
     ]
 
 
