@@ -38,7 +38,7 @@ from calq_train.checkpoint import (
 )
 from calq_train.data import to_network_input
 from calq_train.distributed import resolve_device
-from calq_train.model import CalQNet
+from calq_train.model import PixelModel
 from calq_train.verdict import overall_verdict, paper_verdict, tolerance_verdict
 
 RULES = ("tolerance", "paper")
@@ -59,7 +59,7 @@ class Predictor:
     """A loaded checkpoint ready for live pairs.
 
     Attributes:
-        model: CalQNet in eval mode on ``device``.
+        model: the network in eval mode on ``device``.
         sigmas: the decision sigma per label (test split, new scenes), label units.
         calibration: the rig calibration the training shards were made with.
         output_size: ``(w, h)`` of the shards' rectified images, pixels.
@@ -73,7 +73,7 @@ class Predictor:
         tolerances: the checkpoint's default tolerance per label, label units.
     """
 
-    model: CalQNet
+    model: PixelModel
     sigmas: dict[str, float]
     calibration: StereoCalibration
     output_size: tuple[int, int]

@@ -102,7 +102,7 @@ def test_one_output_model_keeps_the_paper_weights():
     a, b = one.state_dict(), three.state_dict()
     assert [k for k in a if a[k].shape != b[k].shape] == ["head.5.weight", "head.5.bias"]
     x = torch.rand(2, 1, 128, 128) * 255
-    assert one(x, x).shape == (2,) and three(x, x).shape == (2, 3)
+    assert one(x, x).shape == (2, 1) and three(x, x).shape == (2, 3)  # (B, n_outputs)
 
 
 # -- training and checkpoints ---------------------------------------------------------------
