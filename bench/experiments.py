@@ -24,6 +24,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -88,10 +92,17 @@ def _fit_eval(
 
 
 def _audit(shards: str, log: list[dict[str, Any]]) -> dict[str, Any]:
-    path = REPO / EXP / f"audit_{Path(shards).name}.json"
-    cmd = [_tool("calq-datagen"), "audit", shards, "--split", "test", "--json"]
-    _run([*cmd, "--out-json", str(path)], log)
-    return json.loads(path.read_text())
+    """``calq-datagen audit`` of the ``test`` split (its JSON and its plot kept beside the runs)."""
+    name = Path(shards).name
+    argv = [_tool("calq-datagen"), "audit", shards, "--split", "test", "--json"]
+    argv += ["--plot", f"{EXP}/audit_{name}.png"]
+    shown = " ".join(shlex.quote(a) for a in argv)
+    print(f"$ {shown}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    done = subprocess.run(argv, cwd=REPO, check=True, capture_output=True, text=True)
+    log.append({"command": shown, "seconds": round(time.perf_counter() - t0, 1)})
+    (REPO / EXP / f"audit_{name}.json").write_text(done.stdout)
+    return dict(json.loads(done.stdout))
 
 
 def _label_metrics(m: dict[str, Any], label: str) -> dict[str, Any]:
@@ -116,7 +127,33 @@ def geometry_markdown(r: dict[str, Any]) -> list[str]:
             f"| {row['geometry']} | {row['arch']} | {_f(t.get('sigma'))} | "
             f"{_f(d.get('sigma'))} | {_f(d.get('spearman'))} |"
         )
-    return [*lines, ""]
+    return [*lines, "", *audit_markdown(r["audit"])]
+
+
+def audit_markdown(audits: dict[str, Any]) -> list[str]:
+    """`calq-datagen audit` of each dataset's ``test`` split: per nuisance its range and
+    Spearman with each label; per label the nuisance-only sigma beside the spread."""
+    lines = ["`calq-datagen audit` of each dataset's `test` split:", ""]
+    for geometry, a in audits.items():
+        labels = a["labels"]
+        lines += [f"{geometry} geometry ({a['n']} samples):", ""]
+        lines += ["| nuisance | unit | min | median | max | " + " | ".join(labels) + " |"]
+        lines += ["|---|---|---:|---:|---:|" + "---:|" * len(labels)]
+        for name, n in a["nuisances"].items():
+            rs = [(n["spearman"].get(k) or {}).get("r") for k in labels]
+            lines.append(
+                f"| {name} | {n['unit']} | {_f(n['min'], '.4g')} | {_f(n['median'], '.4g')} | "
+                f"{_f(n['max'], '.4g')} | " + " | ".join(_f(v, "+.2f") for v in rs) + " |"
+            )
+        lines += ["", "| label | spread | sigma from nuisances | regressor | verdict |"]
+        lines += ["|---|---:|---:|---|---|"]
+        for k, f in a["fits"].items():
+            lines.append(
+                f"| {k} | {_f(f['spread'], '.4g')} | {_f(f['sigma'], '.4g')} | {f['best']} | "
+                f"{f['verdict']} |"
+            )
+        lines.append("")
+    return lines
 
 
 def run_geometry(args: argparse.Namespace) -> dict[str, Any]:

@@ -435,7 +435,9 @@ def markdown(runs: dict[str, Any]) -> list[str]:
     the harm labels' table of the odometry runs."""
     lines: list[str] = []
     for name, r in runs.items():
-        if "eval" in r:
+        if "table_markdown" in r:  # a comparison of bench.experiments, rendered when it ran
+            lines += r["table_markdown"]
+        elif "eval" in r:
             lines += _train_markdown(name, r)
         elif "summary" in r:
             lines += _odometry_markdown(name, r)

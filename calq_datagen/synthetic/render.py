@@ -18,7 +18,7 @@ from calq_datagen.geometry.disturbance import apply_disturbance
 from calq_datagen.synthetic import environment as env
 from calq_datagen.synthetic import shading as sh
 from calq_datagen.synthetic import street as st
-from calq_datagen.synthetic.raycast import CORNER_BITS, CameraRays, camera_rays, trace
+from calq_datagen.synthetic.raycast import CORNER_BITS, CameraRays, Hits, camera_rays, trace
 from calq_datagen.synthetic.texture import hash2
 
 RENDERER_VERSION = 2  # 2: the sequence also holds each frame's inverse depth
@@ -186,16 +186,25 @@ class StereoRenderer:
 
     def render(self, index: int, camera: str = "left") -> np.ndarray:
         """The raw (distorted) image of ``camera`` at frame ``index``: (H, W, 3) RGB uint8."""
-        M = self.camera_pose(index, camera)
-        R, C = M[:3, :3], M[:3, 3]
-        rays = self.rays[camera]
-        prims = st.prims_near(self.street, C[0] - 30.0, C[0] + MAX_DISTANCE_M)
-        hits = trace(rays, R, C, prims, MAX_DISTANCE_M)
+        return self.render_with_depth(index, camera)[0]
+
+    def render_with_depth(self, index: int, camera: str = "left") -> tuple[np.ndarray, np.ndarray]:
+        """The raw image of ``camera`` at frame ``index`` and its inverse depth, from one trace:
+        ``(image (H, W, 3) RGB uint8, 1/Z (H, W) float32)`` (see :meth:`inverse_depth`)."""
+        hits, prims, rays = self._trace(index, camera)
         rgb = self._shade(hits, prims, rays)
         img = rays.to_image(rgb.reshape(rays.n_tiles, rays.tile**2, 3))
         img = cv2.GaussianBlur(np.ascontiguousarray(img), (0, 0), BLUR_SIGMA_PX)
         noise = self._sensor_noise(index, 0 if camera == "left" else 1)
-        return np.clip(img * 255.0 + noise + 0.5, 0, 255).astype(np.uint8)
+        image = np.clip(img * 255.0 + noise + 0.5, 0, 255).astype(np.uint8)
+        return image, self._inverse_depth(hits, rays)
+
+    def _trace(self, index: int, camera: str) -> tuple[Hits, st.Prims, CameraRays]:
+        M = self.camera_pose(index, camera)
+        R, C = M[:3, :3], M[:3, 3]
+        rays = self.rays[camera]
+        prims = st.prims_near(self.street, C[0] - 30.0, C[0] + MAX_DISTANCE_M)
+        return trace(rays, R, C, prims, MAX_DISTANCE_M), prims, rays
 
     def render_pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Left and right raw images of frame ``index``, each (H, W, 3) RGB uint8."""
@@ -219,15 +228,15 @@ class StereoRenderer:
         ``Z`` is the depth along the camera's optical axis of the surface each raw (distorted)
         pixel's ray hits; 0 for the sky and for pixels without a ray.
         """
-        M = self.camera_pose(index, camera)
-        R, C = M[:3, :3], M[:3, 3]
-        rays = self.rays[camera]
-        prims = st.prims_near(self.street, C[0] - 30.0, C[0] + MAX_DISTANCE_M)
-        hits = trace(rays, R, C, prims, MAX_DISTANCE_M)
+        hits, _, rays = self._trace(index, camera)
+        return self._inverse_depth(hits, rays)
+
+    @staticmethod
+    def _inverse_depth(hits: Hits, rays: CameraRays) -> np.ndarray:
         z = hits.t * rays.dirs[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = np.where(np.isfinite(z) & (z > 0), 1.0 / z, 0.0).astype(np.float32)
-        return rays.to_image(inv)
+        return np.asarray(rays.to_image(inv))
 
     def _sensor_noise(self, index: int, cam: int) -> np.ndarray:
         """(H, W, 3) float32 uniform noise in [-NOISE_DN, NOISE_DN], fixed per frame and camera."""

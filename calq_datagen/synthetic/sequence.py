@@ -151,18 +151,12 @@ def _render_chunk(
     renderer = _cached_renderer(calib_json, seed)
     base = Path(drive_dir)
     for i in range(start, stop):
-        left, right = renderer.render_pair(i)
-        write_image(base / "image_02" / "data" / f"{i:010d}.png", left)
-        write_image(base / "image_03" / "data" / f"{i:010d}.png", right)
-        _write_depths(renderer, i, base)
+        for cam, side in zip(CAMERAS, ("left", "right"), strict=True):
+            # the image and its inverse depth from one ray trace
+            image, inv = renderer.render_with_depth(i, side)
+            write_image(base / f"image_{cam}" / "data" / f"{i:010d}.png", image)
+            write_inverse_depth(base / f"depth_{cam}" / "data" / f"{i:010d}.png", inv)
     return stop - start, time.perf_counter() - t0
-
-
-def _write_depths(renderer: StereoRenderer, index: int, drive: Path) -> None:
-    """Frame ``index``'s inverse depth of both raw cameras, ``depth_NN/data/<index>.png``."""
-    for cam, side in zip(CAMERAS, ("left", "right"), strict=True):
-        inv = renderer.inverse_depth(index, side)
-        write_inverse_depth(drive / f"depth_{cam}" / "data" / f"{index:010d}.png", inv)
 
 
 _RENDERERS: dict[tuple[str, int], StereoRenderer] = {}
