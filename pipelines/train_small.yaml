@@ -8,6 +8,13 @@ lr: 3.0e-4                  # 3x the method's 1e-4: few epochs to get somewhere
 lr_step_epochs: 20          # halved every 20 epochs (the method)
 lr_gamma: 0.5
 dropout: 0.5
+# The network and its labels, at their defaults (calq_train/config.py):
+# arch: calqnet             # calqnet | left-only | correlation | early-fusion (or --arch)
+# labels: [wode]            # one output each, out of wode, misalignment_px, depth_error;
+#                           # the shards must hold them (pipeline key labels)
+# label_weights: {}         # {label: weight} of its loss term; a missing label weighs 1.0
+# tolerances: {}            # {label: limit} that check and eval judge against; missing: wode 1.0,
+#                           # misalignment_px 1.0 (px), depth_error 0.02; keys must be in labels
 input_size: [348, 128]      # (w, h); area-downscaled from the shards in the loader
 grayscale: false
 seed: 0
