@@ -147,10 +147,11 @@ def fit(
 @click.option("--shards", required=True, type=_PATH, help="Dataset folder (manifest.json).")
 @click.option(
     "--split",
-    type=click.Choice(["test", "seen", "train"]),
+    type=click.Choice(["test", "seen", "train", "drift"]),
     default="test",
     show_default=True,
-    help="test: new scenes; seen: training frames, new disturbances.",
+    help="test: new scenes; seen: training frames, new disturbances; drift: the test "
+    "frames with the right camera truly drifted (synthetic).",
 )
 @click.option("--out", required=True, type=_PATH, help="Folder for metrics.json and scatter.png.")
 @click.option(

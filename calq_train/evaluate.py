@@ -51,7 +51,12 @@ from calq_train.verdict import QUANTITIES, RECALIBRATE, VALID, Quantity, toleran
 
 DEFAULT_WORKS_BELOW = 1.0
 DEFAULT_BIN_WIDTH = 0.25  # of the label's threshold
-SCENES = {"test": "new", "seen": "seen", "train": "training samples of seen"}
+SCENES = {
+    "test": "new",
+    "seen": "seen",
+    "train": "training samples of seen",
+    "drift": "new, truly drifted",
+}
 CSV_COLUMNS = ("label", "bin_from", "bin_to", "n", "mse", "mae", "bias", "sigma", "spearman")
 
 
