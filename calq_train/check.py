@@ -71,6 +71,8 @@ class Predictor:
         labels, thresholds: the predicted labels in output order, and what each output is
             multiplied by to give label units.
         tolerances: the checkpoint's default tolerance per label, label units.
+        crop: a drift-geometry dataset's fixed crop ``(x, y, w, h)`` (every live frame is cut
+            with it, as the training samples were); None: each pair's own validity crop.
     """
 
     model: PixelModel
@@ -86,6 +88,7 @@ class Predictor:
     labels: tuple[str, ...] = ("wode",)
     thresholds: tuple[float, ...] = (1.0,)
     tolerances: dict[str, float] = field(default_factory=dict)
+    crop: tuple[int, int, int, int] | None = None
 
     @property
     def sigma(self) -> float:
@@ -110,6 +113,8 @@ class Predictor:
             w, h = (int(v) for v in data["output_size"])
             shard_channels = int(data["image_shape"][2])
             alpha, method = float(data["alpha"]), str(data["method"])
+            c = data.get("crop")
+            crop = None if c is None else (int(c[0]), int(c[1]), int(c[2]), int(c[3]))
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(
                 f"{path}: checkpoint lacks the rectification settings ({exc})"
@@ -129,6 +134,7 @@ class Predictor:
             labels=labels,
             thresholds=tuple(thresholds_of(ckpt).values()),
             tolerances=tolerances_of(ckpt),
+            crop=crop,
         )
 
     def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
@@ -148,10 +154,18 @@ class Predictor:
         self, left: np.ndarray, right: np.ndarray, calib: StereoCalibration
     ) -> tuple[np.ndarray, np.ndarray]:
         """Raw pair (H, W[, C]) uint8 -> network input pair (h, w, C) uint8."""
-        from calq_datagen.geometry.rectify import RectificationSpec, rectify_pair
+        from calq_datagen.geometry.crop import Crop
+        from calq_datagen.geometry.rectify import (
+            RectificationSpec,
+            plan_rectification,
+            rectify_pair,
+        )
 
         spec = RectificationSpec(self.output_size, self.alpha, self.method)
-        rect = rectify_pair(left, right, calib, spec)
+        if self.crop is None:
+            rect = rectify_pair(left, right, calib, spec)
+        else:  # drift geometry: the dataset's fixed crop, as the generator cut the samples
+            rect = plan_rectification(calib, spec, crop=Crop(*self.crop)).apply(left, right)
         c = self.model.spec.in_channels
         return (
             to_network_input(rect.left, self.model.spec.input_size, c),

@@ -134,7 +134,8 @@ def resume_config(run_dir: str | Path) -> TrainConfig:
 
 def rectify_settings(attrs: Mapping[str, Any]) -> dict[str, Any]:
     """The shard attributes ``check`` needs to prepare a live pair exactly like the samples:
-    calibration JSON, output size ``[w, h]``, rectification alpha and method, d_thr."""
+    calibration JSON, output size ``[w, h]``, rectification alpha and method, d_thr, and the
+    geometry with a drift dataset's fixed crop."""
     try:
         pipeline = json.loads(attrs.get("pipeline", "{}"))
     except (TypeError, ValueError):
@@ -149,4 +150,6 @@ def rectify_settings(attrs: Mapping[str, Any]) -> dict[str, Any]:
         "d_thr": list(attrs.get("d_thr", [])),
         "delta_thr": attrs.get("delta_thr"),
         "pipeline_name": pipeline.get("name"),
+        "geometry": str(attrs.get("geometry", "paper")),
+        "crop": None if attrs.get("drift_crop") is None else list(attrs["drift_crop"]),
     }

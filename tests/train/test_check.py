@@ -51,6 +51,30 @@ def test_live_pair_is_prepared_like_a_zero_disturbance_sample(run):
     np.testing.assert_array_equal(x_r, sample.right)
 
 
+def test_a_drift_checkpoint_cuts_live_pairs_with_the_fixed_crop(run):
+    """A drift-geometry dataset cuts every sample with one fixed crop (its ``drift_crop``):
+    check must prepare live pairs with that crop, not with each pair's own validity crop."""
+    import dataclasses
+
+    from calq_datagen.geometry.drift_sample import make_drift_sample, plan_drift
+    from calq_train.checkpoint import rectify_settings
+
+    p = Predictor.load(run / "best.pt")
+    calib = load_calibration(KITTI_CALIB)
+    dplan = plan_drift(calib, RectificationSpec((348, 128)), 0.05, 1.5)
+    attrs = {"calibration": "{}", "image_shape": [128, 348, 3], "geometry": "drift"}
+    settings = rectify_settings({**attrs, "drift_crop": list(dplan.crop)})
+    assert settings["geometry"] == "drift" and settings["crop"] == list(dplan.crop)
+    assert rectify_settings(attrs)["crop"] is None
+    drift = dataclasses.replace(p, crop=tuple(settings["crop"]))
+    left, right = (read_image(f) for f in _raw(FRAMES[0]))
+    x_l, x_r = drift.prepare(left, right, calib)
+    zero = make_drift_sample(dplan, left, right, np.zeros(6), np.zeros((512, 1392), np.float32))
+    np.testing.assert_array_equal(x_l, zero.left)
+    assert x_l.shape == p.prepare(left, right, calib)[0].shape
+    assert not np.array_equal(x_l, p.prepare(left, right, calib)[0])  # another crop
+
+
 def test_check_one_pair(run):
     paper = Rule("paper")
     result = check_pair(
