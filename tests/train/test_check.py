@@ -68,7 +68,7 @@ def test_a_drift_checkpoint_cuts_live_pairs_with_the_fixed_crop(run):
     assert rectify_settings(attrs)["crop"] is None
     drift = dataclasses.replace(p, crop=tuple(settings["crop"]))
     left, right = (read_image(f) for f in _raw(FRAMES[0]))
-    x_l, x_r = drift.prepare(left, right, calib)
+    x_l, _ = drift.prepare(left, right, calib)
     zero = make_drift_sample(dplan, left, right, np.zeros(6), np.zeros((512, 1392), np.float32))
     np.testing.assert_array_equal(x_l, zero.left)
     assert x_l.shape == p.prepare(left, right, calib)[0].shape
