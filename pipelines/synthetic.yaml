@@ -22,5 +22,6 @@ split: {ratio: 0.8, seed: 0}
 samples_per_shard: 64
 compression: none
 seed: 0
-labels: [wode]
+labels: [wode, misalignment_px, depth_error]   # method section 10; + e_epi on request
+drift_split: {samples_per_frame: 8}   # the test frames, right camera truly drifted (as large as test)
 method: fast
