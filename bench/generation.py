@@ -137,6 +137,9 @@ def bench_generation(quick: bool, tmp: Path) -> dict[str, Any]:
             seen_samples_per_frame=per_frame,
             samples_per_shard=per_frame,
         )
+        # the recipe of the earlier benchmarks: WODE only, no drift split (the synthetic
+        # pipeline now ships the harm labels and a drift split)
+        base = base.replace(labels=("wode",), drift_split=None)
         frames = list(open_frames(base).frames)[:n_frames]
         base = base.replace(split=_split_with_train(frames, 3))
         for size_name, size in SIZES.items():
