@@ -31,7 +31,7 @@ def run_cli(group: click.Group, args: list[str] | None = None) -> None:
         sys.exit(2)
     except CalqError as exc:
         click.echo(f"{prog}: error: {_one_line(str(exc))}", err=True)
-        sys.exit(2)
+        sys.exit(exc.exit_code)
     except OSError as exc:  # missing or unwritable paths that escaped a more specific check
         name = exc.filename if exc.filename is not None else ""
         click.echo(f"{prog}: error: {exc.strerror or exc}: {name}".rstrip(": "), err=True)

@@ -10,7 +10,13 @@ from __future__ import annotations
 
 
 class CalqError(Exception):
-    """Base class of the errors a user can cause; the message is one self-contained line."""
+    """Base class of the errors a user can cause; the message is one self-contained line.
+
+    ``exit_code`` is the CLI's exit status for it: 2 (a user error) unless a subclass says
+    otherwise.
+    """
+
+    exit_code = 2
 
 
 class CalibrationError(CalqError, ValueError):
@@ -44,6 +50,17 @@ class ConfigError(CalqError, ValueError):
 
 class ShardError(CalqError):
     """A shard or dataset folder is missing, corrupt or of another schema version."""
+
+
+class DamagedDataError(ShardError):
+    """A file calq wrote no longer holds what it wrote (checksum, HDF5 metadata): exit 1, like
+    ``verify`` finding a bad shard."""
+
+    exit_code = 1
+
+
+class LockError(CalqError):
+    """An output folder is in use by another calq process."""
 
 
 class CheckpointError(CalqError):

@@ -21,7 +21,7 @@ from calq_datagen.analysis.stats import (
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import SIZE
 from calq_datagen.run.config import PipelineConfig, load_config
-from calq_datagen.shards import SPLITS
+from calq_datagen.shards import MANIFEST_NAME, SPLITS
 
 BACKENDS = ("loky", "dask")  # calq_datagen.run.backends.BACKENDS, without importing it at start-up
 
@@ -72,7 +72,12 @@ def rendering_progress(config: PipelineConfig, enabled: bool) -> Iterator[Progre
     "--samples-per-shard", type=click.IntRange(min=1), default=None, help="Shard capacity."
 )
 @click.option("--output-size", type=SIZE, default=None, help="Output image size WxH.")
-@click.option("--overwrite", is_flag=True, help="Replace a dataset (of any config) in --out.")
+@click.option("--allow-upscale", is_flag=True, help="Accept an output size above the input's.")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace a dataset (of any config) in --out; only calq's files.",
+)
 @click.option("--skip-bad", is_flag=True, help="Skip and count frames with unreadable images.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -88,6 +93,7 @@ def generate_cmd(
     samples_per_frame: int | None,
     samples_per_shard: int | None,
     output_size: tuple[int, int] | None,
+    allow_upscale: bool,
     overwrite: bool,
     skip_bad: bool,
     as_json: bool,
@@ -107,10 +113,30 @@ def generate_cmd(
         "samples_per_shard": samples_per_shard,
         "output_size": list(output_size) if output_size else None,
     }
-    from calq_datagen.run.generate import RunOptions, prepare_run, result_dict, run_prepared
+    from calq_datagen.run.generate import (
+        RunOptions,
+        capped_workers,
+        prepare_run,
+        result_dict,
+        run_prepared,
+    )
 
+    load_config(pipeline, data_root=data_root)  # the file's own values must be valid too
     config = load_config(pipeline, data_root=data_root, overrides=overrides)
-    options = RunOptions(workers, backend, scheduler, overwrite=overwrite, skip_bad=skip_bad)
+    if capped_workers(workers) < workers:
+        click.echo(
+            f"warning: --workers {workers} capped at the {capped_workers(workers)} CPU(s) "
+            "this process may use",
+            err=True,
+        )
+    options = RunOptions(
+        workers,
+        backend,
+        scheduler,
+        overwrite=overwrite,
+        skip_bad=skip_bad,
+        allow_upscale=allow_upscale,
+    )
     with rendering_progress(config, enabled=not no_progress) as rendered:
         run = prepare_run(config, out, options, progress=rendered)
     with progress_bar(
@@ -147,7 +173,14 @@ def stats_cmd(path: Path, as_json: bool, plot: Path | None) -> None:
 @cli.command(name="verify")
 @click.argument("path", type=click.Path(path_type=Path, exists=True))
 def verify_cmd(path: Path) -> None:
-    """Check the schema and checksums of every shard; exit 1 listing the bad ones."""
+    """Check the schema and checksums of every shard; exit 1 listing the bad ones (or when a
+    dataset folder has no manifest: an unfinished or damaged run)."""
+    if path.is_dir() and not (path / MANIFEST_NAME).is_file():
+        click.echo(
+            f"{path}: no manifest: unfinished or damaged (re-run generate with the same "
+            "command to finish it or rebuild the manifest from its shards)"
+        )
+        sys.exit(1)
     result = verify_dataset(path)
     if result.ok:
         what = "schema and checksums" if result.checksums else "schema (no manifest)"

@@ -4,11 +4,15 @@ scheduler address or a local cluster). Results arrive in completion order."""
 from __future__ import annotations
 
 import contextlib
+import errno
+import os
+import threading
+import time
 from collections.abc import Iterator, Sequence
 
 import cv2
 
-from calq_common.errors import ConfigError
+from calq_common.errors import ConfigError, ShardError
 from calq_datagen.run.output import ShardResult
 from calq_datagen.run.plan import ShardJob
 from calq_datagen.run.worker import RunSpec, run_shard
@@ -33,14 +37,63 @@ def execute(
         threads = cv2.getNumThreads()
         try:
             for job in pending:
-                yield run_shard(job, spec)
+                yield run_task(job, spec)
         finally:
             cv2.setNumThreads(threads)
         return
     from joblib import Parallel, delayed
 
-    parallel = Parallel(n_jobs=workers, backend="loky", return_as="generator_unordered")
-    yield from parallel(delayed(run_shard)(job, spec) for job in pending)
+    parallel = Parallel(
+        n_jobs=workers,
+        backend="loky",
+        return_as="generator_unordered",
+        initializer=exit_with_parent,
+        initargs=(os.getpid(),),
+    )
+    yield from parallel(delayed(run_task)(job, spec) for job in pending)
+
+
+_WATCH_PERIOD_S = 1.0
+
+
+def exit_with_parent(parent: int) -> None:
+    """Worker initialiser: a daemon thread ends this process once ``parent`` is gone (its
+    parent changes: SIGKILL of the main process leaves no one to stop loky's workers)."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_WATCH_PERIOD_S)
+        os._exit(1)
+
+    if os.getppid() == parent:
+        threading.Thread(target=watch, name="calq-exit-with-parent", daemon=True).start()
+
+
+def _disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` (or what caused it) is the file system running out of space."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if "No space left on device" in str(seen) or "errno = 28" in str(seen):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def run_task(job: ShardJob, spec: RunSpec) -> ShardResult:
+    """:func:`run_shard`, with a full disk reported as one line naming the shard and about
+    how much space it needs (both images of every sample, uncompressed)."""
+    try:
+        return run_shard(job, spec)
+    except (OSError, ShardError, RuntimeError) as exc:
+        if not _disk_full(exc):
+            raise
+        H, W, C = spec.image_shape
+        mb = job.capacity * 2 * H * W * C / 1e6
+        raise ShardError(
+            f"disk full writing {os.path.join(spec.out, job.path)} (needed about {mb:.1f} MB)"
+        ) from None
 
 
 def _execute_dask(
@@ -73,6 +126,6 @@ def _execute_dask(
                 )
             )
             client = stack.enter_context(Client(cluster))
-        futures = [client.submit(run_shard, job, spec, pure=False) for job in pending]
+        futures = [client.submit(run_task, job, spec, pure=False) for job in pending]
         for fut in as_completed(futures):
             yield fut.result()

@@ -78,3 +78,18 @@ def probe_channels(frames: Sequence[Any], skip_bad: bool) -> int:
             raise
         return 1 if img.ndim == 2 or img.shape[2] == 1 else 3
     raise SourceError("no readable frame in the source (every frame was skipped as bad)")
+
+
+def check_channels(frame: Any, left: Any, right: Any, channels: int) -> None:
+    """Raise :class:`ImageError` naming the image when a frame's ``(H, W[, C])`` image has
+    another channel count than the run's (``channels``, probed from the first frame), so that
+    ``skip_bad`` can skip it like any other bad frame."""
+    names = {1: "grayscale", 3: "colour"}
+    for img, path in ((left, frame.left_path), (right, frame.right_path)):
+        c = 1 if img.ndim == 2 else int(img.shape[2])
+        if c != channels:
+            raise ImageError(
+                f"{path}: image is {names.get(c, f'{c}-channel')}, the source's first image is "
+                f"{names.get(channels, f'{channels}-channel')}; make them agree or pass "
+                "--skip-bad to leave this frame out"
+            )

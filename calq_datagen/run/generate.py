@@ -29,6 +29,7 @@ output folder holding another config is refused unless ``overwrite``.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from calq_common.errors import ConfigError, SourceError
+from calq_common.lock import FolderLock
 from calq_common.progress import Progress
 from calq_datagen import __version__
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -51,6 +53,7 @@ from calq_datagen.run.output import (
     kept_record,
     prepare_output,
     remove_temporaries,
+    stray_shards,
 )
 from calq_datagen.run.plan import Plan, ShardJob, plan_jobs, samples_per_frame_of, split_frames_for
 from calq_datagen.run.worker import RunSpec
@@ -63,12 +66,14 @@ class RunOptions:
     """How a run executes (none of it enters the config hash or the data).
 
     Args:
-        workers: parallel worker processes (1: in this process).
+        workers: parallel worker processes (1: in this process); at most the CPU count
+            (:func:`capped_workers`).
         backend: ``"loky"`` (joblib processes) or ``"dask"`` (``scheduler`` address, or a local
             cluster of ``workers`` processes).
         scheduler: the Dask scheduler address (``backend="dask"``).
         overwrite: replace a dataset of another config (or of this one) in the output folder.
         skip_bad: skip (and count) frames whose images cannot be read instead of stopping.
+        allow_upscale: accept an ``output_size`` larger than the input images.
     """
 
     workers: int = 1
@@ -76,13 +81,14 @@ class RunOptions:
     scheduler: str | None = None
     overwrite: bool = False
     skip_bad: bool = False
+    allow_upscale: bool = False
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ConfigError(f"backend {self.backend!r}: expected one of {', '.join(BACKENDS)}")
         if int(self.workers) < 1:
             raise ConfigError(f"workers: expected an integer >= 1, got {self.workers!r}")
-        object.__setattr__(self, "workers", int(self.workers))
+        object.__setattr__(self, "workers", capped_workers(self.workers))
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,8 @@ class PreparedRun:
     delta_thr: float
     unmatched: int
     started: float
+    lock: FolderLock
+    notes: tuple[str, ...] = ()
 
     @property
     def total_samples(self) -> int:
@@ -129,6 +137,7 @@ class GenerateResult:
     image_shape: tuple[int, int, int]
     workers: int
     backend: str
+    notes: tuple[str, ...] = ()
 
     @property
     def samples_per_s(self) -> float:
@@ -154,7 +163,7 @@ class GenerateResult:
                 + ", ".join(self.skipped_frames[:5])
                 + (" ..." if len(self.skipped_frames) > 5 else "")
             )
-        return "\n".join(lines)
+        return "\n".join(lines + list(self.notes))
 
 
 def _frames(
@@ -241,20 +250,75 @@ def prepare_run(
         by_split, samples_per_frame_of(config), config.samples_per_shard, config.config_hash()
     )
     channels = probe_channels(frames, options.skip_bad)
+    _check_output_size(config, calib, options.allow_upscale)
     spec = _run_spec(config, out, calib, channels, options.skip_bad)
     state = prepare_output(out, config, options.overwrite)
-    kept: dict[str, ShardResult] = {}
-    pending: list[ShardJob] = []
-    for job in plan.jobs:
-        record = kept_record(job, out, state.records)
-        if record is not None:
-            kept[job.path] = record
-        else:
-            pending.append(job)
+    try:
+        kept, pending, notes = _sort_jobs(plan, out, state.records, config.config_hash())
+    except BaseException:
+        state.lock.release()
+        raise
     delta_thr = float(spec.attrs["delta_thr"])
     return PreparedRun(
-        config, out, options, plan, spec, kept, tuple(pending), delta_thr, unmatched, started
+        config,
+        out,
+        options,
+        plan,
+        spec,
+        kept,
+        tuple(pending),
+        delta_thr,
+        unmatched,
+        started,
+        state.lock,
+        tuple(notes),
     )
+
+
+def _sort_jobs(
+    plan: Plan, out: Path, records: dict[str, ShardResult], config_hash: str
+) -> tuple[dict[str, ShardResult], list[ShardJob], list[str]]:
+    """The shards an earlier run left that can be kept, the jobs still to run, and what the
+    check of the earlier records found (corrected entries, recovered shards, strays)."""
+    kept: dict[str, ShardResult] = {}
+    pending: list[ShardJob] = []
+    notes: list[str] = []
+    for job in plan.jobs:
+        k = kept_record(job, out, records, config_hash)
+        if k is None:
+            pending.append(job)
+            continue
+        kept[job.path] = k.record
+        if k.note:
+            notes.append(k.note)
+    strays = stray_shards(out, {j.path for j in plan.jobs})
+    if strays:
+        notes.append(
+            f"stray shard file(s) not in this dataset: {', '.join(strays)} "
+            "(left in place; verify reports them until they are removed)"
+        )
+    return kept, pending, notes
+
+
+def _check_output_size(config: PipelineConfig, calib: StereoCalibration, allow: bool) -> None:
+    """Refuse an ``output_size`` larger than the input images unless ``allow``."""
+    if config.output_size is None or allow:
+        return
+    (w, h), (W, H) = config.output_size, calib.image_size
+    if w > W or h > H:
+        raise ConfigError(
+            f"output_size {w}x{h} is larger than the input images ({W}x{H}): upscaling adds "
+            "no detail and multiplies the data; pass --allow-upscale to do it anyway"
+        )
+
+
+def capped_workers(workers: int) -> int:
+    """``workers`` limited to the CPUs this process may run on."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(int(workers), cpus))
 
 
 def run_prepared(run: PreparedRun, *, progress: Progress | None = None) -> GenerateResult:
@@ -274,12 +338,14 @@ def run_prepared(run: PreparedRun, *, progress: Progress | None = None) -> Gener
             peak = max(peak, r.peak_rss_mb)
             if progress is not None:
                 progress(r.stop - r.start)
+        shards = tuple(done[j.path] for j in run.plan.jobs)
+        manifest = _manifest(run, shards)
+        finish_output(run.out, manifest)
     except BaseException:
         remove_temporaries(run.out)  # the workers are gone: what they left half-written goes too
         raise
-    shards = tuple(done[j.path] for j in run.plan.jobs)
-    manifest = _manifest(run, shards)
-    finish_output(run.out, manifest)
+    finally:
+        run.lock.release()
     return GenerateResult(
         out=run.out,
         config_hash=manifest["config_hash"],
@@ -295,6 +361,7 @@ def run_prepared(run: PreparedRun, *, progress: Progress | None = None) -> Gener
         image_shape=run.spec.image_shape,
         workers=opts.workers,
         backend=opts.backend,
+        notes=run.notes,
     )
 
 

@@ -17,6 +17,7 @@ from calq_common.errors import ImageError
 from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import Sample, make_sample
+from calq_datagen.run.frames import check_channels
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob, disturbance_for
 from calq_datagen.shards import SampleRecord, ShardLayout, ShardWriter
@@ -102,6 +103,7 @@ def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> boo
     frame, (k0, *rest) = group.frame, group.sample_indices
     try:
         left, right = frame.load()
+        check_channels(frame, left, right, spec.image_shape[2])
         cache: dict = {}  # this frame's prefiltered raw images, shared by its samples
         first = _make(left, right, frame, k0, spec, cache)  # checks the image sizes
     except ImageError:

@@ -13,7 +13,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from calq_common.errors import ShardError
+from calq_common.errors import DamagedDataError, ShardError
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards.manifest import manifest_path, read_manifest
 from calq_datagen.shards.schema import (
@@ -27,6 +27,19 @@ from calq_datagen.shards.schema import (
 )
 
 _SHARD_RE = re.compile(r"^shard-\d{5}\.h5$")
+_HDF5_ERRORS = (RuntimeError, KeyError, OSError, ValueError, TypeError)  # what damage raises
+
+
+@contextlib.contextmanager
+def hdf5_errors(path: Path) -> Iterator[None]:
+    """Turn the errors HDF5 raises on damaged metadata into one line naming the shard."""
+    try:
+        yield
+    except ShardError:
+        raise
+    except _HDF5_ERRORS as exc:
+        first = (str(exc).splitlines() or [type(exc).__name__])[0].strip("'\"")
+        raise DamagedDataError(f"{path}: damaged shard, HDF5 cannot read it ({first})") from None
 
 
 def _decode_attr(value: Any) -> Any:
@@ -70,16 +83,24 @@ class ShardReader:
             f = h5py.File(self.path, "r")
         except OSError as exc:
             raise ShardError(f"{self.path}: not a readable HDF5 shard ({exc})") from exc
-        version = _decode_attr(f.attrs.get("schema_version"))
-        if version != SCHEMA_VERSION:
+        try:
+            with hdf5_errors(self.path):
+                self._check_layout(f)
+        except ShardError:
             f.close()
+            raise
+        self._file, self._pid = f, os.getpid()
+        return f
+
+    def _check_layout(self, f: h5py.File) -> None:
+        version = _decode_attr(f.attrs.get("schema_version"))
+        if version is None:
+            raise DamagedDataError(f"{self.path}: no schema_version (damaged, or not a shard)")
+        if version != SCHEMA_VERSION:
             raise ShardError(f"{self.path}: schema_version {version!r}, expected {SCHEMA_VERSION}")
         missing = [n for n in (*IMAGE_DATASETS, *LABEL_DTYPES, "frame") if n not in f]
         if missing:
-            f.close()
             raise ShardError(f"{self.path}: missing dataset(s) {', '.join(missing)}")
-        self._file, self._pid = f, os.getpid()
-        return f
 
     def close(self) -> None:
         if self._pid == os.getpid():
@@ -116,7 +137,8 @@ class ShardReader:
         """Root attributes: JSON strings stay ``str``, arrays become lists, scalars Python."""
         if self._attrs is None:
             f = self._h5()
-            self._attrs = {k: _decode_attr(f.attrs[k]) for k in sorted(f.attrs)}
+            with hdf5_errors(self.path):
+                self._attrs = {k: _decode_attr(f.attrs[k]) for k in sorted(f.attrs)}
         return self._attrs
 
     @property
@@ -136,11 +158,15 @@ class ShardReader:
     @property
     def image_shape(self) -> tuple[int, int, int]:
         """``(H, W, C)`` of the stored images."""
-        return tuple(self._h5()["left"].shape[1:])  # type: ignore[return-value]
+        f = self._h5()
+        with hdf5_errors(self.path):
+            return tuple(f["left"].shape[1:])  # type: ignore[return-value]
 
     def __len__(self) -> int:
         if self._len is None:
-            self._len = int(self._h5()["left"].shape[0])
+            f = self._h5()
+            with hdf5_errors(self.path):
+                self._len = int(f["left"].shape[0])
         return self._len
 
     def _check_index(self, i: int) -> int:
@@ -165,12 +191,13 @@ class ShardReader:
         released); compressed ones are decoded by HDF5 into the destination.
         """
         j = self._check_index(i)
-        offsets = self._chunk_offsets()
-        if offsets is None:
-            f = self._h5()
-            for name, out in (("left", left), ("right", right)):
-                f[name].read_direct(out, source_sel=np.s_[j])
-            return
+        with hdf5_errors(self.path):
+            offsets = self._chunk_offsets()
+            if offsets is None:
+                f = self._h5()
+                for name, out in (("left", left), ("right", right)):
+                    f[name].read_direct(out, source_sel=np.s_[j])
+                return
         assert self._fd is not None
         for name, out in (("left", left), ("right", right)):
             view = memoryview(out).cast("B")  # type: ignore[arg-type]
@@ -209,17 +236,19 @@ class ShardReader:
     def pairs(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
         """Samples ``start:stop``: ``(left, right)``, each ``(n, H, W, C)`` uint8."""
         f = self._h5()
-        return f["left"][start:stop], f["right"][start:stop]
+        with hdf5_errors(self.path):
+            return f["left"][start:stop], f["right"][start:stop]
 
     def labels(self) -> dict[str, np.ndarray]:
         """Every label array: wode (N,), delta (N,), disturbance (N, 6), weights (N, 6),
         crop (N, 4), frame (N,) str, sample_index (N,), and e_epi / matches when stored."""
         f = self._h5()
         out: dict[str, np.ndarray] = {}
-        for key in (*LABEL_DTYPES, *EXTRA_LABEL_DTYPES):
-            if key in f:
-                out[key] = f[key][()]
-        frames = f["frame"].asstr()[()]
+        with hdf5_errors(self.path):
+            for key in (*LABEL_DTYPES, *EXTRA_LABEL_DTYPES):
+                if key in f:
+                    out[key] = f[key][()]
+            frames = f["frame"].asstr()[()]
         out["frame"] = np.array(list(frames), dtype=str) if len(frames) else np.zeros(0, str)
         return out
 
@@ -322,3 +351,38 @@ def iter_readers(root_or_shard: str | Path, split: str | None = None) -> Iterato
     """A :class:`ShardReader` for each shard of :func:`shard_paths`."""
     for path in shard_paths(root_or_shard, split):
         yield ShardReader(path)
+
+
+def verify_splits(root: str | Path, splits: tuple[str, ...]) -> int:
+    """Check the shards of ``splits`` in the dataset folder ``root`` against its manifest,
+    before training or evaluating on them: each file's SHA-256 (one sequential read) and its
+    ``split`` attribute. Returns the number of shards checked.
+
+    Raises:
+        DamagedDataError: a shard's checksum differs from the manifest's, or HDF5 cannot read it.
+        ShardError: a shard is missing, or its split attribute disagrees with the manifest.
+    """
+    from calq_datagen.shards.manifest import sha256_file
+
+    p = Path(root)
+    checked = 0
+    for e in read_manifest(p)["shards"]:
+        if e["split"] not in splits:
+            continue
+        path = p / e["path"]
+        if not path.is_file():
+            raise ShardError(f"{path}: shard listed in {manifest_path(p)} not found")
+        if sha256_file(path) != e["sha256"]:
+            raise DamagedDataError(
+                f"{path}: checksum differs from the manifest's (damaged or edited); "
+                f"see calq-datagen verify {p}, or pass --no-verify"
+            )
+        with ShardReader(path) as reader:
+            stored = reader.split
+        if stored != e["split"]:
+            raise ShardError(
+                f"{path}: the shard's split attribute is {stored!r}, the manifest lists it as "
+                f"{e['split']!r} (edited manifest?)"
+            )
+        checked += 1
+    return checked
