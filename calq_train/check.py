@@ -69,6 +69,7 @@ class Predictor:
     device: torch.device
     checkpoint: Path
     delta_thr: float | None = None
+    source_kind: str | None = None
 
     @property
     def threshold(self) -> float:
@@ -105,6 +106,7 @@ class Predictor:
             device=dev,
             checkpoint=path,
             delta_thr=_positive_or_none(data.get("delta_thr")),
+            source_kind=data.get("source_kind"),
         )
 
     def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
@@ -158,6 +160,7 @@ class CheckResult:
     verdict: str
     calibration: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -169,6 +172,7 @@ class CheckResult:
             "threshold": self.threshold,
             "verdict": self.verdict,
             "calibration": self.calibration,
+            "warnings": list(self.warnings),
             **self.extra,
         }
 
@@ -181,7 +185,48 @@ def _check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalib
             raise ImageError(f"{p}: image is {w}x{h}, the calibration expects {W}x{H}")
 
 
-def _result(p: Predictor, names: list[str], wode: np.ndarray, calib: StereoCalibration):
+def _same_rig(a: StereoCalibration, b: StereoCalibration) -> bool:
+    """Whether two calibrations describe the same rig (intrinsics, distortion, extrinsics,
+    image size) to within float round trips."""
+    if a.image_size != b.image_size:
+        return False
+    for x, y in (
+        (a.K_left, b.K_left),
+        (a.K_right, b.K_right),
+        (a.D_left, b.D_left),
+        (a.D_right, b.D_right),
+        (a.R_right_left, b.R_right_left),
+        (a.T_right_left, b.T_right_left),
+    ):
+        u, v = np.ravel(np.asarray(x, float)), np.ravel(np.asarray(y, float))
+        n = max(u.size, v.size)
+        u, v = np.pad(u, (0, n - u.size)), np.pad(v, (0, n - v.size))
+        if not np.allclose(u, v, rtol=1e-9, atol=1e-12):
+            return False
+    return True
+
+
+def check_warnings(p: Predictor, used: Sequence[StereoCalibration]) -> tuple[str, ...]:
+    """One line each: the checkpoint was trained on another rig calibration than one of
+    ``used``, or on synthetic data only."""
+    out = []
+    if any(not _same_rig(c, p.calibration) for c in used):
+        trained = p.calibration.source or "the stored one"
+        out.append(
+            f"{p.checkpoint} was trained on another calibration ({trained}) than the one "
+            "given: its sigma was not measured for this rig"
+        )
+    if p.source_kind == "synthetic":
+        out.append(
+            f"{p.checkpoint} was trained on synthetic data only: its sigma was measured on "
+            "synthetic scenes, not on this camera's images"
+        )
+    return tuple(out)
+
+
+def _result(
+    p: Predictor, names: list[str], wode: np.ndarray, used: Sequence[StereoCalibration]
+) -> CheckResult:
     median = float(np.median(wode))
     return CheckResult(
         frames=tuple(zip(names, (float(v) for v in wode), strict=True)),
@@ -189,7 +234,8 @@ def _result(p: Predictor, names: list[str], wode: np.ndarray, calib: StereoCalib
         threshold=p.threshold,
         median=median,
         verdict=verdict(median, p.sigma),
-        calibration=calib.source,
+        calibration=used[-1].source,
+        warnings=check_warnings(p, used),
     )
 
 
@@ -207,7 +253,7 @@ def check_pair(
     _check_pair_size(Path(left), Path(right), img_l, img_r, cal)
     x_l, x_r = p.prepare(img_l, img_r, cal)
     wode = p.predict([x_l], [x_r])
-    return _result(p, [Path(left).name], wode, cal)
+    return _result(p, [Path(left).name], wode, [cal])
 
 
 def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
@@ -253,13 +299,13 @@ def check_pairs(
     names: list[str] = []
     lefts: list[np.ndarray] = []
     rights: list[np.ndarray] = []
-    used = p.resolve_calibration(calib)
+    used = [p.resolve_calibration(calib)]
     if source is None:
         items = folder_pairs(root)[:limit]
         for name, fl, fr in items:
             img_l, img_r = read_image(fl), read_image(fr)
-            _check_pair_size(fl, fr, img_l, img_r, used)
-            x_l, x_r = p.prepare(img_l, img_r, used)
+            _check_pair_size(fl, fr, img_l, img_r, used[0])
+            x_l, x_r = p.prepare(img_l, img_r, used[0])
             names.append(name)
             lefts.append(x_l)
             rights.append(x_r)
@@ -277,6 +323,7 @@ def check_pairs(
             names.append(frame.frame_id)
             lefts.append(x_l)
             rights.append(x_r)
-            used = cal
+            used.append(cal)
+        used = used[1:]
     wode = p.predict(lefts, rights)
     return _result(p, names, wode, used)

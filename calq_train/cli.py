@@ -72,6 +72,8 @@ def cli() -> None:
 @click.option("--device", type=_DEVICE, help="auto (CUDA when available), cpu or cuda.")
 @click.option("--out", type=_PATH, help="Run folder (default runs/<shards folder name>).")
 @click.option("--resume", is_flag=True, help="Continue from RUN_DIR/last.pt.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing run in --out.")
+@click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def fit(
     shards,
@@ -84,11 +86,14 @@ def fit(
     device,
     out,
     resume,
+    overwrite,
+    no_verify,
     no_progress,
 ) -> None:
     """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
     from calq_train.checkpoint import resume_config
     from calq_train.config import load_config
+    from calq_train.fit import FitSafety
     from calq_train.fit import fit as fit_run
 
     out = out or Path("runs") / Path(shards).resolve().name
@@ -109,7 +114,8 @@ def fit(
         config = load_config(config_path, overrides)
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with _batch_bar(enabled=main_rank and not no_progress) as progress:
-        result = fit_run(shards, out, config, resume=resume, progress=progress)
+        safety = FitSafety(overwrite=overwrite, verify=not no_verify)
+        result = fit_run(shards, out, config, resume=resume, progress=progress, safety=safety)
     if not main_rank:
         return
     click.echo(
@@ -139,13 +145,21 @@ def fit(
 @click.option("--batch-size", type=int, default=64, show_default=True)
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
-def eval_cmd(checkpoint, shards, split, out, works_below, batch_size, workers, device) -> None:
-    """Evaluate a checkpoint on a split; a test evaluation stores sigma in the checkpoint."""
+@click.option(
+    "--store-sigma", is_flag=True, help="Store sigma in the checkpoint (its own test split only)."
+)
+@click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
+def eval_cmd(
+    checkpoint, shards, split, out, works_below, batch_size, workers, device, store_sigma, no_verify
+) -> None:
+    """Evaluate a checkpoint on a split; --store-sigma makes a test sigma the decision sigma."""
     from calq_train.evaluate import EvalOptions, evaluate
 
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
-    options = EvalOptions(split, works_below, batch_size, workers, device)
+    options = EvalOptions(
+        split, works_below, batch_size, workers, device, store_sigma, verify=not no_verify
+    )
     r = evaluate(checkpoint, shards, out, options)
     m, d = r.metrics, r.metrics["decision"]
 
@@ -166,13 +180,13 @@ def _format_check(result, as_json: bool) -> str:
     lines = []
     if len(result.frames) > 1:
         width = max(len(n) for n, _ in result.frames)
-        lines += [f"{n:<{width}}  wode {w:.4f}" for n, w in result.frames]
-        head = f"median wode {result.median:.4f} over {len(result.frames)} pairs"
+        lines += [f"{n:<{width}}  predicted wode {w:.4f}" for n, w in result.frames]
+        head = f"median predicted wode {result.median:.4f} over {len(result.frames)} pairs"
     else:
-        head = f"wode {result.median:.4f}"
+        head = f"predicted wode {result.median:.4f}"
     lines.append(
-        f"{head} (sigma {result.sigma:.4f}, threshold 2 sigma = {result.threshold:.4f}): "
-        f"{result.verdict}"
+        f"{head} ± {result.sigma:.4f} (a prediction; sigma of its error on the test split), "
+        f"threshold 2 sigma = {result.threshold:.4f}: {result.verdict}"
     )
     return "\n".join(lines)
 
@@ -215,6 +229,8 @@ def check(checkpoint, calib, left, right, pairs, source, limit, as_json, device)
         result = check_pair(checkpoint, left, right, cal, device)
     else:
         result = check_pairs(checkpoint, pairs, cal, source, device, limit)
+    for line in result.warnings:
+        click.echo(f"warning: {line}", err=True)
     click.echo(_format_check(result, as_json))
 
 

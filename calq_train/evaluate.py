@@ -7,9 +7,9 @@ works" when the true WODE is at most ``works_below`` (1 by default: every degree
 its threshold). "Valid" is the positive class: precision is the share of "valid" verdicts
 whose rig still works, recall the share of working rigs called "valid".
 
-The decision sigma is the one measured on the ``test`` split (new scenes): an evaluation of
-``test`` stores it in the checkpoint (``sigma``), evaluations of other splits apply the
-stored one.
+The decision sigma is the one measured on the ``test`` split (new scenes) of the training data:
+``fit`` stores it in the checkpoint (``sigma``); an evaluation stores its own only when asked
+(``store_sigma``), and only for that very split; evaluations apply the stored one otherwise.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from scipy import stats
 from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
+from calq_datagen.shards.reader import verify_splits
 from calq_train.checkpoint import load_checkpoint, model_from_checkpoint, update_checkpoint
 from calq_train.data import LoaderSpec, ShardDataset, make_loader
 from calq_train.distributed import resolve_device
@@ -188,14 +189,17 @@ class EvalResult:
 class EvalOptions:
     """How :func:`evaluate` runs: the split (``test``, ``seen`` or ``train``), the true WODE up
     to which the rig still works, pairs per batch, loader workers, the device (``auto``, ``cpu``,
-    ``cuda``), and whether a ``test`` evaluation stores its sigma in the checkpoint."""
+    ``cuda``), whether to store its sigma in the checkpoint (only for the test split of the
+    data the checkpoint was trained on), and whether to check the shards against the manifest
+    first."""
 
     split: str = "test"
     works_below: float = DEFAULT_WORKS_BELOW
     batch_size: int = 64
     workers: int = 2
     device: str = "auto"
-    store_sigma: bool = True
+    store_sigma: bool = False
+    verify: bool = True
 
 
 def evaluate(
@@ -208,8 +212,9 @@ def evaluate(
     """Predict every sample of ``options.split``, write ``out/metrics.json`` and
     ``out/scatter.png``; ``progress`` gets 1 per batch.
 
-    For the ``test`` split (new scenes) the measured sigma becomes the checkpoint's decision
-    sigma (written back atomically) unless ``options.store_sigma`` is False.
+    With ``options.store_sigma`` the measured sigma becomes the checkpoint's decision sigma
+    (written back atomically, with its checksum file); refused unless the data is the
+    ``test`` split of the checkpoint's training data.
     """
     split, works_below = options.split, options.works_below
     if not (math.isfinite(works_below) and works_below > 0):
@@ -217,7 +222,10 @@ def evaluate(
     ckpt = load_checkpoint(checkpoint)
     model = model_from_checkpoint(ckpt, checkpoint)
     spec = model.spec
+    if options.verify:
+        verify_splits(shards, (split,))
     dataset = ShardDataset(shards, split, spec.input_size, spec.in_channels)
+    _check_store_sigma(options, dataset.index.manifest_sha256, ckpt, checkpoint)
     dev = resolve_device(options.device)
     model = model.to(dev)
     channels_last = bool(ckpt["config"].get("channels_last", True))
@@ -259,10 +267,24 @@ def evaluate(
     )
     plot_scatter(pred, truth, metrics["sigma"], scatter_path, title)
     if options.store_sigma:
-        by_split = dict(ckpt.get("sigma_by_split") or {})
-        by_split[split] = metrics["sigma"]
-        values: dict[str, Any] = {"sigma_by_split": by_split}
-        if split == "test":
-            values.update(sigma=metrics["sigma"], sigma_source=f"eval: test split of {shards}")
-        update_checkpoint(checkpoint, **values)
+        by_split = {**dict(ckpt.get("sigma_by_split") or {}), split: metrics["sigma"]}
+        values: dict[str, Any] = {"sigma_by_split": by_split, "sigma": metrics["sigma"]}
+        update_checkpoint(checkpoint, sigma_source=f"eval: test split of {shards}", **values)
     return EvalResult(metrics, metrics_path, scatter_path)
+
+
+def _check_store_sigma(
+    options: EvalOptions, manifest_sha256: str, ckpt: dict[str, Any], checkpoint: str | Path
+) -> None:
+    """Refuse ``store_sigma`` unless the data is the test split of the training data."""
+    if not options.store_sigma:
+        return
+    if options.split != "test":
+        raise ConfigError(
+            f"--store-sigma: the decision sigma comes from the test split, not {options.split!r}"
+        )
+    if manifest_sha256 != ckpt["data"].get("manifest_sha256"):
+        raise ConfigError(
+            f"--store-sigma: {checkpoint} was not trained on these shards; its sigma is kept "
+            "(sigma is measured on the training data's own test split)"
+        )

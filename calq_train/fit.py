@@ -35,10 +35,10 @@ from calq_common.atomic import atomic_write_text
 from calq_common.errors import CheckpointError, ConfigError
 from calq_common.progress import Progress, say
 from calq_datagen import __version__ as calq_version
+from calq_datagen.shards.reader import verify_splits
 from calq_train.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
-    atomic_torch_save,
     load_checkpoint,
     rectify_settings,
 )
@@ -59,6 +59,7 @@ from calq_train.distributed import (
 )
 from calq_train.loop import TrainStep, predict, train_epoch
 from calq_train.model import CalQNet, ModelSpec, describe, parameter_count
+from calq_train.rundir import claim_run_folder, commit_epoch, refuse_existing_run, repair_run
 
 METRICS_COLUMNS = (
     "epoch",
@@ -70,6 +71,21 @@ METRICS_COLUMNS = (
     "seconds",
     "train_samples_per_s",
 )
+
+
+@dataclass(frozen=True)
+class FitSafety:
+    """What guards a fit's inputs and outputs.
+
+    Args:
+        overwrite: replace an existing run in the run folder (its files only); without it
+            (and without ``resume``) an existing run is refused.
+        verify: check the train and test shards against the manifest (SHA-256, split
+            attribute) before the first epoch.
+    """
+
+    overwrite: bool = False
+    verify: bool = True
 
 
 @dataclass(frozen=True)
@@ -94,6 +110,7 @@ def fit(
     resume: bool = False,
     progress: Progress | None = None,
     log: Callable[[str], None] | None = None,
+    safety: FitSafety = FitSafety(),
 ) -> FitResult:
     """Train CalQNet on ``shards`` (train split; test split for test loss and sigma) into ``out``.
 
@@ -101,14 +118,20 @@ def fit(
     continues from ``out/last.pt`` (the shards must be the same, and the config may differ
     only in ``epochs``, ``workers`` and ``device``). Under ``torchrun`` (``WORLD_SIZE > 1``)
     this runs one process of a DistributedDataParallel job. ``progress`` gets 1 per training
-    batch of rank 0; ``log`` (default: stdout) one line per epoch of rank 0.
+    batch of rank 0; ``log`` (default: stdout) one line per epoch of rank 0. ``safety``: an
+    existing run is refused unless ``resume`` or ``safety.overwrite``; rank 0 locks the run
+    folder for the fit's life; the shards are verified first (see :class:`FitSafety`).
     """
     config = config or TrainConfig()
     with runtime(config) as rt:
         if not rt.is_main:
             progress, log = None, _silent
         run = _Run(Path(shards), Path(out), config, rt, progress, log or _stdout)
-        return _fit(run, resume)
+        if rt.is_main:
+            refuse_existing_run(run.out, resume=resume, overwrite=safety.overwrite)
+        if safety.verify:
+            verify_splits(run.shards, ("train", "test"))
+        return _fit(run, resume, safety.overwrite)
 
 
 def _silent(line: str) -> None:
@@ -181,17 +204,25 @@ class _Record:
     best_sigma: float = math.nan
 
 
-def _fit(run: _Run, resume: bool) -> FitResult:
+def _fit(run: _Run, resume: bool, overwrite: bool) -> FitResult:
     data = _open_data(run.shards, run.config)
-    ckpt = _restore(run, data) if resume else None
-    training = _build(run, data, ckpt)
-    record = _Record() if ckpt is None else _resume(run, training, ckpt)
-    loaders = _loaders(run, data)
-    if run.rt.is_main:
-        run.out.mkdir(parents=True, exist_ok=True)
-    while record.epochs_done < run.config.epochs:
-        _epoch(run, data, training, loaders, record)
+    lock = None
+    if run.rt.is_main:  # the data is fine: now take the run folder, for the fit's life
+        lock = claim_run_folder(run.out, resume=resume, overwrite=overwrite)
+    try:
+        if resume and run.rt.is_main and run.last_path.is_file():
+            _write_metrics(run.out / "metrics.csv", repair_run(run.out).get("history", []))
         barrier(run.rt)
+        ckpt = _restore(run, data) if resume else None
+        training = _build(run, data, ckpt)
+        record = _Record() if ckpt is None else _resume(run, training, ckpt)
+        loaders = _loaders(run, data)
+        while record.epochs_done < run.config.epochs:
+            _epoch(run, data, training, loaders, record)
+            barrier(run.rt)
+    finally:
+        if lock is not None:
+            lock.release()
     data.close()
     return FitResult(
         run_dir=run.out,
@@ -362,9 +393,7 @@ def _epoch(run: _Run, data: _Data, training: _Training, loaders: _Loaders, recor
     rngs = gather_objects(rt, _rng_state(training.generator, rt))
     if rt.is_main:
         state = _checkpoint(run, data, training, record, rngs)
-        atomic_torch_save(state, run.last_path)
-        if improved:
-            atomic_torch_save(state, run.best_path)
+        commit_epoch(run.out, state, improved)
         _write_metrics(run.out / "metrics.csv", record.history)
         run.log(
             f"epoch {epoch + 1}/{config.epochs}: train loss {train_loss:.4f}, "

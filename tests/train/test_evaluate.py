@@ -63,7 +63,7 @@ def test_evaluate_writes_files_and_stores_sigma(tmp_path_factory, tmp_path):
     shards = run.parent / "shards"
     before = load_checkpoint(ckpt_path)
 
-    on_cpu = EvalOptions(workers=0, device="cpu")
+    on_cpu = EvalOptions(workers=0, device="cpu", store_sigma=True)
     r = evaluate(ckpt_path, shards, tmp_path / "eval", on_cpu)
     saved = json.loads(r.metrics_path.read_text())
     assert saved["n"] == 6 and saved["split"] == "test" and saved["scene"] == "new"
@@ -83,6 +83,6 @@ def test_evaluate_writes_files_and_stores_sigma(tmp_path_factory, tmp_path):
     assert seen.metrics["decision"]["sigma"] == pytest.approx(saved["sigma"])
     final = load_checkpoint(ckpt_path)
     assert final["sigma"] == after["sigma"]  # a seen evaluation does not move the rule
-    assert set(final["sigma_by_split"]) == {"test", "seen"}
+    assert set(final["sigma_by_split"]) == {"test"}  # only the test split is stored
     with pytest.raises(ConfigError, match="works_below"):
         evaluate(ckpt_path, shards, tmp_path / "x", EvalOptions(works_below=0))
