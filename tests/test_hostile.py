@@ -161,6 +161,15 @@ def test_fit_on_a_locked_run_folder_fails_naming_the_holder(reference, tmp_path)
     run_dir.mkdir()
     with folder_lock(run_dir):
         f = run(
-            TRAIN, "fit", "--shards", reference, "--out", run_dir, "--epochs", "1", "--no-progress"
+            TRAIN,
+            "fit",
+            "--shards",
+            reference,
+            "--out",
+            run_dir,
+            "--epochs",
+            "1",
+            "--input-size",
+            "128x128",
         )
     assert f.returncode == 2 and f"pid {os.getpid()}" in one_line(f)
