@@ -89,6 +89,7 @@ class Predictor:
     thresholds: tuple[float, ...] = (1.0,)
     tolerances: dict[str, float] = field(default_factory=dict)
     crop: tuple[int, int, int, int] | None = None
+    source_kind: str | None = None
 
     @property
     def sigma(self) -> float:
@@ -135,6 +136,7 @@ class Predictor:
             thresholds=tuple(thresholds_of(ckpt).values()),
             tolerances=tolerances_of(ckpt),
             crop=crop,
+            source_kind=data.get("source_kind"),
         )
 
     def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
@@ -221,6 +223,7 @@ class CheckResult:
     rule: str = "tolerance"
     calibration: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -240,6 +243,7 @@ class CheckResult:
             "verdict": self.verdict,
             "note": "median is a prediction of CalQNet; sigma its error on new scenes",
             "calibration": self.calibration,
+            "warnings": list(self.warnings),
             **self.extra,
         }
 
@@ -281,8 +285,51 @@ def _check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalib
             raise ImageError(f"{p}: image is {w}x{h}, the calibration expects {W}x{H}")
 
 
+def _same_rig(a: StereoCalibration, b: StereoCalibration) -> bool:
+    """Whether two calibrations describe the same rig (intrinsics, distortion, extrinsics,
+    image size) to within float round trips."""
+    if a.image_size != b.image_size:
+        return False
+    for x, y in (
+        (a.K_left, b.K_left),
+        (a.K_right, b.K_right),
+        (a.D_left, b.D_left),
+        (a.D_right, b.D_right),
+        (a.R_right_left, b.R_right_left),
+        (a.T_right_left, b.T_right_left),
+    ):
+        u, v = np.ravel(np.asarray(x, float)), np.ravel(np.asarray(y, float))
+        n = max(u.size, v.size)
+        u, v = np.pad(u, (0, n - u.size)), np.pad(v, (0, n - v.size))
+        if not np.allclose(u, v, rtol=1e-9, atol=1e-12):
+            return False
+    return True
+
+
+def check_warnings(p: Predictor, used: Sequence[StereoCalibration]) -> tuple[str, ...]:
+    """One line each: the checkpoint was trained on another rig calibration than one of
+    ``used``, or on synthetic data only."""
+    out = []
+    if any(not _same_rig(c, p.calibration) for c in used):
+        trained = p.calibration.source or "the stored one"
+        out.append(
+            f"{p.checkpoint} was trained on another calibration ({trained}) than the one "
+            "given: its sigma was not measured for this rig"
+        )
+    if p.source_kind == "synthetic":
+        out.append(
+            f"{p.checkpoint} was trained on synthetic data only: its sigma was measured on "
+            "synthetic scenes, not on this camera's images"
+        )
+    return tuple(out)
+
+
 def _result(
-    p: Predictor, names: list[str], values: np.ndarray, calib: StereoCalibration, rule: Rule
+    p: Predictor,
+    names: list[str],
+    values: np.ndarray,
+    used: Sequence[StereoCalibration],
+    rule: Rule,
 ) -> CheckResult:
     judgements, overall = judge(p, values, rule)
     return CheckResult(
@@ -293,7 +340,8 @@ def _result(
         judgements=judgements,
         verdict=overall,
         rule=rule.name,
-        calibration=calib.source,
+        calibration=used[-1].source,
+        warnings=check_warnings(p, used),
     )
 
 
@@ -312,7 +360,7 @@ def check_pair(
     img_l, img_r = read_image(left), read_image(right)
     _check_pair_size(Path(left), Path(right), img_l, img_r, cal)
     x_l, x_r = p.prepare(img_l, img_r, cal)
-    return _result(p, [Path(left).name], p.predict_labels([x_l], [x_r]), cal, rule)
+    return _result(p, [Path(left).name], p.predict_labels([x_l], [x_r]), [cal], rule)
 
 
 def _check_rule(p: Predictor, rule: Rule) -> None:
@@ -367,13 +415,13 @@ def check_pairs(
     names: list[str] = []
     lefts: list[np.ndarray] = []
     rights: list[np.ndarray] = []
-    used = p.resolve_calibration(calib)
+    used = [p.resolve_calibration(calib)]
     if source is None:
         items = folder_pairs(root)[:limit]
         for name, fl, fr in items:
             img_l, img_r = read_image(fl), read_image(fr)
-            _check_pair_size(fl, fr, img_l, img_r, used)
-            x_l, x_r = p.prepare(img_l, img_r, used)
+            _check_pair_size(fl, fr, img_l, img_r, used[0])
+            x_l, x_r = p.prepare(img_l, img_r, used[0])
             names.append(name)
             lefts.append(x_l)
             rights.append(x_r)
@@ -391,5 +439,6 @@ def check_pairs(
             names.append(frame.frame_id)
             lefts.append(x_l)
             rights.append(x_r)
-            used = cal
+            used.append(cal)
+        used = used[1:]
     return _result(p, names, p.predict_labels(lefts, rights), used, rule)

@@ -93,6 +93,8 @@ def cli() -> None:
 @click.option("--device", type=_DEVICE, help="auto (CUDA when available), cpu or cuda.")
 @click.option("--out", type=_PATH, help="Run folder (default runs/<shards folder name>).")
 @click.option("--resume", is_flag=True, help="Continue from RUN_DIR/last.pt.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing run in --out.")
+@click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def fit(
     shards,
@@ -106,11 +108,14 @@ def fit(
     device,
     out,
     resume,
+    overwrite,
+    no_verify,
     no_progress,
 ) -> None:
     """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
     from calq_train.checkpoint import resume_config
     from calq_train.config import load_config
+    from calq_train.fit import FitSafety
     from calq_train.fit import fit as fit_run
 
     out = out or Path("runs") / Path(shards).resolve().name
@@ -132,7 +137,8 @@ def fit(
         config = load_config(config_path, overrides)
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with _batch_bar(enabled=main_rank and not no_progress) as progress:
-        result = fit_run(shards, out, config, resume=resume, progress=progress)
+        safety = FitSafety(overwrite=overwrite, verify=not no_verify)
+        result = fit_run(shards, out, config, resume=resume, progress=progress, safety=safety)
     if not main_rank:
         return
     sigmas = ", ".join(f"{k} {v:.4f}" for k, v in result.best_sigma.items())
@@ -165,16 +171,39 @@ def fit(
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
 @_tolerance_options
+@click.option(
+    "--store-sigma", is_flag=True, help="Store sigma in the checkpoint (its own test split only)."
+)
+@click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 def eval_cmd(
-    checkpoint, shards, split, out, works_below, batch_size, workers, device, **tolerances
+    checkpoint,
+    shards,
+    split,
+    out,
+    works_below,
+    batch_size,
+    workers,
+    device,
+    store_sigma,
+    no_verify,
+    **tolerances,
 ) -> None:
-    """Evaluate a checkpoint on a split; a test evaluation stores sigma in the checkpoint."""
+    """Evaluate a checkpoint on a split; --store-sigma makes a test sigma the decision sigma."""
     from calq_train.evaluate import EvalOptions, evaluate
 
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
     tol = _tolerances(tolerances)
-    options = EvalOptions(split, works_below, batch_size, workers, device, tolerances=tol)
+    options = EvalOptions(
+        split,
+        works_below,
+        batch_size,
+        workers,
+        device,
+        store_sigma,
+        verify=not no_verify,
+        tolerances=tol,
+    )
     r = evaluate(checkpoint, shards, out, options)
     click.echo(_format_eval(r.metrics, r.metrics_path))
 
@@ -293,6 +322,8 @@ def check(
         result = check_pair(checkpoint, left, right, cal, device, how)
     else:
         result = check_pairs(checkpoint, pairs, cal, source, device, limit, how)
+    for line in result.warnings:
+        click.echo(f"warning: {line}", err=True)
     click.echo(_format_check(result, as_json))
 
 

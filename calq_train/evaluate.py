@@ -13,9 +13,10 @@ only): "valid" when the predicted WODE is below ``2 sigma``; ground truth "still
 the true WODE is at most ``works_below`` (1 by default); positive = valid there, as in the
 paper: precision is the share of "valid" verdicts whose rig still works.
 
-The decision sigma is the one measured on the ``test`` split (new scenes): an evaluation of
-``test`` stores it in the checkpoint (``sigma``, per label), evaluations of other splits apply
-the stored one.
+The decision sigma is the one measured on the ``test`` split (new scenes) of the training data:
+``fit`` stores it in the checkpoint (``sigma``, per label); an evaluation stores its own only
+when asked (``store_sigma``), and only for that very split; evaluations apply the stored one
+otherwise.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from scipy import stats
 from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
+from calq_datagen.shards.reader import verify_splits
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -246,16 +248,18 @@ class EvalResult:
 class EvalOptions:
     """How :func:`evaluate` runs: the split (``test``, ``seen`` or ``train``), the true WODE up
     to which the rig still works (the paper's rule), pairs per batch, loader workers, the
-    device (``auto``, ``cpu``, ``cuda``), whether a ``test`` evaluation stores its sigma in the
-    checkpoint, and the user's tolerances ({label: value}, label units; missing: the
-    checkpoint's)."""
+    device (``auto``, ``cpu``, ``cuda``), whether to store its sigma in the checkpoint (only for
+    the test split of the data the checkpoint was trained on), whether to check the shards
+    against the manifest first, and the user's tolerances ({label: value}, label units;
+    missing: the checkpoint's)."""
 
     split: str = "test"
     works_below: float = DEFAULT_WORKS_BELOW
     batch_size: int = 64
     workers: int = 2
     device: str = "auto"
-    store_sigma: bool = True
+    store_sigma: bool = False
+    verify: bool = True
     tolerances: Mapping[str, float | None] | None = None
 
 
@@ -269,7 +273,10 @@ def _predict_split(
     """Predictions and truth (n, L), label units, of every sample of ``options.split``."""
     model = model_from_checkpoint(ckpt, checkpoint)
     spec, labels = model.spec, labels_of(ckpt)
+    if options.verify:
+        verify_splits(shards, (options.split,))
     dataset = ShardDataset(shards, options.split, spec.input_size, spec.in_channels, labels=labels)
+    _check_store_sigma(options, dataset.index.manifest_sha256, ckpt, checkpoint)
     dev = resolve_device(options.device)
     model = model.to(dev)
     channels_last = bool(ckpt["config"].get("channels_last", True))
@@ -301,8 +308,9 @@ def evaluate(
     """Predict every sample of ``options.split``, write ``out/metrics.json``,
     ``out/metrics.csv`` and ``out/scatter.png``; ``progress`` gets 1 per batch.
 
-    For the ``test`` split (new scenes) the measured sigma per label becomes the checkpoint's
-    decision sigma (written back atomically) unless ``options.store_sigma`` is False.
+    With ``options.store_sigma`` the measured sigma becomes the checkpoint's decision sigma
+    (written back atomically, with its checksum file); refused unless the data is the
+    ``test`` split of the checkpoint's training data.
     """
     split, works_below = options.split, options.works_below
     if not (math.isfinite(works_below) and works_below > 0):
@@ -382,3 +390,20 @@ def _store_sigma(
     if split == "test":
         values.update(sigma=sigma, sigma_source=f"eval: test split of {shards}")
     update_checkpoint(checkpoint, **values)
+
+
+def _check_store_sigma(
+    options: EvalOptions, manifest_sha256: str, ckpt: dict[str, Any], checkpoint: str | Path
+) -> None:
+    """Refuse ``store_sigma`` unless the data is the test split of the training data."""
+    if not options.store_sigma:
+        return
+    if options.split != "test":
+        raise ConfigError(
+            f"--store-sigma: the decision sigma comes from the test split, not {options.split!r}"
+        )
+    if manifest_sha256 != ckpt["data"].get("manifest_sha256"):
+        raise ConfigError(
+            f"--store-sigma: {checkpoint} was not trained on these shards; its sigma is kept "
+            "(sigma is measured on the training data's own test split)"
+        )

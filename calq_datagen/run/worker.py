@@ -34,6 +34,7 @@ from calq_datagen.geometry.sample import (
 )
 from calq_datagen.run.config import DEFAULT_DISPARITIES_PX, PipelineConfig
 from calq_datagen.run.drift import DriftSettings, cached_drift_plan, make_drift_samples, uses_drift
+from calq_datagen.run.frames import check_channels
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob, disturbance_for
 from calq_datagen.shards import SampleRecord, ShardLayout, ShardWriter
@@ -205,6 +206,7 @@ def _write_drift_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, 
     ctx = None
     try:
         left, right = frame.load()
+        check_channels(frame, left, right, spec.image_shape[2])
         ctx = _frame_context(frame, spec.labels)
         samples = make_drift_samples(frame, left, right, group.sample_indices, spec, split)
         first = _with_exact(next(samples), frame, ctx)  # checks the image sizes
@@ -237,6 +239,7 @@ def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> boo
     frame, (k0, *rest) = group.frame, group.sample_indices
     try:
         left, right = frame.load()
+        check_channels(frame, left, right, spec.image_shape[2])
         ctx = _frame_context(frame, spec.labels)  # shared by the frame's samples
         first = _make(left, right, frame, k0, spec, ctx)  # checks the image sizes
     except ImageError:
