@@ -15,9 +15,14 @@ budget for every row, times the commands, and stores the table in ``bench/long_r
   of the two Siamese models; the drift geometry becomes the shipped default if its sigma there
   is not larger than the paper geometry's. Plus ``calq-datagen audit`` of both datasets.
 - ``python -m bench.experiments labels``: issue 15's run. CalQNet with the three labels
-  ``[wode, misalignment_px, depth_error]`` (one output each, threshold-normalised, weights 1)
-  on the drift-geometry dataset above, same budget: sigma per label on ``test`` and ``drift``,
-  and the three-way rule's accuracy at the default tolerances.
+  ``[wode, misalignment_px, depth_error]`` (one output each, threshold-normalised, weights 1),
+  same budget, on a drift-geometry dataset of the same frames whose ``d_thr`` is the per-DoF
+  vector that ``calq-datagen threshold`` derives for the synthetic rig from the default
+  tolerances (1 px vertical misalignment, 2 % depth error; ``TOLERANCE_D_THR``). At the paper's
+  ``d_thr`` 0.05 the harm labels saturate (a median depth error of infinity at ``d = d_thr``:
+  the disparities change sign), so they cannot be normalised by their threshold value there.
+  Reported: sigma per label on ``test`` and ``drift``, and the three-way rule's accuracy at the
+  default tolerances.
 """
 
 from __future__ import annotations
@@ -39,6 +44,9 @@ EXP = "runs/experiments"
 GEOMETRIES = ("paper", "drift")
 ARCHS = ("calqnet", "left-only")
 LABELS = ("wode", "misalignment_px", "depth_error")
+# calq-datagen threshold --calib data/synthetic/2011_09_26/calib_cam_to_cam.txt
+#   --max-misalignment-px 1.0 --max-depth-error 0.02   (drift geometry)
+TOLERANCE_D_THR = [0.01045, 0.01444, 0.02975, 0.001001, 0.0003701, 0.002495]
 
 
 def _write_yaml(path: Path, data: dict[str, Any]) -> str:
@@ -47,15 +55,17 @@ def _write_yaml(path: Path, data: dict[str, Any]) -> str:
     return str(path.relative_to(REPO))
 
 
-def _pipeline(geometry: str, samples_per_frame: int) -> str:
+def _pipeline(name: str, geometry: str, samples_per_frame: int, d_thr: Any = None) -> str:
     """The synthetic default with ``geometry``, the three labels and a drift split."""
     data = yaml.safe_load((REPO / "pipelines" / "synthetic.yaml").read_text())
-    data["name"] = f"exp_{geometry}"
+    data["name"] = name
     data["geometry"] = geometry
+    if d_thr is not None:
+        data["d_thr"] = d_thr
     data["labels"] = list(LABELS)
     data["samples_per_frame"] = samples_per_frame
     data["drift_split"] = {"samples_per_frame": samples_per_frame}
-    return _write_yaml(REPO / EXP / f"pipeline_{geometry}.yaml", data)
+    return _write_yaml(REPO / EXP / f"pipeline_{name}.yaml", data)
 
 
 def _train_config(labels: tuple[str, ...], epochs: int | None) -> str:
@@ -66,9 +76,13 @@ def _train_config(labels: tuple[str, ...], epochs: int | None) -> str:
     return _write_yaml(REPO / EXP / f"train_{len(labels)}labels.yaml", data)
 
 
-def _dataset(geometry: str, args: argparse.Namespace, log: list[dict[str, Any]]) -> str:
-    shards = f"data/shards/exp_{geometry}"
-    cmd = [_tool("calq-datagen"), "generate", _pipeline(geometry, args.samples_per_frame)]
+def _dataset(
+    geometry: str, args: argparse.Namespace, log: list[dict[str, Any]], d_thr: Any = None
+) -> str:
+    name = f"exp_{geometry}" if d_thr is None else f"exp_{geometry}_tolerance"
+    shards = f"data/shards/{name}"
+    pipeline = _pipeline(name, geometry, args.samples_per_frame, d_thr)
+    cmd = [_tool("calq-datagen"), "generate", pipeline]
     _run([*cmd, "--out", shards, "--workers", str(args.workers), "--no-progress"], log)
     return shards
 
@@ -173,6 +187,7 @@ def run_geometry(args: argparse.Namespace) -> dict[str, Any]:
 
 def labels_markdown(r: dict[str, Any]) -> list[str]:
     lines = [f"### Three labels on the drift geometry (`labels`, {r['date']})", ""]
+    lines += [f"`d_thr` {TOLERANCE_D_THR} (from `calq-datagen threshold` at 1 px, 2 %).", ""]
     lines += ["```", *[c["command"] for c in r["commands"]], "```", ""]
     lines += ["| label | sigma test | Spearman test | sigma drift | Spearman drift |"]
     lines += ["|---|---:|---:|---:|---:|"]
@@ -192,7 +207,7 @@ def labels_markdown(r: dict[str, Any]) -> list[str]:
 
 def run_labels(args: argparse.Namespace) -> dict[str, Any]:
     log: list[dict[str, Any]] = []
-    shards = _dataset("drift", args, log)
+    shards = _dataset("drift", args, log, TOLERANCE_D_THR)
     config = _train_config(LABELS, args.epochs)
     ev = _fit_eval(shards, "calqnet", config, "drift-calqnet-3labels", log)
     record = {"date": _now(), "commands": log, "eval": ev}
