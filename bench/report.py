@@ -209,6 +209,38 @@ def _figures(misc: dict[str, Any]) -> list[str]:
     return parts
 
 
+def _drift(drift: dict[str, Any] | None) -> list[str]:
+    """Section 5b: the drift oracle and the per-sample costs (``bench/drift.py``)."""
+    if not drift:
+        return []
+    c = drift["cost"]
+    parts = [
+        "## 5b. Drift geometry and harm labels (issues 14, 15)",
+        "",
+        "CPU time per sample at 696x256 from a 1392x512 synthetic pair, one process (best of "
+        f"three rounds of 40): paper geometry (WODE) {c['paper_ms']:.2f} ms, drift geometry "
+        f"(WODE and the harm labels, depth given) {c['drift_ms']:.2f} ms "
+        f"({c['paper_ms'] / c['drift_ms']:.2f}x the paper's speed); the two harm labels alone "
+        f"{c['harm_ms']:.3f} ms (target: at most 0.3 ms).",
+        "",
+    ]
+    if drift.get("oracle"):
+        parts += [
+            "The oracle: warped drift samples against the stored rectification of the right "
+            "image rendered through the truly drifted rig (synthetic frames 10 and 40, "
+            "1392x512 -> 696x256).",
+            "",
+            "| drift | depth | mean abs. difference (grey levels) | share within 2 grey levels |",
+            "|---|---|---:|---:|",
+        ]
+        parts += [
+            f"| {r['drift']} | {r['depth']} | {r['mad']:.2f} | {r['within2']:.3f} |"
+            for r in drift["oracle"]
+        ]
+        parts.append("")
+    return parts
+
+
 def _long_runs() -> list[str]:
     if not LONG_RESULTS.is_file():
         return []
@@ -225,6 +257,7 @@ def render(results: dict[str, Any], command: str) -> str:
         *_memory(results["memory"]),
         *_training(results["training"]),
         *_figures(results["misc"]),
+        *_drift(results.get("drift")),
         *_long_runs(),
     ]
     return "\n".join(parts) + "\n"

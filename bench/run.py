@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from bench.common import LAST_RESULTS, REPO, Section
+from bench.drift import bench_drift
 from bench.figures import bench_misc
 from bench.generation import bench_generation, bench_memory
 from bench.reading import bench_reading
@@ -48,6 +49,7 @@ SECTIONS: dict[str, Section] = {
     "memory": bench_memory,
     "training": bench_training,
     "misc": bench_misc,
+    "drift": bench_drift,
 }
 
 

@@ -107,7 +107,8 @@ def _paper_plan(calib: StereoCalibration, spec: RectificationSpec) -> RectifyPla
 
 
 @lru_cache(maxsize=2)
-def _depth_model(calib: StereoCalibration) -> DepthModel:
+def stored_depth_model(calib: StereoCalibration) -> DepthModel:
+    """The SGBM depth model of the stored calibration (built once per process)."""
     rect = stereo_rectify(calib, 1.0)  # alpha 1: every raw pixel is covered
     maps_left, maps_right = rectification_maps(calib, rect)
     return depth_model(calib, rect.R2, rect.P2, maps_left, maps_right)  # type: ignore[arg-type]
@@ -151,7 +152,7 @@ def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettin
     """The raw right camera's inverse depth of ``frame`` from the configured source."""
     calib = frame.calibration
     if settings.depth == "sgbm":
-        return estimate_inverse_depth(left, right, _depth_model(calib))
+        return estimate_inverse_depth(left, right, stored_depth_model(calib))
     if settings.depth == "folder":
         folder = Path(str(settings.depth_folder))
         return read_inverse_depth(folder / f"{Path(frame.right_path).stem}.png", calib.image_size)

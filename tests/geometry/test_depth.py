@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from calq_datagen.geometry.depth import estimate_inverse_depth, fill_holes
-from calq_datagen.run.drift import _depth_model
+from calq_datagen.run.drift import stored_depth_model
 from calq_datagen.synthetic.render import StereoRenderer, default_calibration, scale_calibration
 
 
@@ -22,7 +22,7 @@ def test_sgbm_depth_is_close_to_the_exact_depth_on_the_synthetic_frame():
     r = StereoRenderer(calib, 0)
     left, right = r.render_pair(10)
     exact = r.inverse_depth(10, "right")
-    est = estimate_inverse_depth(left, right, _depth_model(calib))
+    est = estimate_inverse_depth(left, right, stored_depth_model(calib))
     assert est.shape == exact.shape and est.dtype == np.float32
     fB = 0.54 * calib.K_right[0, 0]
     ok = exact > 1.0 / 60.0  # surfaces nearer than 60 m (farther: under 2 px of disparity)

@@ -13,7 +13,7 @@ from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.maps import rectification_maps
 from calq_datagen.geometry.rectify import RectificationSpec, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
-from calq_datagen.run.drift import _depth_model, quantized_inverse_depth
+from calq_datagen.run.drift import stored_depth_model, quantized_inverse_depth
 from calq_datagen.synthetic.render import StereoRenderer, default_calibration, scale_calibration
 
 SIZE = (348, 128)
@@ -95,7 +95,7 @@ def _oracle(scene, d, inv):
 def test_warped_sample_matches_the_render_of_the_drifted_rig(scene, d, depth, max_mad, min_within):
     calib, _, left, right, inv, _ = scene
     if depth == "sgbm":
-        inv = estimate_inverse_depth(left, right, _depth_model(calib))
+        inv = estimate_inverse_depth(left, right, stored_depth_model(calib))
     mad, within, undrifted = _oracle(scene, d, inv)
     assert mad < max_mad and within > min_within
     assert undrifted > 8 * mad  # the drift itself is what the warp reproduces
