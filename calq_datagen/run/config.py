@@ -26,7 +26,8 @@ A pipeline file, with the defaults of the optional keys::
       name: my_rig                  # folder: the sequence name (frame id prefix)
       calibration: null             # a calibration file (folder, synthetic: required / the
                                     # rig; kitti, euroc: replaces the one next to the images)
-      units: m                      # folder: the unit of the calibration file's T (m|cm|mm)
+      units: m                      # folder, and kitti / euroc with a calibration file: the
+                                    # unit of that file's T (m|cm|mm)
     d_thr: 0.05                     # scalar or 6 numbers (x, y, z, alpha, beta, gamma), m / rad
     range_factor: 1.5
     samples_per_frame: 8            # train and test samples per frame (required)
@@ -242,7 +243,9 @@ def _source(c: Checker, data: Any, data_root: str | None) -> SourceConfig:
     known = tuple(f.name for f in SourceConfig.__dataclass_fields__.values())
     c.keys(data, known, ("kind", "root"), "source.")
     kind = c.choice("source.kind", data["kind"], SOURCE_KINDS)
-    allowed = (*KIND_OPTIONS[kind], "calibration")
+    # a KITTI / EuRoC source may replace its calibration with a file, in that file's units
+    extra = ("calibration", "units") if kind in ("kitti", "euroc") else ("calibration",)
+    allowed = tuple(dict.fromkeys((*KIND_OPTIONS[kind], *extra)))
     for key, value in data.items():
         if key not in ("kind", "root") and value is not None and key not in allowed:
             raise ConfigError(

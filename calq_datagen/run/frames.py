@@ -58,7 +58,7 @@ def open_frames(
     if src.calibration is not None and src.kind in ("kitti", "euroc"):
         from calq_datagen.formats import load_calibration
 
-        calib = load_calibration(src.calibration)
+        calib = load_calibration(src.calibration, units=src.units or "m")
         frames = [dataclasses.replace(f, calibration=calib) for f in frames]
     if config.max_frames is not None:
         frames = frames[: config.max_frames]

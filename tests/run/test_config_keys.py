@@ -139,3 +139,34 @@ def _write_yaml(tmp_path: Path, data: dict) -> Path:
     path = tmp_path / "q.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def test_a_kitti_calibration_file_in_mm_is_read_in_metres(shared_data, tmp_path: Path) -> None:
+    """``source.calibration`` of a KITTI source with ``source.units: mm``: the frames carry the
+    calibration with T converted to metres (the one the images were taken with)."""
+    import cv2
+    from conftest import KITTI_CALIB, KITTI_ROOT
+
+    from calq_datagen.formats import load_calibration
+    from calq_datagen.run.frames import open_frames
+
+    true = load_calibration(KITTI_CALIB)
+    path = tmp_path / "stereo_mm.yml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in {
+        "M1": true.K_left,
+        "D1": true.D_left.reshape(1, -1),
+        "M2": true.K_right,
+        "D2": true.D_right.reshape(1, -1),
+        "R": true.R_right_left,
+        "T": true.T_right_left.reshape(3, 1) * 1000.0,  # millimetres
+    }.items():
+        fs.write(key, np.asarray(value, dtype=np.float64))
+    fs.write("image_width", true.image_size[0])
+    fs.write("image_height", true.image_size[1])
+    fs.release()
+    source = {"kind": "kitti", "root": str(KITTI_ROOT), "calibration": str(path), "units": "mm"}
+    cfg = from_dict({**KITTI, "source": source})
+    frames = open_frames(cfg).frames
+    np.testing.assert_allclose(frames[0].calibration.T_right_left, true.T_right_left, atol=1e-12)
+    assert "units mm" in frames[0].calibration.source
