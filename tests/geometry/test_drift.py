@@ -13,7 +13,7 @@ from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.maps import rectification_maps
 from calq_datagen.geometry.rectify import RectificationSpec, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
-from calq_datagen.run.drift import stored_depth_model, quantized_inverse_depth
+from calq_datagen.run.drift import quantized_inverse_depth, stored_depth_model
 from calq_datagen.synthetic.render import StereoRenderer, default_calibration, scale_calibration
 
 SIZE = (348, 128)
