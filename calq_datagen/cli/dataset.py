@@ -67,6 +67,12 @@ def rendering_progress(config: PipelineConfig, enabled: bool) -> Iterator[Progre
     "--samples-per-shard", type=click.IntRange(min=1), default=None, help="Shard capacity."
 )
 @click.option("--output-size", type=SIZE, default=None, help="Output image size WxH.")
+@click.option(
+    "--geometry",
+    type=click.Choice(["paper", "drift"]),
+    default=None,
+    help="paper: the paper's re-rectification; drift: the deployed rig (method section 9).",
+)
 @click.option("--allow-upscale", is_flag=True, help="Accept an output size above the input's.")
 @click.option(
     "--overwrite",
@@ -88,6 +94,7 @@ def generate_cmd(
     samples_per_frame: int | None,
     samples_per_shard: int | None,
     output_size: tuple[int, int] | None,
+    geometry: str | None,
     allow_upscale: bool,
     overwrite: bool,
     skip_bad: bool,
@@ -107,6 +114,7 @@ def generate_cmd(
         "samples_per_frame": samples_per_frame,
         "samples_per_shard": samples_per_shard,
         "output_size": list(output_size) if output_size else None,
+        "geometry": geometry,
     }
     from calq_datagen.run.generate import (
         RunOptions,

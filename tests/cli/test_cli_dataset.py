@@ -237,3 +237,20 @@ def test_rendering_bar_appears_only_once_rendering_starts(capsys):
     kitti = load_config("kitti_0926", data_root=KITTI_ROOT)
     with rendering_progress(kitti, enabled=True) as rendered:
         assert rendered is None
+
+
+def test_generate_geometry_option_makes_a_drift_dataset_of_a_real_source(tmp_path, capsys):
+    """``--geometry drift`` on the KITTI excerpt: the depth from SGBM, one fixed crop."""
+    out = tmp_path / "drift"
+    argv = ["generate", "kitti_0926", "--data-root", str(KITTI_ROOT), "--out", str(out)]
+    code, _, err = run(capsys, *argv, "--geometry", "drift", *TINY)
+    assert code == 0, err
+    crops, fixed = set(), set()
+    for path in shard_paths(out):
+        with ShardReader(path) as r:
+            assert r.attrs["geometry"] == "drift"
+            fixed.add(tuple(r.attrs["drift_crop"]))
+            crops |= {tuple(int(v) for v in c) for c in r.labels()["crop"]}
+    assert len(fixed) == 1 and crops == fixed
+    code, _, err = run(capsys, *argv, "--geometry", "sideways", *TINY)
+    assert code == 2 and "--geometry" in err and len(err.strip().splitlines()) == 1
