@@ -69,7 +69,7 @@ def _cost_ms() -> dict[str, float]:
     from calq_datagen.geometry.drift_sample import drift_rig, make_drift_sample, plan_drift
     from calq_datagen.geometry.harm import harm_labels
     from calq_datagen.geometry.rectify import RectificationSpec
-    from calq_datagen.geometry.sample import make_sample
+    from calq_datagen.geometry.sample import FrameContext, make_sample
     from calq_datagen.synthetic import StereoRenderer, default_calibration
 
     calib = default_calibration()
@@ -93,7 +93,9 @@ def _cost_ms() -> dict[str, float]:
         return best * 1e3
 
     return {
-        "paper_ms": per_sample(lambda d, c: make_sample(left, right, calib, d, 0.05, spec, None)),
+        "paper_ms": per_sample(
+            lambda d, c: make_sample(left, right, calib, d, 0.05, spec, FrameContext(c))
+        ),
         "drift_ms": per_sample(lambda d, c: make_drift_sample(dplan, left, right, d, inv, c)),
         "harm_ms": per_sample(lambda d, c: harm_labels(rig, dplan.crop)),
     }

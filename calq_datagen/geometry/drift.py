@@ -306,9 +306,10 @@ LATTICE_STRIDE = 8  # grid pixels between the nodes where the smooth fields are 
 class _Fields:
     """Smooth per-grid-pixel fields of one drift: the source is ``A + rho (B + rho C)``.
 
-    ``A``, ``B``, ``C``: ``(x, y)`` pairs of (gh, gw) float32 fields; ``bz``, ``sz``: the ``z``
-    parts of ``dR^T v`` ((gh, gw) float32) and of ``dR^T tau`` (a float), so that the inverse
-    depth ``w`` found at the source gives the drifted ray's ``rho = w bz / (1 + w sz)``.
+    ``A``: ``(x, y)`` (gh, gw) float32 fields on the whole grid; ``B``, ``C``: ``(x, y)`` and
+    ``bz`` on every ``stride``-th grid pixel (the parallax is solved there); ``bz``, ``sz``: the
+    ``z`` parts of ``dR^T v`` and of ``dR^T tau`` (a float), so that the inverse depth ``w``
+    found at the source gives the drifted ray's ``rho = w bz / (1 + w sz)``.
     """
 
     A: tuple[F32, F32]
@@ -316,6 +317,7 @@ class _Fields:
     C: tuple[F32, F32]
     bz: F32
     sz: float
+    stride: int = 1
 
 
 def _lattice_points(grid_size: tuple[int, int], s: int) -> tuple[F64, tuple[int, int]]:
@@ -341,9 +343,20 @@ def _fields(
     P_grid: F64,
     grid_size: tuple[int, int],
     motion: DriftMotion,
-    rho_max: float,
+    depth: DepthLookup,
 ) -> _Fields:
-    """Evaluate the source exactly at three inverse depths on a lattice, fit the quadratic."""
+    """Evaluate the source exactly at three inverse depths on a lattice, fit the quadratic.
+
+    ``A`` is resampled onto the whole grid; ``B``, ``C`` and ``bz`` only onto the strided grid
+    of the parallax (nodes placed by the same rule at ``LATTICE_STRIDE / stride``: a quarter
+    of a grid pixel off for stride 2, where these smooth fields change by far less than
+    0.01 px).
+    """
+    rho_max = depth.rho_max
+    k = max(1, int(depth.stride))
+    k = k if LATTICE_STRIDE % k == 0 else 1
+    gw, gh = grid_size
+    coarse = (-(-gw // k), -(-gh // k))
     s = LATTICE_STRIDE
     xy, shape = _lattice_points(grid_size, s)
     rays = rectified_rays(R_rect, P_grid, xy)
@@ -358,13 +371,21 @@ def _fields(
     B = (4.0 * s1 - 3.0 * s0 - s2) / (2.0 * h)
     C = (s2 - 2.0 * s1 + s0) / (2.0 * h * h)
 
-    def up(a: F64) -> tuple[F32, F32]:
-        return _upsample(a[:, 0].reshape(shape), s, grid_size), _upsample(
-            a[:, 1].reshape(shape), s, grid_size
+    def up(a: F64, step: int, size: tuple[int, int]) -> tuple[F32, F32]:
+        return _upsample(a[:, 0].reshape(shape), step, size), _upsample(
+            a[:, 1].reshape(shape), step, size
         )
 
-    bz = _upsample(base[:, 2].reshape(shape), s, grid_size)
-    return _Fields(A=up(s0), B=up(B), C=up(C), bz=bz, sz=float(shift[2]))
+    sc = s // k
+    bz = _upsample(base[:, 2].reshape(shape), sc, coarse)
+    return _Fields(
+        A=up(s0, s, grid_size),
+        B=up(B, sc, coarse),
+        C=up(C, sc, coarse),
+        bz=bz,
+        sz=float(shift[2]),
+        stride=k,
+    )
 
 
 def _lookup(inv_depth: F32, x: F32, y: F32) -> F32:
@@ -392,34 +413,31 @@ class DepthLookup:
     stride: int = 1
 
 
-def _iterate(f: _Fields, depth: DepthLookup, k: int) -> tuple[F32, tuple[F32, F32]]:
-    """Fixed-point steps on every ``k``-th grid pixel: ``(rho, (map_x, map_y))`` there."""
-
-    def sub(a: F32) -> F32:
-        return a if k == 1 else a[::k, ::k]  # strided views: numpy's arithmetic takes them
-
-    (Ax, Ay), (Bx, By), (Cx, Cy) = ((sub(a), sub(b)) for a, b in (f.A, f.B, f.C))
-    bz = sub(f.bz)
+def _iterate(f: _Fields, depth: DepthLookup) -> tuple[F32, F32]:
+    """Fixed-point steps on the strided grid: the parallax ``rho (B + rho C)``, ``(x, y)``."""
+    k = f.stride
+    Ax, Ay = (np.ascontiguousarray(a[::k, ::k]) for a in f.A)  # cv2.remap needs contiguous
+    (Bx, By), (Cx, Cy), bz = f.B, f.C, f.bz
     sz, rho_max = np.float32(f.sz), np.float32(depth.rho_max)
-    mx, my = np.ascontiguousarray(Ax), np.ascontiguousarray(Ay)  # cv2.remap needs contiguous
+    mx, my = Ax, Ay
     rho = np.zeros(mx.shape, np.float32)
+    px, py = np.zeros_like(rho), np.zeros_like(rho)
     for _ in range(DEPTH_ITERATIONS):
         w = _lookup(depth.inv_depth, mx, my)
-        # rho = min(w bz / (1 + w sz), rho_max); source = A + rho (B + rho C), in place
+        # rho = min(w bz / (1 + w sz), rho_max); parallax = rho (B + rho C), in place
         den = w * sz
         den += 1.0
         np.multiply(w, bz, out=rho)
         rho /= den
         np.minimum(rho, rho_max, out=rho)
-        mx = Cx * rho
-        mx += Bx
-        mx *= rho
-        mx += Ax
-        my = Cy * rho
-        my += By
-        my *= rho
-        my += Ay
-    return rho, (mx, my)
+        np.multiply(Cx, rho, out=px)
+        px += Bx
+        px *= rho
+        np.multiply(Cy, rho, out=py)
+        py += By
+        py *= rho
+        mx, my = Ax + px, Ay + py
+    return px, py
 
 
 def drift_grid_maps(
@@ -441,15 +459,12 @@ def drift_grid_maps(
     Returns:
         ``(map_x, map_y)``, (gh, gw) float32 sources in the undrifted raw right image.
     """
-    f = _fields(calib, R_rect, P_grid, grid_size, motion, depth.rho_max)
+    f = _fields(calib, R_rect, P_grid, grid_size, motion, depth)
     if not np.any(motion.tau):
         return f.A[0], f.A[1]
-    k = max(1, int(depth.stride))
-    rho, maps = _iterate(f, depth, k)
-    if k == 1:
-        return maps
-    gh, gw = f.bz.shape
-    rho = np.ascontiguousarray(np.repeat(np.repeat(rho, k, axis=0), k, axis=1)[:gh, :gw])
-    mx = f.A[0] + rho * (f.B[0] + rho * f.C[0])
-    my = f.A[1] + rho * (f.B[1] + rho * f.C[1])
-    return mx, my
+    px, py = _iterate(f, depth)
+    k = f.stride
+    if k > 1:  # each strided pixel's parallax for its k x k block
+        gh, gw = f.A[0].shape
+        px, py = (np.repeat(np.repeat(p, k, axis=0), k, axis=1)[:gh, :gw] for p in (px, py))
+    return f.A[0] + px, f.A[1] + py
