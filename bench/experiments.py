@@ -198,10 +198,18 @@ def labels_markdown(r: dict[str, Any]) -> list[str]:
             f"| {label} | {_f(t.get('sigma'), '.4g')} | {_f(t.get('spearman'))} | "
             f"{_f(d.get('sigma'), '.4g')} | {_f(d.get('spearman'))} |"
         )
+    lines += ["", "The three-way rule at the default tolerances (positive = recalibrate):", ""]
+    lines += ["| split | label | tolerance | decided share | accuracy | precision | recall |"]
+    lines += ["|---|---|---:|---:|---:|---:|---:|"]
     for split in ("test", "drift"):
-        rule = r["eval"][split].get("tolerance_rule")
-        if rule:
-            lines += ["", f"Tolerance rule on `{split}`: `{json.dumps(rule, sort_keys=True)}`"]
+        rule = r["eval"][split].get("tolerance_rule") or {}
+        rows = {**rule.get("labels", {}), "overall": rule.get("overall", {})}
+        for label, m in rows.items():
+            lines.append(
+                f"| {split} | {label} | {_f(m.get('tolerance'), '.3g')} | "
+                f"{_f(m.get('decided_share'), '.2f')} | {_f(m.get('accuracy'))} | "
+                f"{_f(m.get('precision'))} | {_f(m.get('recall'))} |"
+            )
     return [*lines, ""]
 
 
@@ -215,13 +223,29 @@ def run_labels(args: argparse.Namespace) -> dict[str, Any]:
     return record
 
 
+def rerender() -> None:
+    """Rewrite the stored experiments' tables with the current markdown functions."""
+    results = _load()
+    for name, render in (
+        ("experiment_geometry", geometry_markdown),
+        ("experiment_labels", labels_markdown),
+    ):
+        if name in results["runs"]:
+            results["runs"][name]["table_markdown"] = render(results["runs"][name])
+            _store(name, results["runs"][name])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.experiments", description=__doc__)
-    ap.add_argument("experiment", choices=("geometry", "labels"))
+    ap.add_argument("experiment", choices=("geometry", "labels", "report"))
     ap.add_argument("--samples-per-frame", type=int, default=8)
     ap.add_argument("--epochs", type=int, default=None, help="override train_small's 8")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
+    if args.experiment == "report":
+        rerender()
+        print("\n".join(_load()["markdown"]))
+        return 0
     run = {"geometry": run_geometry, "labels": run_labels}[args.experiment]
     _store(f"experiment_{args.experiment}", run(args))
     print("\n".join(_load()["markdown"]))
