@@ -38,7 +38,7 @@ from typing import Any
 
 import yaml
 
-from bench.long import REPO, _load, _now, _run, _store, _tool
+from bench.long import REPO, _commands, _load, _now, _run, _store, _tool
 
 EXP = "runs/experiments"
 GEOMETRIES = ("paper", "drift")
@@ -130,7 +130,7 @@ def _f(v: Any, spec: str = ".3f") -> str:
 
 def geometry_markdown(r: dict[str, Any]) -> list[str]:
     lines = [f"### Training geometry: paper against drift (`geometry`, {r['date']})", ""]
-    lines += ["```", *[c["command"] for c in r["commands"]], "```", ""]
+    lines += _commands(r)
     lines += [
         "| training geometry | arch | sigma own test | sigma drift split | Spearman drift split |",
         "|---|---|---:|---:|---:|",
@@ -141,7 +141,27 @@ def geometry_markdown(r: dict[str, Any]) -> list[str]:
             f"| {row['geometry']} | {row['arch']} | {_f(t.get('sigma'))} | "
             f"{_f(d.get('sigma'))} | {_f(d.get('spearman'))} |"
         )
-    return [*lines, "", *audit_markdown(r["audit"])]
+    return [*lines, "", *_decision(r["rows"]), "", *audit_markdown(r["audit"])]
+
+
+def _decision(rows: list[dict[str, Any]]) -> list[str]:
+    """The rule decided before the run: drift becomes the default if its Siamese network's WODE
+    sigma on the drift split is not larger than the paper-trained one's."""
+    sigma = {
+        row["geometry"]: _label_metrics(row["drift"], "wode").get("sigma")
+        for row in rows
+        if row["arch"] == "calqnet"
+    }
+    paper, drift = sigma.get("paper"), sigma.get("drift")
+    if paper is None or drift is None:
+        return []
+    verdict = "becomes" if drift <= paper else "does not become"
+    return [
+        f"Decided before the run: the drift geometry becomes the shipped default if the "
+        f"drift-trained Siamese network's sigma on the drift split is not larger than the "
+        f"paper-trained one's. Drift {drift:.3f}, paper {paper:.3f}: the drift geometry "
+        f"{verdict} the default."
+    ]
 
 
 def audit_markdown(audits: dict[str, Any]) -> list[str]:
@@ -188,7 +208,7 @@ def run_geometry(args: argparse.Namespace) -> dict[str, Any]:
 def labels_markdown(r: dict[str, Any]) -> list[str]:
     lines = [f"### Three labels on the drift geometry (`labels`, {r['date']})", ""]
     lines += [f"`d_thr` {TOLERANCE_D_THR} (from `calq-datagen threshold` at 1 px, 2 %).", ""]
-    lines += ["```", *[c["command"] for c in r["commands"]], "```", ""]
+    lines += _commands(r)
     lines += ["| label | sigma test | Spearman test | sigma drift | Spearman drift |"]
     lines += ["|---|---:|---:|---:|---:|"]
     for label in LABELS:
