@@ -64,6 +64,20 @@ def _generation(g: dict[str, Any]) -> list[str]:
             ],
         ),
         "",
+        *_drift_row(g.get("drift")),
+    ]
+
+
+def _drift_row(d: dict[str, Any] | None) -> list[str]:
+    """Issue 14's speed target: drift geometry at least as fast per worker as paper geometry."""
+    if not d:
+        return []
+    return [
+        "Drift geometry against paper geometry (synthetic, 696x256, 1 worker, the same 5 "
+        "frames and recipe, WODE only, run back to back, best of two each; target: drift >= "
+        f"1.0x paper): paper {d['paper_sps']:.1f}, drift {d['drift_sps']:.1f} samples/s, "
+        f"{d['drift_vs_paper']:.2f}x.",
+        "",
     ]
 
 

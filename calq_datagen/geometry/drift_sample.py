@@ -138,7 +138,8 @@ class DriftSample:
             the stored calibration's own crop for a paper dataset's drift split).
         disturbance: (6,) float64 the physical drift ``d``, metres and radians.
         label: :func:`~calq_datagen.geometry.wode.wode_label` of ``(C, d)``.
-        harm: harm labels of the drift rig (``S = C``, ``T = C + d``) over ``crop``.
+        harm: harm labels of the drift rig (``S = C``, ``T = C + d``) over ``crop``; None
+            when they were not asked for.
         rectification: ``C``'s stored rectification (``R1, R2, P1, P2``), the one used.
         harm_exact: the harm labels over the scene's own depths, when the frame has them.
     """
@@ -148,7 +149,7 @@ class DriftSample:
     crop: Crop
     disturbance: F64
     label: WodeLabel
-    harm: HarmLabels
+    harm: HarmLabels | None
     rectification: Rectification
     harm_exact: HarmLabels | None = None
 
@@ -181,11 +182,15 @@ def label_drift(
     crop: Crop,
     d: F64,
     d_thr: float | F64,
-    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
-) -> tuple[WodeLabel, HarmLabels]:
+    disparities_px: tuple[float, ...] | None = DEFAULT_DISPARITIES_PX,
+) -> tuple[WodeLabel, HarmLabels | None]:
     """WODE of ``(C, d)`` and the harm labels of the drift rig (method section 10): images
-    rectified with ``rect`` (``C``'s), formed with ``C + d``'s extrinsics, over ``crop``."""
-    return wode_label(calib, d, d_thr), harm_labels(drift_rig(calib, rect, d), crop, disparities_px)
+    rectified with ``rect`` (``C``'s), formed with ``C + d``'s extrinsics, over ``crop``;
+    ``disparities_px`` None: no harm labels (None)."""
+    wode = wode_label(calib, d, d_thr)
+    if disparities_px is None:
+        return wode, None
+    return wode, harm_labels(drift_rig(calib, rect, d), crop, disparities_px)
 
 
 def drift_rig(calib: StereoCalibration, rect: Rectification, d: F64) -> RectifiedRig:
@@ -223,6 +228,7 @@ def make_drift_sample(
     d: F64,
     inv_depth: F32,
     prefiltered: PrefilterCache | None = None,
+    harm: bool = True,
 ) -> DriftSample:
     """One drift sample from a raw pair of the undrifted rig and its right camera's depth.
 
@@ -232,6 +238,7 @@ def make_drift_sample(
         d: (6,) the physical drift of the right camera, metres and radians.
         inv_depth: (H, W) float32 ``1 / Z`` of the raw right pixels, 1/metres (0: sky).
         prefiltered: a per-frame cache of the plan's prefiltered raw images.
+        harm: also the harm labels (``sample.harm``; otherwise None).
     """
     d = as_disturbance(d)
     plan = dplan.plan
@@ -239,11 +246,12 @@ def make_drift_sample(
     left_out = _left(plan, left, prefiltered)
     maps = drift_right_maps(dplan, d, inv_depth)
     right_out = plan.rectify_side(right, "right", prefiltered, maps=maps)
-    wode, harm = label_drift(
-        dplan.calib, plan.rectification, plan.crop, d, dplan.drifts.d_thr, dplan.disparities_px
+    disparities = dplan.disparities_px if harm else None
+    wode, labels = label_drift(
+        dplan.calib, plan.rectification, plan.crop, d, dplan.drifts.d_thr, disparities
     )
     d.setflags(write=False)
-    return DriftSample(left_out, right_out, plan.crop, d, wode, harm, plan.rectification)
+    return DriftSample(left_out, right_out, plan.crop, d, wode, labels, plan.rectification)
 
 
 def make_drifted_render_sample(
@@ -252,7 +260,7 @@ def make_drifted_render_sample(
     right_drifted: Image,
     d: F64,
     d_thr: float | F64,
-    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
+    disparities_px: tuple[float, ...] | None = DEFAULT_DISPARITIES_PX,
     prefiltered: PrefilterCache | None = None,
 ) -> DriftSample:
     """A ``drift``-split sample: a raw pair whose right camera truly drifted by ``d``,

@@ -207,12 +207,11 @@ def make_drift_samples(
     else:
         plan = _paper_plan(calib, rspec)
     inv = None if split == "drift" else frame_inverse_depth(frame, left, right, settings)
+    disparities = settings.disparities_px if spec.labels.harm else None  # harm labels asked?
     for k in sample_indices:
         d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
         if inv is None:
             right_d = _drifted_right(frame, d, settings)
-            yield make_drifted_render_sample(
-                plan, left, right_d, d, d_thr, settings.disparities_px, cache
-            )
+            yield make_drifted_render_sample(plan, left, right_d, d, d_thr, disparities, cache)
         else:
-            yield make_drift_sample(dplan, left, right, d, inv, cache)
+            yield make_drift_sample(dplan, left, right, d, inv, cache, harm=bool(spec.labels.harm))
