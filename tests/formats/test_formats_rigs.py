@@ -450,5 +450,9 @@ def test_pipeline_units_key(tmp_path):
     assert cfg.config_hash() != plain.config_hash()
     with pytest.raises(ConfigError, match=r"source\.units: expected one of m, cm, mm"):
         from_dict({**base, "source": {"kind": "folder", "root": "x", "units": "in"}})
-    with pytest.raises(ConfigError, match=r"source\.units: not an option of a kitti source"):
-        from_dict({**base, "source": {"kind": "kitti", "root": "x", "units": "mm"}})
+    # a KITTI source takes units for its calibration file (tests/run/test_config_keys.py);
+    # a synthetic one renders its own rig in metres
+    kitti = from_dict({**base, "source": {"kind": "kitti", "root": "x", "units": "mm"}})
+    assert kitti.source.units == "mm"
+    with pytest.raises(ConfigError, match=r"source\.units: not an option of a synthetic source"):
+        from_dict({**base, "source": {"kind": "synthetic", "root": "x", "units": "mm"}})
