@@ -81,10 +81,15 @@ def label_thresholds(attrs: Mapping[str, Any]) -> dict[str, float]:
 
 
 def _label_summary(values: np.ndarray, threshold: float | None) -> dict[str, Any]:
-    """Range, percentiles, mean and NaN share of one label (n,); with ``threshold``, also the
-    share above it."""
+    """Range, percentiles, mean and the NaN and infinite shares of one label (n,) (a harm
+    label is infinite where stereo has no positive disparity left); with ``threshold``, also
+    the share above it."""
     finite = values[np.isfinite(values)]
-    out: dict[str, Any] = {"nan_share": float(1.0 - finite.size / max(1, values.size))}
+    n = max(1, values.size)
+    out: dict[str, Any] = {
+        "nan_share": float(np.isnan(values).sum() / n),
+        "inf_share": float(np.isinf(values).sum() / n),
+    }
     if not finite.size:
         return out | {"min": None, "mean": None, "max": None}
     out |= {
@@ -263,6 +268,8 @@ def _format_label(name: str, values: np.ndarray, m: dict[str, Any]) -> list[str]
         line += f"; above {m['threshold']:.4g} (d_thr): {100 * m['share_above_threshold']:.1f} %"
     if m["nan_share"]:
         line += f"; NaN {100 * m['nan_share']:.1f} %"
+    if m.get("inf_share"):
+        line += f"; infinite {100 * m['inf_share']:.1f} %"
     return [line, text_histogram(values, nice_bin_width(values))]
 
 

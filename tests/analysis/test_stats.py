@@ -296,3 +296,13 @@ def test_nice_bin_width():
     assert nice_bin_width(np.array([0.0, 30.0])) == 2.0
     assert nice_bin_width(np.array([0.3])) == pytest.approx(0.02)
     assert nice_bin_width(np.array([np.nan])) == 0.1
+
+
+def test_label_summary_counts_nan_and_infinite_apart():
+    """A harm label is infinite where stereo has no positive disparity left; that is not a
+    missing value (NaN) and the summary says which is which."""
+    from calq_datagen.analysis.stats import _label_summary
+
+    m = _label_summary(np.array([0.1, np.inf, np.nan, 0.3]), None)
+    assert m["nan_share"] == 0.25 and m["inf_share"] == 0.25
+    assert m["min"] == 0.1 and m["max"] == 0.3
