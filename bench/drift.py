@@ -30,8 +30,9 @@ def _oracle() -> list[dict[str, Any]]:
     from calq_datagen.geometry.depth import estimate_inverse_depth
     from calq_datagen.geometry.drift_sample import make_drift_sample, plan_drift
     from calq_datagen.geometry.rectify import RectificationSpec
-    from calq_datagen.run.drift import quantized_inverse_depth, stored_depth_model
+    from calq_datagen.run.drift import stored_depth_model
     from calq_datagen.synthetic import StereoRenderer, default_calibration
+    from calq_datagen.synthetic.depthmap import quantize_inverse_depth
 
     calib = default_calibration()
     renderer = StereoRenderer(calib, 0)
@@ -39,7 +40,7 @@ def _oracle() -> list[dict[str, Any]]:
     frames = []
     for i in FRAMES:
         left, right = renderer.render_pair(i)
-        exact = quantized_inverse_depth(renderer.inverse_depth(i, "right"))
+        exact = quantize_inverse_depth(renderer.inverse_depth(i, "right"))
         sgbm = estimate_inverse_depth(left, right, stored_depth_model(calib))
         frames.append((i, left, right, {"exact": exact, "sgbm": sgbm}))
     rows = []

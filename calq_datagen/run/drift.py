@@ -28,7 +28,6 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -47,6 +46,11 @@ from calq_datagen.geometry.maps import rectification_maps
 from calq_datagen.geometry.rectify import RectificationSpec, RectifyPlan, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
 from calq_datagen.run.plan import disturbance_for
+from calq_datagen.synthetic.depthmap import (
+    depth_path_for,
+    quantize_inverse_depth,
+    read_inverse_depth,
+)
 
 if TYPE_CHECKING:
     from calq_datagen.run.worker import RunSpec
@@ -55,8 +59,6 @@ if TYPE_CHECKING:
 F32 = NDArray[np.float32]
 
 DEPTH_SOURCES = ("exact", "sgbm", "folder")
-DEPTH_SCALE = 16384.0
-"""Inverse-depth PNG encoding: value = round(DEPTH_SCALE / Z[m])."""
 
 
 @dataclass(frozen=True)
@@ -121,31 +123,20 @@ def _renderer(calib: StereoCalibration, seed: int) -> StereoRenderer:
     return StereoRenderer(calib, seed)
 
 
-def read_inverse_depth(path: Path, image_size: tuple[int, int]) -> F32:
-    """(H, W) float32 ``1 / Z`` from an inverse-depth PNG (module docstring), 1/metres."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+def _depth_png(path: Path, image_size: tuple[int, int]) -> F32:
+    """A depth PNG (:mod:`calq_datagen.synthetic.depthmap`) that must match the raw images."""
+    inv = read_inverse_depth(path)
     W, H = image_size
-    if raw is None or raw.dtype != np.uint16 or raw.shape != (H, W):
-        got = "unreadable" if raw is None else f"{raw.dtype} {raw.shape[::-1]}"
-        raise ImageError(f"{path}: expected a {W}x{H} 16-bit inverse-depth PNG, got {got}")
-    return np.asarray(raw, dtype=np.float32) / np.float32(DEPTH_SCALE)
-
-
-def quantized_inverse_depth(inv_depth: F32) -> F32:
-    """``inv_depth`` through the PNG encoding, so rendered and stored depths agree exactly."""
-    q = np.clip(np.rint(inv_depth * DEPTH_SCALE), 0, 65535)
-    return np.asarray(q / DEPTH_SCALE, dtype=np.float32)
+    if inv.shape != (H, W):
+        raise ImageError(
+            f"{path}: expected a {W}x{H} depth image, got {inv.shape[1]}x{inv.shape[0]}"
+        )
+    return inv
 
 
 def synthetic_index(frame: Any) -> int:
     """The rendered frame index of a synthetic frame (its image stem)."""
     return int(Path(frame.right_path).stem)
-
-
-def exact_depth_path(frame: Any) -> Path:
-    """``depth_03/data/<stem>.png`` beside the right image's ``image_03/data``."""
-    right = Path(frame.right_path)
-    return right.parent.parent.parent / "depth_03" / "data" / f"{right.stem}.png"
 
 
 def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettings) -> F32:
@@ -155,14 +146,17 @@ def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettin
         return estimate_inverse_depth(left, right, stored_depth_model(calib))
     if settings.depth == "folder":
         folder = Path(str(settings.depth_folder))
-        return read_inverse_depth(folder / f"{Path(frame.right_path).stem}.png", calib.image_size)
-    path = exact_depth_path(frame)
+        return _depth_png(folder / f"{Path(frame.right_path).stem}.png", calib.image_size)
+    try:
+        path = depth_path_for(frame.right_path)  # depth_03/data/<stem>.png beside image_03
+    except ImageError as exc:
+        raise ConfigError(f"depth: exact depth needs a depth PNG ({exc})") from None
     if path.is_file():
-        return read_inverse_depth(path, calib.image_size)
+        return _depth_png(path, calib.image_size)
     if settings.source_kind != "synthetic":
         raise ConfigError(f"depth: exact depth needs {path} (or depth: sgbm | folder)")
     inv = _renderer(calib, settings.source_seed).inverse_depth(synthetic_index(frame), "right")
-    return quantized_inverse_depth(inv)
+    return quantize_inverse_depth(inv)
 
 
 def _drifted_right(frame: Any, d: np.ndarray, settings: DriftSettings) -> Any:

@@ -35,6 +35,12 @@ def decode_inverse_depth(values: NDArray[np.generic]) -> NDArray[np.float32]:
     return (np.asarray(values, dtype=np.float32) / np.float32(DEPTH_SCALE)).astype(np.float32)
 
 
+def quantize_inverse_depth(inv_depth: NDArray[np.floating]) -> NDArray[np.float32]:
+    """``inv_depth`` through the PNG encoding, so that a depth computed on the fly and one read
+    back from its PNG agree exactly."""
+    return decode_inverse_depth(encode_inverse_depth(inv_depth))
+
+
 def write_inverse_depth(path: str | Path, inv_depth: NDArray[np.floating]) -> None:
     """Write (H, W) ``1 / Z`` as a 16-bit PNG (parent folders must exist)."""
     p = Path(path)

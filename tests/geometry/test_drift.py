@@ -13,7 +13,8 @@ from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.maps import rectification_maps
 from calq_datagen.geometry.rectify import RectificationSpec, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
-from calq_datagen.run.drift import quantized_inverse_depth, stored_depth_model
+from calq_datagen.run.drift import stored_depth_model
+from calq_datagen.synthetic.depthmap import quantize_inverse_depth
 from calq_datagen.synthetic.render import StereoRenderer, default_calibration, scale_calibration
 
 SIZE = (348, 128)
@@ -27,7 +28,7 @@ def scene():
     calib = scale_calibration(default_calibration(), SIZE)
     renderer = StereoRenderer(calib, 0)
     left, right = renderer.render_pair(FRAME)
-    inv = quantized_inverse_depth(renderer.inverse_depth(FRAME, "right"))
+    inv = quantize_inverse_depth(renderer.inverse_depth(FRAME, "right"))
     dplan = plan_drift(calib, RectificationSpec(SIZE, 0.0, "fast"), 0.05, 1.5)
     return calib, renderer, left, right, inv, dplan
 
