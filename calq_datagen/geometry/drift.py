@@ -132,7 +132,7 @@ def rectified_rays(R_rect: F64, P_rect: F64, xy: F64) -> F64:
     return v / v[:, 2:3]
 
 
-def _sample_inverse_depth(inv_depth: F32, uv: F64) -> F64:
+def nearest_inverse_depth(inv_depth: F32, uv: F64) -> F64:
     """Nearest-pixel lookup of an (H, W) inverse-depth image at raw coordinates (N, 2).
 
     Outside the image (or NaN) gives NaN.
@@ -179,7 +179,7 @@ def drift_sources(
         if isinstance(inv_depth, float | int):
             w: F64 = np.full(len(vx), float(inv_depth))
         else:
-            w = _sample_inverse_depth(inv_depth, project_right(calib, u))
+            w = nearest_inverse_depth(inv_depth, project_right(calib, u))
         rho = u[:, 2] * w  # NaN where the lookup left the image
         for c in range(3):
             u[:, c] = base[c] - rho * shift[c]

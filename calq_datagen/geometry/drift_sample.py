@@ -196,15 +196,7 @@ def label_drift(
 def drift_rig(calib: StereoCalibration, rect: Rectification, d: F64) -> RectifiedRig:
     """Drift geometry's rig (method section 10): ``rect`` (the stored ``C``'s), formed with the
     extrinsics of ``C + d``."""
-    true = apply_disturbance(calib, d)
-    return RectifiedRig(
-        R1=rect.R1,
-        R2=rect.R2,
-        P1=rect.P1,
-        P2=rect.P2,
-        R_true=np.asarray(true.R_right_left, dtype=np.float64),
-        T_true=np.asarray(true.T_right_left, dtype=np.float64),
-    )
+    return RectifiedRig.of(rect, apply_disturbance(calib, d))
 
 
 def _left(plan: RectifyPlan, left: Image, cache: PrefilterCache | None) -> Image:

@@ -23,7 +23,9 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.crop import Crop
+from calq_datagen.geometry.transforms import Rectification
 
 F64 = NDArray[np.float64]
 
@@ -61,6 +63,19 @@ class RectifiedRig:
     P2: F64
     R_true: F64
     T_true: F64
+
+    @classmethod
+    def of(cls, rect: Rectification, formed_by: StereoCalibration) -> RectifiedRig:
+        """The rig of images rectified with ``rect`` and formed by ``formed_by``'s extrinsics
+        (paper geometry: ``rect`` of ``C + d``, formed by ``C``; drift: the reverse)."""
+        return cls(
+            R1=rect.R1,
+            R2=rect.R2,
+            P1=rect.P1,
+            P2=rect.P2,
+            R_true=np.asarray(formed_by.R_right_left, dtype=np.float64),
+            T_true=np.asarray(formed_by.T_right_left, dtype=np.float64).reshape(3),
+        )
 
 
 @lru_cache(maxsize=64)

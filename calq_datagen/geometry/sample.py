@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.crop import Crop
 from calq_datagen.geometry.disturbance import apply_disturbance, as_disturbance
-from calq_datagen.geometry.drift import project_camera
+from calq_datagen.geometry.drift import nearest_inverse_depth, project_camera
 from calq_datagen.geometry.harm import (
     DEFAULT_DISPARITIES_PX,
     HARM_LABELS,
@@ -90,25 +90,7 @@ class Sample:
 
 def paper_rig(calib_true: StereoCalibration, rect: Rectification) -> RectifiedRig:
     """Paper geometry's rig: ``rect`` (of ``C + d``) with the true extrinsics of ``C``."""
-    return RectifiedRig(
-        R1=rect.R1,
-        R2=rect.R2,
-        P1=rect.P1,
-        P2=rect.P2,
-        R_true=np.asarray(calib_true.R_right_left, dtype=np.float64),
-        T_true=np.asarray(calib_true.T_right_left, dtype=np.float64).reshape(3),
-    )
-
-
-def _nearest(inv_depth: NDArray[np.float32], uv: F64) -> F64:
-    """Nearest-pixel lookup of ``inv_depth`` at raw pixels ``uv`` (n, 2); NaN outside."""
-    H, W = inv_depth.shape
-    with np.errstate(invalid="ignore"):
-        u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    out = np.full(len(uv), np.nan)
-    out[inside] = inv_depth[v[inside].astype(np.intp), u[inside].astype(np.intp)]
-    return out
+    return RectifiedRig.of(rect, calib_true)
 
 
 def grid_depths(
@@ -135,7 +117,7 @@ def grid_depths(
     rays = np.linalg.solve(rect.P1[:, :3], np.column_stack([xy, np.ones(len(xy))]).T)
     dirs = (rect.R1.T @ rays).T
     uv = project_camera(calib.K_left, calib.D_left, calib.distortion_model, dirs)
-    inv = _nearest(inv_depth_left, uv)
+    inv = nearest_inverse_depth(inv_depth_left, uv)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(inv > 0, 1.0 / (inv * dirs[:, 2]), np.nan)
 

@@ -76,9 +76,7 @@ def _rectified(
         (disturbed, calib) if check_geometry(geometry) == "paper" else (calib, disturbed)
     )
     rect = stereo_rectify(rectify_with, alpha)
-    rig = RectifiedRig(
-        rect.R1, rect.R2, rect.P1, rect.P2, formed_by.R_right_left, formed_by.T_right_left
-    )
+    rig = RectifiedRig.of(rect, formed_by)
     return rectify_with, rect, rig
 
 
