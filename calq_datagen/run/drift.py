@@ -41,7 +41,6 @@ from calq_datagen.geometry.drift_sample import (
     make_drifted_render_sample,
     plan_drift,
 )
-from calq_datagen.geometry.harm import DEFAULT_DISPARITIES_PX
 from calq_datagen.geometry.maps import rectification_maps
 from calq_datagen.geometry.rectify import RectificationSpec, RectifyPlan, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
@@ -63,28 +62,25 @@ DEPTH_SOURCES = ("exact", "sgbm", "folder")
 
 @dataclass(frozen=True)
 class DriftSettings:
-    """What drift samples need beyond the paper recipe.
+    """What drift samples need beyond the paper recipe (the geometry and the harm labels'
+    disparities are the run's :class:`~calq_datagen.run.worker.LabelSpec`).
 
     Attributes:
-        geometry: ``"paper"`` or ``"drift"``.
         depth: ``"exact"`` | ``"sgbm"`` | ``"folder"`` (drift geometry).
         depth_folder: the folder of a ``"folder"`` depth.
-        disparities_px: the harm labels' disparity set, full-size rectified pixels.
         source_kind: the pipeline's source kind (the drift split needs ``"synthetic"``).
         source_seed: the synthetic street's seed.
     """
 
-    geometry: str = "paper"
     depth: str = "exact"
     depth_folder: str | None = None
-    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
     source_kind: str = "synthetic"
     source_seed: int = 0
 
 
-def uses_drift(settings: DriftSettings, split: str) -> bool:
+def uses_drift(geometry: str, split: str) -> bool:
     """Whether the samples of ``split`` are made here rather than by ``make_sample``."""
-    return settings.geometry == "drift" or split == "drift"
+    return geometry == "drift" or split == "drift"
 
 
 def _spec(spec: RunSpec) -> RectificationSpec:
@@ -193,19 +189,20 @@ def make_drift_samples(
     cache: dict = {}
     if split == "drift" and settings.source_kind != "synthetic":
         raise ConfigError(f"drift_split: expected a synthetic source, got {settings.source_kind}")
-    if split != "drift" or settings.geometry == "drift":
+    labels = spec.labels
+    if split != "drift" or labels.geometry == "drift":
         dplan = cached_drift_plan(
-            calib, rspec, spec.d_thr, spec.range_factor, settings.disparities_px
+            calib, rspec, spec.d_thr, spec.range_factor, labels.disparities_px
         )
         plan = dplan.plan
     else:
         plan = _paper_plan(calib, rspec)
     inv = None if split == "drift" else frame_inverse_depth(frame, left, right, settings)
-    disparities = settings.disparities_px if spec.labels.harm else None  # harm labels asked?
+    disparities = labels.disparities_px if labels.harm else None  # harm labels asked?
     for k in sample_indices:
         d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
         if inv is None:
             right_d = _drifted_right(frame, d, settings)
             yield make_drifted_render_sample(plan, left, right_d, d, d_thr, disparities, cache)
         else:
-            yield make_drift_sample(dplan, left, right, d, inv, cache, harm=bool(spec.labels.harm))
+            yield make_drift_sample(dplan, left, right, d, inv, cache, harm=bool(labels.harm))

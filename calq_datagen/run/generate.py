@@ -220,12 +220,10 @@ def _run_spec(
         attrs=attrs,
         skip_bad=skip_bad,
         drift=DriftSettings(
-            geometry=config.geometry,
             depth=config.depth_mode,
             source_kind=config.source.kind,
             source_seed=config.source.seed or 0,
             depth_folder=config.depth_folder,
-            disparities_px=config.disparities_px,
         ),
         labels=label_spec(config),
     )

@@ -271,7 +271,7 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
         (*spec.labels.extra_labels, *(("e_epi", "matches") if spec.with_e_epi else ())),
         rectification=True,
     )
-    drift = uses_drift(spec.drift, job.split)
+    drift = uses_drift(spec.labels.geometry, job.split)
     writer = ShardWriter(
         out / job.path,
         layout,
