@@ -1,0 +1,324 @@
+"""Issue 16's comparison (not CI): networks, label sampling and many-frame decisions.
+
+Decided before any of it ran (this docstring was committed before the first fit):
+
+- **Data.** The synthetic default's frames (``pipelines/synthetic.yaml``: 80 frames, seed 0,
+  696x256 shards) in the drift geometry, labels ``[wode, misalignment_px, depth_error]``, 8
+  samples per frame for ``train`` / ``test``, a ``drift`` split of 16 truly drifted renders per
+  test frame. Two scales: the paper's ``d_thr`` 0.05 and the tolerance-derived per-DoF
+  ``d_thr`` (``TOLERANCE_D_THR``: 1 px vertical misalignment, 2 % depth error). Two samplings:
+  ``uniform`` (the paper's) and ``balanced`` (``sampling: balanced``, which draws the
+  ``train`` / ``seen`` disturbances only, so that ``test``, ``drift`` and ``sequence`` are the
+  same samples in both datasets of a scale).
+- **Budget.** ``pipelines/train_small.yaml`` for every row: 8 epochs, 348x128 input, batch 16,
+  lr 3e-4, seed 0, the label ``wode`` alone, loader workers 0 (no process competes with the
+  two cores). ``best.pt`` (lowest test loss) is evaluated.
+- **Rows.** calqnet, correlation and early-fusion on ``uniform`` at both scales; then, at each
+  scale, the architecture with the lowest WODE sigma on the ``drift`` split trained on
+  ``balanced``.
+- **What decides.**
+  (a) The correlation network meets the goal at a scale when its ``drift`` sigma is at most
+  0.75 times CalQNet's there, and the absolute goal when it is at most 0.10.
+  (b) Balanced sampling helps when the ``drift`` split's high-bin RMSE (true wode >= 1, the
+  "recalibrate" side) is lower than uniform's, and its low-bin RMSE (wode < 1) is not larger
+  than uniform's by more than two bootstrap standard errors of that difference (1000
+  resamples of the drift samples, seed 0). If it helps at the paper scale it becomes the
+  recommended sampling in the README; ``uniform`` stays the pipelines' default (the paper's).
+  (c) The k-frame table: the best paper-scale uniform model on a ``sequence`` split of the
+  same frames (groups of 10 consecutive unseen frames, one drift each), ``eval --frames``
+  for k = 1, 3, 5, 10.
+  (d) Input size, at the tolerance scale: the correlation network trained again at the shards'
+  696x256 (same epochs); a size "detects" the small regime when its ``drift`` Spearman is at
+  least 0.5.
+
+``python -m bench.exp_archs fit`` trains what is missing (resumable), ``... eval`` evaluates
+every trained row with the current ``calq-train eval`` and stores the table in
+``bench/long_results.json`` (``make bench`` copies it into BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from bench.experiments import LABELS, TOLERANCE_D_THR, _f, _write_yaml
+from bench.long import REPO, _commands, _load, _now, _run, _store, _tool
+
+EXP = "runs/exp_archs"
+STATE = REPO / EXP / "state.json"
+SCALES = {"paper": 0.05, "tolerance": TOLERANCE_D_THR}
+ARCHS = ("calqnet", "correlation", "early-fusion")
+SAMPLINGS = ("uniform", "balanced")
+HIGH = 1.0  # wode at and above: the high bins
+SEQUENCE = {"groups": 12, "frames": 10}
+FRAMES = (1, 3, 5, 10)
+
+
+def _pipeline(scale: str, sampling: str, sequence: bool = False) -> str:
+    data = yaml.safe_load((REPO / "pipelines" / "synthetic.yaml").read_text())
+    name = f"a16_{scale}_{sampling}" + ("_seq" if sequence else "")
+    data.update(name=name, geometry="drift", d_thr=SCALES[scale], labels=list(LABELS))
+    data["samples_per_frame"] = 8
+    data["drift_split"] = {"samples_per_frame": 16}
+    if sampling != "uniform":
+        data["sampling"] = sampling
+    if sequence:
+        data["sequence_split"] = dict(SEQUENCE)
+    return _write_yaml(REPO / EXP / f"pipeline_{name}.yaml", data)
+
+
+def _config(input_size: tuple[int, int] | None = None) -> str:
+    data = yaml.safe_load((REPO / "pipelines" / "train_small.yaml").read_text())
+    data.update(labels=["wode"], workers=0)
+    name = "train"
+    if input_size is not None:
+        data["input_size"] = list(input_size)
+        name += "_" + "x".join(map(str, input_size))
+    return _write_yaml(REPO / EXP / f"{name}.yaml", data)
+
+
+def _shards(scale: str, sampling: str, log: list[dict[str, Any]], sequence: bool = False) -> str:
+    pipeline = _pipeline(scale, sampling, sequence)
+    out = f"data/shards/{Path(pipeline).stem.removeprefix('pipeline_')}"
+    if not (REPO / out / "manifest.json").is_file():
+        argv = [_tool("calq-datagen"), "generate", pipeline, "--out", out, "--no-progress"]
+        _run([*argv, "--workers", "2"], log)
+    return out
+
+
+def _load_state() -> dict[str, Any]:
+    return json.loads(STATE.read_text()) if STATE.is_file() else {"rows": {}, "commands": []}
+
+
+def _save_state(state: dict[str, Any]) -> None:
+    STATE.parent.mkdir(parents=True, exist_ok=True)
+    STATE.write_text(json.dumps(state, indent=1))
+
+
+def _epochs_done(run_dir: str) -> int:
+    path = REPO / run_dir / "metrics.csv"
+    return len(path.read_text().splitlines()) - 1 if path.is_file() else 0
+
+
+def _fit(state: dict[str, Any], key: str, shards: str, arch: str, config: str) -> None:
+    run_dir = f"{EXP}/{key}"
+    epochs = int(yaml.safe_load((REPO / config).read_text())["epochs"])
+    if _epochs_done(run_dir) < epochs:
+        argv = [_tool("calq-train"), "fit", "--shards", shards, "--config", config]
+        argv += ["--arch", arch, "--out", run_dir, "--no-progress"]
+        if (REPO / run_dir / "last.pt").is_file():
+            argv.append("--resume")
+        _run(argv, state["commands"])
+    state["rows"][key] = {"shards": shards, "arch": arch, "config": config, "run": run_dir}
+    _save_state(state)
+
+
+def _best_arch(state: dict[str, Any], scale: str) -> str | None:
+    """The uniform arch with the lowest drift-split sigma at ``scale`` (None before eval)."""
+    sigmas = {}
+    for arch in ARCHS:
+        row = state["rows"].get(f"{scale}-uniform-{arch}", {})
+        sigma = (row.get("eval", {}).get("drift") or {}).get("sigma")
+        if sigma is not None:
+            sigmas[arch] = sigma
+    return min(sigmas, key=sigmas.__getitem__) if len(sigmas) == len(ARCHS) else None
+
+
+def run_fit(args: argparse.Namespace) -> None:
+    state = _load_state()
+    config = _config()
+    for scale in SCALES:
+        if "uniform" in args.stages:
+            shards = _shards(scale, "uniform", state["commands"])
+            for arch in ARCHS:
+                _fit(state, f"{scale}-uniform-{arch}", shards, arch, config)
+        if "balanced" in args.stages:
+            arch = _best_arch(state, scale)
+            if arch is None:
+                raise SystemExit(f"{scale}: evaluate the uniform rows first (... eval)")
+            shards = _shards(scale, "balanced", state["commands"])
+            _fit(state, f"{scale}-balanced-{arch}", shards, arch, config)
+    if "size" in args.stages:
+        shards = _shards("tolerance", "uniform", state["commands"])
+        big = _config((696, 256))
+        _fit(state, "tolerance-uniform-correlation-696x256", shards, "correlation", big)
+
+
+def _predictions(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(true, predicted) wode of an eval's ``predictions.csv``."""
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    return (
+        np.array([float(r["true_wode"]) for r in rows]),
+        np.array([float(r["pred_wode"]) for r in rows]),
+    )
+
+
+def _rmse(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((pred[mask] - true[mask]) ** 2))) if mask.any() else math.nan
+
+
+def bin_errors(true: np.ndarray, pred: np.ndarray) -> dict[str, float]:
+    """High-bin (wode >= 1) and low-bin RMSE of one evaluation."""
+    return {
+        "high_rmse": _rmse(true, pred, true >= HIGH),
+        "low_rmse": _rmse(true, pred, true < HIGH),
+        "n_high": int(np.sum(true >= HIGH)),
+    }
+
+
+def low_bin_se(true: np.ndarray, a: np.ndarray, b: np.ndarray, n: int = 1000) -> float:
+    """Bootstrap standard error of ``low_rmse(b) - low_rmse(a)`` over the same samples."""
+    rng = np.random.default_rng(0)
+    diffs = []
+    for _ in range(n):
+        i = rng.integers(0, true.size, true.size)
+        low = true[i] < HIGH
+        diffs.append(_rmse(true[i], b[i], low) - _rmse(true[i], a[i], low))
+    return float(np.nanstd(diffs))
+
+
+def _eval(state: dict[str, Any], key: str, split: str, extra: list[str] | None = None) -> None:
+    row = state["rows"][key]
+    out = f"{row['run']}/eval_{split}"
+    argv = [_tool("calq-train"), "eval", "--checkpoint", f"{row['run']}/best.pt"]
+    argv += ["--shards", row["shards"], "--split", split, "--out", out, *(extra or [])]
+    _run(argv, state["commands"])
+    metrics = json.loads((REPO / out / "metrics.json").read_text())
+    true, pred = _predictions(REPO / out / "predictions.csv")
+    row.setdefault("eval", {})[split] = {**_summary(metrics), **bin_errors(true, pred)}
+    _save_state(state)
+
+
+def _summary(m: dict[str, Any]) -> dict[str, Any]:
+    wode = m.get("labels", {}).get("wode", m)
+    return {"n": m["n"], "sigma": wode.get("sigma"), "spearman": wode.get("spearman")}
+
+
+def _throughput(row: dict[str, Any]) -> float:
+    with (REPO / row["run"] / "metrics.csv").open() as fh:
+        rates = [float(r["train_samples_per_s"]) for r in csv.DictReader(fh)]
+    return float(np.median(rates))
+
+
+def run_eval(args: argparse.Namespace) -> None:
+    from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
+    from calq_train.model import parameter_count
+
+    state = _load_state()
+    for key, row in state["rows"].items():
+        if not (REPO / row["run"] / "best.pt").is_file():
+            continue
+        for split in ("test", "drift"):
+            _eval(state, key, split)
+        ckpt = load_checkpoint(REPO / row["run"] / "best.pt")
+        row["params"] = parameter_count(model_from_checkpoint(ckpt))
+        row["train_samples_per_s"] = _throughput(row)
+        _save_state(state)
+    _decide_balanced(state)
+    if "frames" in args.stages:
+        _frames(state)
+    _save_state(state)
+    record = {"date": _now(), **state}
+    record["table_markdown"] = markdown(record)
+    _store("experiment_archs", record)
+
+
+def _decide_balanced(state: dict[str, Any]) -> None:
+    for scale in SCALES:
+        arch = _best_arch(state, scale)
+        uni = state["rows"].get(f"{scale}-uniform-{arch}")
+        bal = state["rows"].get(f"{scale}-balanced-{arch}")
+        if not uni or not bal or "eval" not in bal:
+            continue
+        true, a = _predictions(REPO / uni["run"] / "eval_drift" / "predictions.csv")
+        true_b, b = _predictions(REPO / bal["run"] / "eval_drift" / "predictions.csv")
+        if not np.array_equal(true, true_b):
+            raise SystemExit(f"{scale}: the balanced drift split is not the uniform one")
+        se = low_bin_se(true, a, b)
+        ue, be = uni["eval"]["drift"], bal["eval"]["drift"]
+        helps = be["high_rmse"] < ue["high_rmse"] and be["low_rmse"] - ue["low_rmse"] <= 2 * se
+        state.setdefault("balanced", {})[scale] = {"arch": arch, "low_se": se, "helps": helps}
+
+
+def _frames(state: dict[str, Any]) -> None:
+    arch = _best_arch(state, "paper")
+    key = f"paper-uniform-{arch}"
+    shards = _shards("paper", "uniform", state["commands"], sequence=True)
+    row = dict(state["rows"][key])
+    state["rows"][f"{key}-sequence"] = {**row, "shards": shards}
+    frames = [a for k in FRAMES for a in ("--frames", str(k))]
+    _eval_frames(state, f"{key}-sequence", frames)
+
+
+def _eval_frames(state: dict[str, Any], key: str, frames: list[str]) -> None:
+    row = state["rows"][key]
+    out = f"{row['run']}/eval_sequence"
+    argv = [_tool("calq-train"), "eval", "--checkpoint", f"{row['run']}/best.pt"]
+    argv += ["--shards", row["shards"], "--split", "sequence", "--out", out, *frames]
+    _run(argv, state["commands"])
+    metrics = json.loads((REPO / out / "metrics.json").read_text())
+    state["frames"] = {"row": key, "table": metrics["frames"]}
+
+
+def _row_line(key: str, row: dict[str, Any]) -> str:
+    t, d = row["eval"]["test"], row["eval"]["drift"]
+    scale, sampling = key.split("-")[:2]
+    size = "696x256" if key.endswith("696x256") else "348x128"
+    return (
+        f"| {scale} | {row['arch']} | {sampling} | {size} | {row['params']:,} | "
+        f"{row['train_samples_per_s']:.1f} | {_f(t['sigma'])} | {_f(d['sigma'])} | "
+        f"{_f(d['spearman'])} | {_f(d['high_rmse'])} ({d['n_high']}) | {_f(d['low_rmse'])} |"
+    )
+
+
+def markdown(r: dict[str, Any]) -> list[str]:
+    lines = [f"### Networks, label sampling, many frames (`exp_archs`, {r['date']})", ""]
+    lines += [__doc__.split("\n\n", 1)[1].split("``python -m")[0].strip(), ""]
+    lines += _commands(r)
+    lines += [
+        "| d_thr | arch | sampling | input | params | samples/s (CPU fit) | sigma test | "
+        "sigma drift | Spearman drift | high-bin RMSE (n) | low-bin RMSE |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    lines += [_row_line(k, v) for k, v in r["rows"].items() if "eval" in v and "drift" in v["eval"]]
+    lines.append("")
+    for scale, b in r.get("balanced", {}).items():
+        verdict = "helps" if b["helps"] else "does not help"
+        lines.append(
+            f"- {scale} scale, {b['arch']}: balanced sampling {verdict} by rule (b) "
+            f"(bootstrap SE of the low-bin difference {b['low_se']:.3f})."
+        )
+    if "frames" in r:
+        lines += ["", f"k-frame decisions ({r['frames']['row']}, `sequence` split):", ""]
+        lines += ["| k | windows | sigma of the median | decided share | accuracy of decided |"]
+        lines += ["|---:|---:|---:|---:|---:|"]
+        for k in r["frames"]["table"]:
+            lines.append(
+                f"| {k['k']} | {k['n']} | {_f(k['sigma'])} | {_f(k['decided_share'], '.2f')} | "
+                f"{_f(k['accuracy'])} |"
+            )
+    return [*lines, ""]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.exp_archs", description=__doc__)
+    ap.add_argument("what", choices=("fit", "eval"))
+    stages = ("uniform", "balanced", "size", "frames")
+    ap.add_argument("--stages", nargs="+", default=["uniform"], choices=stages)
+    args = ap.parse_args(argv)
+    {"fit": run_fit, "eval": run_eval}[args.what](args)
+    if args.what == "eval":
+        print("\n".join(_load()["markdown"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
