@@ -30,6 +30,15 @@ Decided before any of it ran (this docstring was committed before the first fit)
   (d) Input size, at the tolerance scale: the correlation network trained again at the shards'
   696x256 (same epochs); a size "detects" the small regime when its ``drift`` Spearman is at
   least 0.5.
+  (e) Added after the first two uniform rows (paper scale, calqnet and correlation) had shown
+  no learning of ``wode`` and before any other result: a probe of those shards
+  (phase correlation of the drift split's pairs) shows large vertical offsets (tens of pixels
+  at 696x256, following the rotations), while ``wode`` is dominated by the translations across
+  the baseline, which in the drift geometry move the right image only by parallax (about a
+  pixel at 348x128 for 5 cm at 10 m). So, at the paper scale only, the three networks are
+  also trained on ``misalignment_px`` alone (same budget), to tell whether they learn the
+  signal the images do show; the number read is its ``drift`` sigma against its spread. The
+  k-frame table (c) is also made for the best of these.
 
 ``python -m bench.exp_archs fit`` trains what is missing (resumable), ``... eval`` evaluates
 every trained row with the current ``calq-train eval`` and stores the table in
@@ -59,6 +68,7 @@ SAMPLINGS = ("uniform", "balanced")
 HIGH = 1.0  # wode at and above: the high bins
 SEQUENCE = {"groups": 12, "frames": 10}
 FRAMES = (1, 3, 5, 10)
+VISIBLE = "misalignment_px"  # rule (e)
 
 
 def _pipeline(scale: str, sampling: str, sequence: bool = False) -> str:
@@ -74,10 +84,10 @@ def _pipeline(scale: str, sampling: str, sequence: bool = False) -> str:
     return _write_yaml(REPO / EXP / f"pipeline_{name}.yaml", data)
 
 
-def _config(input_size: tuple[int, int] | None = None) -> str:
+def _config(input_size: tuple[int, int] | None = None, label: str = "wode") -> str:
     data = yaml.safe_load((REPO / "pipelines" / "train_small.yaml").read_text())
-    data.update(labels=["wode"], workers=0)
-    name = "train"
+    data.update(labels=[label], workers=0)
+    name = "train" if label == "wode" else f"train_{label}"
     if input_size is not None:
         data["input_size"] = list(input_size)
         name += "_" + "x".join(map(str, input_size))
@@ -145,6 +155,11 @@ def run_fit(args: argparse.Namespace) -> None:
                 raise SystemExit(f"{scale}: evaluate the uniform rows first (... eval)")
             shards = _shards(scale, "balanced", state["commands"])
             _fit(state, f"{scale}-balanced-{arch}", shards, arch, config)
+    if "visible" in args.stages:
+        shards = _shards("paper", "uniform", state["commands"])
+        config_mis = _config(label=VISIBLE)
+        for arch in ARCHS:
+            _fit(state, f"paper-uniform-{arch}-{VISIBLE}", shards, arch, config_mis)
     if "size" in args.stages:
         shards = _shards("tolerance", "uniform", state["commands"])
         big = _config((696, 256))
@@ -311,7 +326,7 @@ def markdown(r: dict[str, Any]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.exp_archs", description=__doc__)
     ap.add_argument("what", choices=("fit", "eval"))
-    stages = ("uniform", "balanced", "size", "frames")
+    stages = ("uniform", "balanced", "visible", "size", "frames")
     ap.add_argument("--stages", nargs="+", default=["uniform"], choices=stages)
     args = ap.parse_args(argv)
     {"fit": run_fit, "eval": run_eval}[args.what](args)
