@@ -126,7 +126,9 @@ def _fit(state: dict[str, Any], key: str, shards: str, arch: str, config: str) -
         if (REPO / run_dir / "last.pt").is_file():
             argv.append("--resume")
         _run(argv, state["commands"])
-    state["rows"][key] = {"shards": shards, "arch": arch, "config": config, "run": run_dir}
+    label = yaml.safe_load((REPO / config).read_text())["labels"][0]
+    row = {"shards": shards, "arch": arch, "config": config, "run": run_dir, "label": label}
+    state["rows"][key] = row
     _save_state(state)
 
 
@@ -166,13 +168,13 @@ def run_fit(args: argparse.Namespace) -> None:
         _fit(state, "tolerance-uniform-correlation-696x256", shards, "correlation", big)
 
 
-def _predictions(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(true, predicted) wode of an eval's ``predictions.csv``."""
+def _predictions(path: Path, label: str = "wode") -> tuple[np.ndarray, np.ndarray]:
+    """(true, predicted) ``label`` of an eval's ``predictions.csv``."""
     with path.open() as fh:
         rows = list(csv.DictReader(fh))
     return (
-        np.array([float(r["true_wode"]) for r in rows]),
-        np.array([float(r["pred_wode"]) for r in rows]),
+        np.array([float(r[f"true_{label}"]) for r in rows]),
+        np.array([float(r[f"pred_{label}"]) for r in rows]),
     )
 
 
@@ -207,14 +209,16 @@ def _eval(state: dict[str, Any], key: str, split: str, extra: list[str] | None =
     argv += ["--shards", row["shards"], "--split", split, "--out", out, *(extra or [])]
     _run(argv, state["commands"])
     metrics = json.loads((REPO / out / "metrics.json").read_text())
-    true, pred = _predictions(REPO / out / "predictions.csv")
-    row.setdefault("eval", {})[split] = {**_summary(metrics), **bin_errors(true, pred)}
+    label = row.get("label", "wode")
+    true, pred = _predictions(REPO / out / "predictions.csv", label)
+    errors = bin_errors(true, pred) if label == "wode" else {"spread": float(np.std(true))}
+    row.setdefault("eval", {})[split] = {**_summary(metrics, label), **errors}
     _save_state(state)
 
 
-def _summary(m: dict[str, Any]) -> dict[str, Any]:
-    wode = m.get("labels", {}).get("wode", m)
-    return {"n": m["n"], "sigma": wode.get("sigma"), "spearman": wode.get("spearman")}
+def _summary(m: dict[str, Any], label: str) -> dict[str, Any]:
+    per = m.get("labels", {}).get(label, m)
+    return {"n": m["n"], "sigma": per.get("sigma"), "spearman": per.get("spearman")}
 
 
 def _throughput(row: dict[str, Any]) -> float:
