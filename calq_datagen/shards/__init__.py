@@ -12,6 +12,7 @@ Layout of a dataset folder::
       test/shard-00000.h5
       seen/shard-00000.h5
       drift/shard-00000.h5        the drifted-rig test split (synthetic source, when configured)
+      sequence/shard-00000.h5     runs of consecutive unseen frames sharing one drift (synthetic)
 
 Datasets of a shard with ``N`` samples of ``(H, W, C)`` images (``C = 1`` for grayscale):
 
@@ -36,6 +37,10 @@ misalignment_px_exact  float64  (N,) v2, synthetic source with the harm labels: 
 depth_error_exact               the rendered depths at the label grid (NaN: no depth)
 e_epi                  float64  (N,) optional: epipolar error, pixels (NaN: too few matches)
 matches                int32    (N,) optional: SIFT matches behind ``e_epi``
+sequence_id            int32    (N,) ``sequence`` split only: the group (one drift), unique in
+                                the split
+sequence_pos           int32    (N,) ``sequence`` split only: the frame's position in its group,
+                                0..K-1 (:meth:`ShardReader.sequence` reads both)
 =====================  =======  ==================================================================
 
 Root attributes: ``schema_version`` (int), ``calibration`` (JSON of the true calibration),
@@ -44,7 +49,10 @@ Root attributes: ``schema_version`` (int), ``calibration`` (JSON of the true cal
 ``geometry`` (``"paper"`` | ``"drift"``), ``labels`` (JSON list of the label datasets, ``wode``
 first), ``label_thresholds`` (JSON ``{label: value at d = +d_thr in every DoF}`` in the dataset's
 geometry; ``wode`` 1.0) and ``disparities_px`` (the harm labels' disparities); drift datasets
-also ``drift_crop`` (``[x, y, w, h]``).
+also ``drift_crop`` (``[x, y, w, h]``). A dataset of ``sampling: balanced`` also has
+``sampling`` (``"balanced"``; the reader gives ``"uniform"`` where it is absent, so that uniform
+datasets stay byte-identical to those made before the key) and ``label_high`` (the top of the
+primary label's flat range, its value at ``d = +range_factor d_thr``).
 
 Version 1 shards (no rectification, no harm labels) still read: :class:`ShardReader` gives them
 ``geometry`` ``"paper"``, ``label_thresholds`` ``{"wode": 1.0}`` and an empty
@@ -77,7 +85,9 @@ from calq_datagen.shards.schema import (
     READABLE_VERSIONS,
     RECTIFICATION_SHAPES,
     REQUIRED_ATTRS,
+    SAMPLINGS,
     SCHEMA_VERSION,
+    SEQUENCE_DATASETS,
     SPLITS,
 )
 from calq_datagen.shards.writer import SampleRecord, ShardLayout, ShardWriter
@@ -93,7 +103,9 @@ __all__ = [
     "READABLE_VERSIONS",
     "RECTIFICATION_SHAPES",
     "REQUIRED_ATTRS",
+    "SAMPLINGS",
     "SCHEMA_VERSION",
+    "SEQUENCE_DATASETS",
     "SPLITS",
     "SampleRecord",
     "ShardLayout",

@@ -26,6 +26,7 @@ from calq_datagen.shards.schema import (
     READABLE_VERSIONS,
     RECTIFICATION_SHAPES,
     REQUIRED_ATTRS,
+    SEQUENCE_DATASETS,
     SPLITS,
 )
 
@@ -150,7 +151,8 @@ class ShardReader:
         ``calibration``) stay ``str``.
 
         Defaults where a shard lacks them (version 1): ``geometry`` ``"paper"``, ``labels`` the
-        label datasets present (``wode`` first), ``label_thresholds`` ``{"wode": 1.0}``.
+        label datasets present (``wode`` first), ``label_thresholds`` ``{"wode": 1.0}``; and
+        ``sampling`` ``"uniform"`` (written only by balanced datasets).
         """
         if self._attrs is None:
             f = self._h5()
@@ -162,6 +164,7 @@ class ShardReader:
             attrs.setdefault("geometry", "paper")
             attrs.setdefault("labels", ["wode", *(k for k in _LABEL_NAMES if k in f)])
             attrs.setdefault("label_thresholds", {"wode": 1.0})
+            attrs.setdefault("sampling", "uniform")
             self._attrs = attrs
         return self._attrs
 
@@ -290,6 +293,16 @@ class ShardReader:
             return {}
         return {k: f[k][()] for k in RECTIFICATION_SHAPES}
 
+    def sequence(self) -> dict[str, np.ndarray]:
+        """The ``sequence`` split's per-sample ``sequence_id`` (the group, unique in the split)
+        and ``sequence_pos`` (the frame's position in its group, 0..K-1), each (N,) int32;
+        empty for shards without them (every other split)."""
+        f = self._h5()
+        if not all(k in f for k in SEQUENCE_DATASETS):
+            return {}
+        with hdf5_errors(self.path):
+            return {k: f[k][()] for k in SEQUENCE_DATASETS}
+
 
 # -- schema check ---------------------------------------------------------------------------
 
@@ -339,6 +352,7 @@ def check_shard(path: str | Path) -> list[str]:
         if ("e_epi" in f) != ("matches" in f):
             problems.append("e_epi and matches must be stored together")
         problems += _rectification_problems(f, n)
+        problems += _sequence_problems(f, n)
         if attrs.get("geometry") not in GEOMETRIES:
             problems.append(f"attribute geometry must be one of {', '.join(GEOMETRIES)}")
         if not problems and n:
@@ -366,6 +380,20 @@ def _rectification_problems(f: h5py.File, n: int) -> list[str]:
         if d.shape != (n, *shape) or d.dtype != np.float64:
             problems.append(f"{key} must be float64 {(n, *shape)}, got {d.dtype} {d.shape}")
     return problems
+
+
+def _sequence_problems(f: h5py.File, n: int) -> list[str]:
+    """Problems of ``sequence_id`` and ``sequence_pos``: both or neither, int32 ``(N,)``."""
+    present = [k for k in SEQUENCE_DATASETS if k in f]
+    if not present:
+        return []
+    if len(present) != len(SEQUENCE_DATASETS):
+        return [f"sequence_id and sequence_pos must be stored together, got {present[0]}"]
+    return [
+        f"{key} must be {dtype} ({n},), got {f[key].dtype} {f[key].shape}"
+        for key, dtype in SEQUENCE_DATASETS.items()
+        if f[key].shape != (n,) or f[key].dtype != dtype
+    ]
 
 
 def _split_of(path: Path) -> str:

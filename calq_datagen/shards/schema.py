@@ -9,7 +9,7 @@ SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 """Schema versions the reader reads (1: no rectification, no harm labels, paper geometry)."""
 MANIFEST_NAME = "manifest.json"
-SPLITS = ("train", "test", "seen", "drift")
+SPLITS = ("train", "test", "seen", "drift", "sequence")
 GEOMETRIES = ("paper", "drift")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LIBVER = ("v110", "v110")
@@ -39,6 +39,14 @@ RECTIFICATION_SHAPES: dict[str, tuple[int, int]] = {
     "P2": (3, 4),
 }
 """Per-sample rectification datasets (float64, ``(N, *shape)``), schema version 2."""
+SEQUENCE_DATASETS: dict[str, np.dtype] = {
+    "sequence_id": np.dtype(np.int32),
+    "sequence_pos": np.dtype(np.int32),
+}
+"""Per-sample datasets ``(N,)`` of the ``sequence`` split: the group and the frame's position
+in it."""
+SAMPLINGS = ("uniform", "balanced")
+"""Values of the ``sampling`` attribute (absent: ``uniform``)."""
 JSON_ATTRS = ("labels", "label_thresholds")
 """Root attributes stored as JSON text that :attr:`ShardReader.attrs` decodes."""
 REQUIRED_ATTRS = (

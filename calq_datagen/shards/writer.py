@@ -29,6 +29,7 @@ from calq_datagen.shards.schema import (
     RECTIFICATION_SHAPES,
     REQUIRED_ATTRS,
     SCHEMA_VERSION,
+    SEQUENCE_DATASETS,
 )
 
 _BLOSC_FILTER_ID = 32001
@@ -48,12 +49,15 @@ class ShardLayout:
             the harm labels ``misalignment_px``, ``depth_error`` and their ``*_exact`` forms).
         rectification: whether every sample carries its rectification ``R1, R2, P1, P2`` (the
             generator's shards always do; a shard without them reads like version 1's).
+        sequence: whether every sample carries ``sequence_id`` and ``sequence_pos`` (the
+            ``sequence`` split's shards).
     """
 
     image_shape: tuple[int, int, int]
     compression: str | None = None
     extra_labels: tuple[str, ...] = ()
     rectification: bool = False
+    sequence: bool = False
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,8 @@ class SampleRecord:
             :attr:`ShardLayout.extra_labels`.
         R1, R2, P1, P2: the rectification the sample was made with, (3, 3), (3, 3), (3, 4),
             (3, 4); required when the layout stores it, else left ``None``.
+        sequence_id, sequence_pos: the sample's group and its frame's position in the group;
+            required when the layout stores them, else left ``None``.
     """
 
     left: np.ndarray
@@ -90,6 +96,8 @@ class SampleRecord:
     R2: np.ndarray | None = None
     P1: np.ndarray | None = None
     P2: np.ndarray | None = None
+    sequence_id: int | None = None
+    sequence_pos: int | None = None
 
     def rectification(self) -> dict[str, np.ndarray | None]:
         """``{"R1": ..., "R2": ..., "P1": ..., "P2": ...}`` as given (``None`` when absent)."""
@@ -195,6 +203,7 @@ class ShardWriter:
         self._filter = _compression_kwargs(compression)
         self.extra_labels = extra_labels
         self.rectification = bool(layout.rectification)
+        self.sequence = bool(layout.sequence)
         self.batch_size = max(1, int(batch_size))
         self.fsync = bool(fsync)
         self.tmp_path = temp_sibling(self.path)
@@ -232,7 +241,8 @@ class ShardWriter:
             if self.compression is not None:
                 self._buffer[name] = np.empty((self.batch_size, H, W, C), dtype=np.uint8)
         rect = RECTIFICATION_SHAPES if self.rectification else {}
-        self._labels = {k: [] for k in (*LABEL_DTYPES, "frame", *self.extra_labels, *rect)}
+        seq = SEQUENCE_DATASETS if self.sequence else {}
+        self._labels = {k: [] for k in (*LABEL_DTYPES, "frame", *self.extra_labels, *rect, *seq)}
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -292,6 +302,7 @@ class ShardWriter:
             "frame": str(sample.frame),
             **extra,
             **self._rectification(sample),
+            **self._sequence(sample),
         }
         for key, width in LABEL_WIDTHS.items():
             shape = np.shape(values[key])
@@ -329,6 +340,19 @@ class ShardWriter:
             out[key] = a
         return out
 
+    def _sequence(self, sample: SampleRecord) -> dict[str, int]:
+        """The sample's ``sequence_id`` and ``sequence_pos``, checked against the layout."""
+        given = {"sequence_id": sample.sequence_id, "sequence_pos": sample.sequence_pos}
+        if not self.sequence:
+            present = [k for k, v in given.items() if v is not None]
+            if present:
+                raise ShardError(f"{self.path}: the layout stores no sequence, got {present}")
+            return {}
+        for key, value in given.items():
+            if value is None or int(value) < 0:
+                raise ShardError(f"{self.path}: {key} must be an integer >= 0, got {value!r}")
+        return {k: int(v) for k, v in given.items() if v is not None}
+
     def _flush(self) -> None:
         """Write the buffered samples ``count - buffered .. count`` (compressed shards)."""
         if self._buffered == 0:
@@ -345,7 +369,7 @@ class ShardWriter:
         if n < self.capacity:
             for dset in self._images.values():
                 dset.resize(n, axis=0)
-        for key, dtype in {**LABEL_DTYPES, **EXTRA_LABEL_DTYPES}.items():
+        for key, dtype in {**LABEL_DTYPES, **EXTRA_LABEL_DTYPES, **SEQUENCE_DATASETS}.items():
             if key not in self._labels:
                 continue
             width = LABEL_WIDTHS.get(key)
