@@ -19,6 +19,7 @@ import numpy as np
 
 from calq_common.atomic import atomic_path
 from calq_common.errors import ShardError
+from calq_datagen.analysis.flatness import Flatness, label_flatness, label_high_of
 from calq_datagen.geometry.disturbance import DOF_NAMES
 from calq_datagen.shards import (
     MANIFEST_NAME,
@@ -117,6 +118,8 @@ class SplitStats:
             ``e_epi`` and ``misalignment_px`` pixels, ``depth_error`` relative; NaN where a
             shard lacks it or the value is undefined.
         thresholds: {label: its value at ``d_thr``} where the shards state it.
+        flatness: the primary label's histogram on ``[0, L_hi]`` (:mod:`.flatness`), where
+            ``L_hi`` is known.
     """
 
     split: str
@@ -126,6 +129,7 @@ class SplitStats:
     disturbance: np.ndarray
     labels: dict[str, np.ndarray] = field(default_factory=dict)
     thresholds: dict[str, float] = field(default_factory=dict)
+    flatness: Flatness | None = None
 
     @property
     def e_epi(self) -> np.ndarray | None:
@@ -151,6 +155,8 @@ class SplitStats:
             if self.e_epi is not None:
                 finite = self.e_epi[np.isfinite(self.e_epi)]
                 d["e_epi"]["median"] = float(np.median(finite)) if finite.size else None
+            if self.flatness is not None:
+                d["flatness"] = self.flatness.to_dict()
         return d
 
 
@@ -162,10 +168,12 @@ class DatasetStats:
     splits: dict[str, SplitStats]
     d_thr: tuple[float, ...] = ()
     range_factor: float = 1.5
+    sampling: str = "uniform"
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "path": str(self.path),
+            "sampling": self.sampling,
             "d_thr": list(self.d_thr),
             "range_factor": self.range_factor,
             "total": sum(s.n for s in self.splits.values()),
@@ -178,9 +186,10 @@ def _split_stats(
     shape: tuple[int, int, int],
     parts: list[dict[str, np.ndarray]],
     thresholds: dict[str, float],
+    primary: tuple[str, float | None],
 ) -> SplitStats:
     """One split's statistics from its shards' label arrays (a label missing from a shard is
-    NaN there)."""
+    NaN there); ``primary`` is the primary label and its ``L_hi`` (None: unknown)."""
     wode = np.concatenate([p["wode"].astype(np.float64) for p in parts])
     dist = np.concatenate([p["disturbance"] for p in parts]).reshape(-1, 6)
     present = {k: np.zeros(1) for p in parts for k in p if k not in ("wode", "disturbance")}
@@ -194,7 +203,10 @@ def _split_stats(
         )
         for k in names
     }
-    return SplitStats(split, int(wode.size), shape, wode, dist, labels, thresholds)
+    name, high = primary
+    values = wode if name == "wode" else labels.get(name)
+    flat = None if high is None or values is None else label_flatness(name, values, high)
+    return SplitStats(split, int(wode.size), shape, wode, dist, labels, thresholds, flat)
 
 
 def dataset_stats(path: str | Path) -> DatasetStats:
@@ -208,8 +220,13 @@ def dataset_stats(path: str | Path) -> DatasetStats:
     thresholds: dict[str, float] = {}
     d_thr: tuple[float, ...] = ()
     rf = 1.5
+    primary: tuple[str, float | None] | None = None
+    sampling = "uniform"
     for sp in paths:
         with ShardReader(sp) as r:
+            if primary is None:  # one recipe per dataset: the first shard's
+                name = (declared_labels(r.attrs) or ["wode"])[0]
+                primary, sampling = (name, label_high_of(r.attrs, name)), r.attrs["sampling"]
             split = r.split or sp.parent.name
             labels = r.labels()
             keep = ["disturbance", *label_names(labels, declared_labels(r.attrs))]
@@ -219,8 +236,9 @@ def dataset_stats(path: str | Path) -> DatasetStats:
             d_thr = tuple(r.attrs.get("d_thr", d_thr))
             rf = float(r.attrs.get("range_factor", rf))
     order = [s for s in SPLITS if s in parts] + sorted(set(parts) - set(SPLITS))
-    splits = {s: _split_stats(s, shapes[s], parts[s], thresholds) for s in order}
-    return DatasetStats(p, splits, d_thr, rf)
+    assert primary is not None
+    splits = {s: _split_stats(s, shapes[s], parts[s], thresholds, primary) for s in order}
+    return DatasetStats(p, splits, d_thr, rf, str(sampling))
 
 
 def nice_bin_width(values: np.ndarray, bins: int = 20) -> float:
@@ -275,7 +293,10 @@ def _format_label(name: str, values: np.ndarray, m: dict[str, Any]) -> list[str]
 
 def format_stats(stats: DatasetStats) -> str:
     """The human-readable report of ``calq-datagen stats``."""
-    out = [f"{stats.path}: {sum(s.n for s in stats.splits.values())} samples"]
+    out = [
+        f"{stats.path}: {sum(s.n for s in stats.splits.values())} samples, "
+        f"{stats.sampling} sampling"
+    ]
     for name, s in stats.splits.items():
         H, W, C = s.image_shape
         out.append(f"[{name}] {s.n} samples, images {W}x{H}x{C}")
@@ -289,6 +310,8 @@ def format_stats(stats: DatasetStats) -> str:
             f"above 1.0: {100 * m['share_above_1']:.1f} %"
         )
         out.append(text_histogram(s.wode))
+        if s.flatness is not None:
+            out.append(s.flatness.line())
         if s.e_epi is not None:
             e = summary["e_epi"]
             med = "n/a" if e["median"] is None else f"{e['median']:.2f} px"

@@ -282,7 +282,21 @@ def test_stats_know_every_label(tmp_path, harm_reader):
 def test_wode_only_shards_keep_their_report(dataset):
     train = dataset_stats(dataset).splits["train"]
     assert train.labels == {} and train.e_epi is None
-    assert set(train.summary()) == {"n", "image_shape", "wode", "disturbance_abs_max"}
+    keys = {"n", "image_shape", "wode", "disturbance_abs_max", "flatness"}
+    assert set(train.summary()) == keys
+
+
+def test_stats_report_the_flatness_of_every_split(dataset):
+    stats = dataset_stats(dataset)
+    d = json.loads(json.dumps(stats.to_dict()))
+    assert d["sampling"] == "uniform"
+    for split, n in (("train", 6), ("test", 2)):
+        flat = d["splits"][split]["flatness"]
+        assert flat["label"] == "wode" and len(flat["counts"]) == 10
+        assert sum(flat["counts"]) + flat["above"] == n
+    text = format_stats(stats)
+    assert "uniform sampling" in text.splitlines()[0]
+    assert "  wode on [0, " in text and "(L_hi) in 10 bins" in text
 
 
 def test_inspect_names_every_label(tmp_path, harm_reader):

@@ -1,0 +1,91 @@
+"""How flat a split's primary label is on ``[0, L_hi]``: the measure of ``sampling: balanced``
+(:mod:`calq_datagen.geometry.balance`) that ``calq-datagen stats`` reports for every split.
+
+``L_hi`` is the top of the balanced range, the primary label at ``d = +range_factor d_thr``:
+a balanced dataset stores it (attribute ``label_high``); for another dataset whose primary
+label is ``wode`` it is computed from the shard's calibration, so that a uniform dataset of
+the same recipe is measured on the same range. Values above ``L_hi`` (uniform draws reach
+corners whose label exceeds it) are counted apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calq_common.errors import CalibrationError
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.wode import wode_label
+
+FLAT_BINS = 10
+
+
+@dataclass(frozen=True)
+class Flatness:
+    """The primary label's histogram on ``[0, high]``.
+
+    Attributes:
+        label: the primary label (``labels[0]``).
+        high: ``L_hi``, in the label's units.
+        counts: samples per bin, ``len(counts)`` equal bins from 0 to ``high``.
+        above: values above ``high``.
+    """
+
+    label: str
+    high: float
+    counts: tuple[int, ...]
+    above: int
+
+    @property
+    def ratio(self) -> float:
+        """Flatness, max / min bin count (1 is flat; ``inf`` when a bin is empty)."""
+        lo = min(self.counts)
+        return float(max(self.counts)) / lo if lo else float("inf")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form; ``flatness`` is ``None`` when a bin is empty."""
+        ratio = self.ratio
+        return {
+            "label": self.label,
+            "range": [0.0, self.high],
+            "counts": list(self.counts),
+            "above": self.above,
+            "flatness": ratio if np.isfinite(ratio) else None,
+        }
+
+    def line(self) -> str:
+        """One text row: the range, the extreme bin counts and the flatness."""
+        ratio = "inf (an empty bin)" if not np.isfinite(self.ratio) else f"{self.ratio:.2f}"
+        return (
+            f"  {self.label} on [0, {self.high:.4g}] (L_hi) in {len(self.counts)} bins: "
+            f"{min(self.counts)} to {max(self.counts)} per bin, flatness max/min {ratio}"
+            + (f"; {self.above} above L_hi" if self.above else "")
+        )
+
+
+def label_flatness(label: str, values: np.ndarray, high: float, bins: int = FLAT_BINS) -> Flatness:
+    """The :class:`Flatness` of ``values`` (n,) on ``[0, high]`` (NaN left out; ``+inf``, a harm
+    label without a positive disparity, counts as above)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[~np.isnan(v)]
+    counts, _ = np.histogram(v[v <= high], bins=bins, range=(0.0, high))
+    return Flatness(label, float(high), tuple(int(c) for c in counts), int(np.sum(v > high)))
+
+
+def label_high_of(attrs: Mapping[str, Any], primary: str) -> float | None:
+    """``L_hi`` of a shard (module docstring); ``None`` when neither stored nor computable
+    (another primary label, or no readable calibration: the statistics do without it)."""
+    if attrs.get("label_high") is not None:
+        return float(attrs["label_high"])
+    needed = ("calibration", "d_thr", "range_factor")
+    if primary != "wode" or any(k not in attrs for k in needed) or len(attrs["d_thr"]) != 6:
+        return None
+    try:
+        calib = StereoCalibration.from_json(attrs["calibration"])
+    except CalibrationError:
+        return None
+    d_thr = np.asarray(attrs["d_thr"], dtype=np.float64)
+    return float(wode_label(calib, float(attrs["range_factor"]) * d_thr, d_thr).wode)
