@@ -41,13 +41,15 @@ def inspect_sample(
     """PNG of sample ``index``: left and right side by side with horizontal guide lines.
 
     Returns the sample's labels (frame, sample_index, wode, delta, disturbance, crop) and, in
-    ``labels``, every other label present (:data:`LABEL_NAMES` order; NaN when undefined).
+    ``labels``, every other label present (:data:`LABEL_NAMES` order; NaN when undefined); in
+    the ``sequence`` split also ``sequence_id`` and ``sequence_pos``.
     """
     shard, i = locate_sample(path, index, split)
     with ShardReader(shard) as r:
         left, right = r.pair(i)
         labels = r.labels()
         declared = declared_labels(r.attrs)
+        sequence = r.sequence()
     info = {
         "shard": str(shard),
         "position": i,
@@ -57,6 +59,7 @@ def inspect_sample(
         "delta": float(labels["delta"][i]),
         "disturbance": labels["disturbance"][i].tolist(),
         "crop": labels["crop"][i].tolist(),
+        **{k: int(v[i]) for k, v in sequence.items()},
     }
     others = [k for k in label_names(labels, declared) if k != "wode"]
     info["labels"] = {k: float(labels[k][i]) for k in others}

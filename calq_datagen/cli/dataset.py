@@ -207,7 +207,10 @@ def inspect_cmd(path: Path, index: int, split: str | None, out: Path) -> None:
     info = inspect_sample(path, index, out, split=split)
     d = ", ".join(f"{v:+.5f}" for v in info["disturbance"])
     labels = "".join(f" {k} {v:.4g}" for k, v in info["labels"].items())
+    group = ""
+    if "sequence_id" in info:
+        group = f" (sequence {info['sequence_id']} position {info['sequence_pos']})"
     click.echo(
-        f"{out}: {info['frame']} sample {info['sample_index']} wode {info['wode']:.4f}{labels}"
-        f" d [{d}]"
+        f"{out}: {info['frame']} sample {info['sample_index']}{group} wode {info['wode']:.4f}"
+        f"{labels} d [{d}]"
     )

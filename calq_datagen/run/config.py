@@ -49,10 +49,14 @@ A pipeline file, with the defaults of the optional keys::
                                     # camera's inverse depth, round(16384 / Z[m]), 0 = unknown
     drift_split: null               # synthetic source: {samples_per_frame: N}, the test frames
                                     # rendered with the right camera truly drifted
+    sequence_split: null            # synthetic source: {groups: G, frames: K (10)}, G runs of K
+                                    # consecutive unseen frames sharing one true drift each
+    sampling: uniform               # uniform (the paper's) | balanced: train and seen draws
+                                    # whose primary label (labels[0]) is flat on [0, L_hi]
 
-Keys added after the first release (``geometry``, ``disparities_px`` at their defaults, and the
-unset ``depth``, ``depth_folder``, ``drift_split``) are left out of the config JSON, so that
-older configs keep their hashes.
+Keys added after the first release (``geometry``, ``disparities_px``, ``sampling`` at their
+defaults, and the unset ``depth``, ``depth_folder``, ``drift_split``, ``sequence_split``) are left
+out of the config JSON, so that older configs keep their hashes.
 
 The canonical JSON of the resolved config (:meth:`PipelineConfig.to_json`) and its SHA-256
 (:meth:`PipelineConfig.config_hash`) identify a dataset.
@@ -86,6 +90,8 @@ LABELS = ("wode", "misalignment_px", "depth_error", "e_epi")
 HARM_LABELS = ("misalignment_px", "depth_error")
 GEOMETRIES = ("paper", "drift")
 DEPTH_MODES = ("exact", "sgbm", "folder")
+SAMPLINGS = ("uniform", "balanced")
+DEFAULT_SEQUENCE_FRAMES = 10
 DEFAULT_DISPARITIES_PX = (8.0, 16.0, 32.0, 64.0)
 METHODS = ("fast", "reference")
 PREFER = ("extract", "sync")
@@ -105,6 +111,8 @@ _OPTIONAL_KEYS: dict[str, Any] = {
     "depth": None,
     "depth_folder": None,
     "drift_split": None,
+    "sequence_split": None,
+    "sampling": "uniform",
 }  # left out of the config JSON at these values (their defaults)
 
 
@@ -162,6 +170,15 @@ class DriftSplitConfig:
 
 
 @dataclass(frozen=True)
+class SequenceSplitConfig:
+    """The ``sequence`` split (synthetic source): ``groups`` runs of ``frames`` consecutive
+    frames of the drive past the rendered sequence, each run sharing one true drift."""
+
+    groups: int
+    frames: int = DEFAULT_SEQUENCE_FRAMES
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """A resolved pipeline; see the module docstring for the meaning of each field."""
 
@@ -185,6 +202,8 @@ class PipelineConfig:
     depth: str | None = None
     depth_folder: str | None = None
     drift_split: DriftSplitConfig | None = None
+    sequence_split: SequenceSplitConfig | None = None
+    sampling: str = "uniform"
 
     @property
     def d_thr_vector(self) -> tuple[float, ...]:
@@ -334,6 +353,19 @@ def _drift_split(c: Checker, value: Any, source: SourceConfig) -> DriftSplitConf
     return DriftSplitConfig(samples_per_frame=n)
 
 
+def _sequence_split(c: Checker, value: Any, source: SourceConfig) -> SequenceSplitConfig | None:
+    if value is None:
+        return None
+    c.keys(value, ("groups", "frames"), ("groups",), "sequence_split.")
+    if source.kind != "synthetic":
+        raise c.fail(
+            "sequence_split", f"no sequence split on a {source.kind} source (synthetic only)", value
+        )
+    groups = c.integer("sequence_split.groups", value["groups"], 1)
+    frames = c.integer("sequence_split.frames", value.get("frames", DEFAULT_SEQUENCE_FRAMES), 1)
+    return SequenceSplitConfig(groups=groups, frames=frames)
+
+
 def from_dict(
     data: Mapping[str, Any], where: str = "config", data_root: str | None = None
 ) -> PipelineConfig:
@@ -373,6 +405,8 @@ def from_dict(
         depth=depth,
         depth_folder=depth_folder,
         drift_split=_drift_split(c, data.get("drift_split"), source),
+        sequence_split=_sequence_split(c, data.get("sequence_split"), source),
+        sampling=c.choice("sampling", data.get("sampling", "uniform"), SAMPLINGS),
     )
 
 

@@ -7,7 +7,9 @@
   (:mod:`calq_datagen.geometry.drift_sample`);
 - the ``drift`` split (synthetic source only): the test frames rendered with the right camera
   truly drifted by ``d`` and rectified with the stored calibration (the fixed crop in a drift
-  dataset, the stored calibration's own crop in a paper dataset).
+  dataset, the stored calibration's own crop in a paper dataset);
+- the ``sequence`` split (synthetic source only, :mod:`~calq_datagen.run.sequence`): the same
+  for frames past the source's, whose left image is rendered too (:func:`render_left`).
 
 Depth sources (:class:`DriftSettings`): ``exact``, the synthetic renderer's inverse-depth PNG of
 the right camera (``depth_03/data/<stem>.png`` beside ``image_03``; rendered here when absent);
@@ -22,7 +24,7 @@ renderer are cached per process (they depend only on the calibration and the rec
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -44,7 +46,6 @@ from calq_datagen.geometry.drift_sample import (
 from calq_datagen.geometry.maps import rectification_maps
 from calq_datagen.geometry.rectify import RectificationSpec, RectifyPlan, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
-from calq_datagen.run.plan import disturbance_for
 from calq_datagen.synthetic.depthmap import (
     depth_path_for,
     quantize_inverse_depth,
@@ -58,6 +59,8 @@ if TYPE_CHECKING:
 F32 = NDArray[np.float32]
 
 DEPTH_SOURCES = ("exact", "sgbm", "folder")
+RENDERED_SPLITS = ("drift", "sequence")
+"""The splits whose right image is rendered with the right camera truly drifted."""
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,7 @@ class DriftSettings:
 
 def uses_drift(geometry: str, split: str) -> bool:
     """Whether the samples of ``split`` are made here rather than by ``make_sample``."""
-    return geometry == "drift" or split == "drift"
+    return geometry == "drift" or split in RENDERED_SPLITS
 
 
 def _spec(spec: RunSpec) -> RectificationSpec:
@@ -155,6 +158,15 @@ def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettin
     return quantize_inverse_depth(inv)
 
 
+def render_left(frame: Any, settings: DriftSettings) -> tuple[Any, F32]:
+    """A synthetic frame's left image (H, W, 3) uint8 and its inverse depth (H, W) float32
+    (1/m, through the depth PNG's encoding, as the rendered sequence stores it), rendered from
+    one trace: the ``sequence`` split's frames lie past the rendered sequence."""
+    renderer = _renderer(frame.calibration, settings.source_seed)
+    image, inv = renderer.render_with_depth(synthetic_index(frame), "left")
+    return image, quantize_inverse_depth(inv)
+
+
 def _drifted_right(frame: Any, d: np.ndarray, settings: DriftSettings) -> Any:
     renderer = _renderer(frame.calibration, settings.source_seed)
     return renderer.drifted(d).render(synthetic_index(frame), "right")
@@ -164,22 +176,22 @@ def make_drift_samples(
     frame: Any,
     left: Any,
     right: Any,
-    sample_indices: tuple[int, ...],
+    disturbances: Sequence[np.ndarray],
     spec: RunSpec,
     split: str,
 ) -> Iterator[DriftSample]:
-    """The samples ``sample_indices`` (global) of one frame, in order (module docstring).
+    """The samples of one frame, one per disturbance, in order (module docstring).
 
     Args:
         frame: a :class:`~calq_datagen.sources.Frame` (its calibration is the stored one).
-        left, right: its raw images.
-        sample_indices: global sample indices; sample ``k`` drifts by
-            :func:`~calq_datagen.run.plan.disturbance_for` of ``k``.
+        left, right: its raw images (``right`` is not used in :data:`RENDERED_SPLITS`).
+        disturbances: (6,) each, the drift of each sample
+            (:func:`~calq_datagen.run.sampling.disturbance_of`).
         spec: the run's recipe (its ``drift`` settings among them).
-        split: the shard's split (``"drift"``: truly drifted renders).
+        split: the shard's split (:data:`RENDERED_SPLITS`: truly drifted renders).
 
     Raises:
-        ConfigError: for the drift split of a non-synthetic source.
+        ConfigError: for a rendered split of a non-synthetic source.
         ImageError: for a bad image or depth file.
     """
     settings = spec.drift
@@ -187,20 +199,20 @@ def make_drift_samples(
     rspec = _spec(spec)
     d_thr = np.asarray(spec.d_thr, dtype=np.float64)
     cache: dict = {}
-    if split == "drift" and settings.source_kind != "synthetic":
-        raise ConfigError(f"drift_split: expected a synthetic source, got {settings.source_kind}")
+    rendered = split in RENDERED_SPLITS
+    if rendered and settings.source_kind != "synthetic":
+        raise ConfigError(f"{split}_split: expected a synthetic source, got {settings.source_kind}")
     labels = spec.labels
-    if split != "drift" or labels.geometry == "drift":
+    if not rendered or labels.geometry == "drift":
         dplan = cached_drift_plan(
             calib, rspec, spec.d_thr, spec.range_factor, labels.disparities_px
         )
         plan = dplan.plan
     else:
         plan = _paper_plan(calib, rspec)
-    inv = None if split == "drift" else frame_inverse_depth(frame, left, right, settings)
+    inv = None if rendered else frame_inverse_depth(frame, left, right, settings)
     disparities = labels.disparities_px if labels.harm else None  # harm labels asked?
-    for k in sample_indices:
-        d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
+    for d in disturbances:
         if inv is None:
             right_d = _drifted_right(frame, d, settings)
             yield make_drifted_render_sample(plan, left, right_d, d, d_thr, disparities, cache)

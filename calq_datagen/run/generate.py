@@ -29,6 +29,7 @@ output folder holding another config is refused unless ``overwrite``.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Sequence
@@ -58,6 +59,9 @@ from calq_datagen.run.output import (
     stray_shards,
 )
 from calq_datagen.run.plan import Plan, ShardJob, plan_jobs, samples_per_frame_of, split_frames_for
+from calq_datagen.run.sampling import sampling_attrs
+from calq_datagen.run.sequence import SPLIT as SEQUENCE_SPLIT
+from calq_datagen.run.sequence import SequenceLayout
 from calq_datagen.run.worker import RunSpec, label_attrs, label_spec
 from calq_datagen.shards import SCHEMA_VERSION, SPLITS
 from calq_datagen.sources.base import single_calibration
@@ -188,7 +192,12 @@ def _frames(
 
 
 def _run_spec(
-    config: PipelineConfig, out: Path, calib: StereoCalibration, channels: int, skip_bad: bool
+    config: PipelineConfig,
+    out: Path,
+    calib: StereoCalibration,
+    channels: int,
+    skip_bad: bool,
+    plan: Plan,
 ) -> RunSpec:
     """The recipe every task shares: sample settings, image shape and shard attributes."""
     w, hgt = config.output_size if config.output_size is not None else calib.image_size
@@ -206,7 +215,10 @@ def _run_spec(
             config, calib, RectificationSpec(config.output_size, config.alpha, config.method)
         ),
     }
-    return RunSpec(
+    sequence = None
+    if config.sequence_split is not None:
+        sequence = SequenceLayout(plan.start_of(SEQUENCE_SPLIT), config.sequence_split.frames)
+    spec = RunSpec(
         out=str(out.resolve()),
         d_thr=d_thr,
         range_factor=config.range_factor,
@@ -226,7 +238,10 @@ def _run_spec(
             depth_folder=config.depth_folder,
         ),
         labels=label_spec(config),
+        sampling=config.sampling,
+        sequence=sequence,
     )
+    return dataclasses.replace(spec, attrs={**attrs, **sampling_attrs(spec, calib)})
 
 
 def _delta_thr(calib: StereoCalibration, d_thr: Sequence[float]) -> float:
@@ -263,7 +278,7 @@ def prepare_run(
     )
     channels = probe_channels(frames, options.skip_bad)
     _check_output_size(config, calib, options.allow_upscale)
-    spec = _run_spec(config, out, calib, channels, options.skip_bad)
+    spec = _run_spec(config, out, calib, channels, options.skip_bad, plan)
     state = prepare_output(out, config, options.overwrite)
     try:
         kept, pending, notes = _sort_jobs(plan, out, state.records, config.config_hash())
@@ -383,7 +398,9 @@ def _manifest(run: PreparedRun, shards: Sequence[ShardResult]) -> dict[str, Any]
     totals = {s: sum(r.count for r in shards if r.split == s) for s in splits}
     totals["all"] = sum(totals[s] for s in splits)
     skipped = sorted({f for r in shards for f in r.skipped_frames})
+    sampling = run.spec.sampling
     return {
+        **({"sampling": sampling} if sampling != "uniform" else {}),  # uniform: as it was
         "schema_version": SCHEMA_VERSION,
         "calq_version": __version__,
         "config": run.config.to_dict(),

@@ -2,10 +2,13 @@
 indices, their fingerprints, and the seeding of each sample's disturbance.
 
 Global sample indices run ``train``, then ``test``, then ``seen`` (then ``drift``, the test
-frames again, when the pipeline has a drift split), grouped by frame; each split is cut into
-shards of ``samples_per_shard`` consecutive indices. The disturbance of global
-sample ``k`` is drawn from ``np.random.default_rng([seed, k])`` alone, so the content does not
-depend on the number of workers, the backend or the order in which shards finish.
+frames again, when the pipeline has a drift split, then ``sequence``, frames past the source's,
+when it has a sequence split: :mod:`~calq_datagen.run.sequence`), grouped by frame; each split
+is cut into shards of ``samples_per_shard`` consecutive indices. The disturbance of global
+sample ``k`` is drawn from ``np.random.default_rng([seed, k])`` alone (:func:`sample_rng`;
+uniform, or label-balanced in the train and seen splits of ``sampling: balanced``,
+:mod:`~calq_datagen.run.sampling`), so the content does not depend on the number of workers,
+the backend or the order in which shards finish.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from calq_datagen.geometry.disturbance import sample_disturbance
 from calq_datagen.run.config import PipelineConfig
+from calq_datagen.run.sequence import sequence_frames
 from calq_datagen.shards import SCHEMA_VERSION, SPLITS, shard_name
 from calq_datagen.sources import split_by_sequence, split_frames
 
@@ -61,6 +65,10 @@ class Plan:
     jobs: tuple[ShardJob, ...]
     totals: dict[str, int]
 
+    def start_of(self, split: str) -> int:
+        """The global index of ``split``'s first sample (its offset)."""
+        return sum(self.totals[s] for s in SPLITS[: SPLITS.index(split)] if s in self.totals)
+
 
 def _fingerprint(config_hash: str, path: str, groups: Iterable[FrameSamples]) -> str:
     items = [
@@ -82,7 +90,7 @@ def plan_jobs(
 
     Args:
         frames_by_split: frames of ``train``, ``test`` and ``seen`` (``seen`` = train frames),
-            and ``drift`` when the run has that split.
+            and ``drift`` and ``sequence`` when the run has those splits.
         samples_per_frame: samples per frame of each split; the splits it names are made (in
             :data:`~calq_datagen.shards.SPLITS` order).
         samples_per_shard: shard capacity.
@@ -114,15 +122,21 @@ def plan_jobs(
     return Plan({s: tuple(frames_by_split.get(s, ())) for s in splits}, tuple(jobs), totals)
 
 
+def sample_rng(seed: int, k: int) -> np.random.Generator:
+    """The generator of global sample ``k``'s disturbance: ``default_rng([seed, k])``."""
+    return np.random.default_rng([int(seed), int(k)])
+
+
 def disturbance_for(seed: int, k: int, d_thr: Sequence[float], range_factor: float) -> np.ndarray:
-    """The disturbance (6,) of global sample ``k``: from ``default_rng([seed, k])`` alone."""
-    rng = np.random.default_rng([int(seed), int(k)])
+    """The uniform disturbance (6,) of global sample ``k``: from :func:`sample_rng` alone."""
+    rng = sample_rng(seed, k)
     return sample_disturbance(rng, np.asarray(d_thr, dtype=np.float64), range_factor)
 
 
 def split_frames_for(config: PipelineConfig, frames: Sequence[Any]) -> dict[str, list[Any]]:
     """``{"train", "test", "seen"}`` frame lists: the configured split; seen = train frames;
-    with a drift split also ``drift`` = the test frames."""
+    with a drift split also ``drift`` = the test frames; with a sequence split also
+    ``sequence``, frames past the source's (:func:`~calq_datagen.run.sequence.sequence_frames`)."""
     sp = config.split
     if sp.test_sequences is not None:
         parts = split_by_sequence(list(frames), list(sp.test_sequences))
@@ -132,13 +146,15 @@ def split_frames_for(config: PipelineConfig, frames: Sequence[Any]) -> dict[str,
     out = {"train": train, "test": test, "seen": train}
     if config.drift_split is not None:
         out["drift"] = test
+    if config.sequence_split is not None:
+        out["sequence"] = sequence_frames(frames, config.sequence_split, config.source.seed or 0)
     return out
 
 
 def samples_per_frame_of(config: PipelineConfig) -> dict[str, int]:
     """Samples per frame of each split: ``samples_per_frame`` for train and test,
-    ``seen_samples_per_frame`` for seen, ``drift_split.samples_per_frame`` for drift (only when
-    the pipeline has a drift split)."""
+    ``seen_samples_per_frame`` for seen, ``drift_split.samples_per_frame`` for drift, 1 for
+    sequence (only when the pipeline has those splits)."""
     out = {
         "train": config.samples_per_frame,
         "test": config.samples_per_frame,
@@ -146,4 +162,6 @@ def samples_per_frame_of(config: PipelineConfig) -> dict[str, int]:
     }
     if config.drift_split is not None:
         out["drift"] = config.drift_split.samples_per_frame
+    if config.sequence_split is not None:
+        out["sequence"] = 1
     return out

@@ -1,10 +1,11 @@
 """One shard task (runs in a worker process): read each frame's images once, make its samples,
 write the shard through a temporary name, record its sidecar, return the small record.
 
-Paper geometry is made here; a task of ``geometry: drift`` (or of the ``drift`` split) takes
-its samples from :func:`~calq_datagen.run.drift.make_drift_samples`. :func:`label_spec` and
-:func:`label_attrs` say which labels the samples get and what the shards record of them
-(``geometry``, ``labels``, ``label_thresholds``, ``disparities_px``)."""
+Paper geometry is made here; a task of ``geometry: drift`` (or of the ``drift`` or ``sequence``
+split) takes its samples from :func:`~calq_datagen.run.drift.make_drift_samples`. Every
+sample's disturbance comes from :func:`~calq_datagen.run.sampling.disturbance_of`.
+:func:`label_spec` and :func:`label_attrs` say which labels the samples get and what the shards
+record of them (``geometry``, ``labels``, ``label_thresholds``, ``disparities_px``)."""
 
 from __future__ import annotations
 
@@ -33,10 +34,19 @@ from calq_datagen.geometry.sample import (
     paper_threshold_rig,
 )
 from calq_datagen.run.config import DEFAULT_DISPARITIES_PX, PipelineConfig
-from calq_datagen.run.drift import DriftSettings, cached_drift_plan, make_drift_samples, uses_drift
+from calq_datagen.run.drift import (
+    DriftSettings,
+    cached_drift_plan,
+    make_drift_samples,
+    render_left,
+    uses_drift,
+)
 from calq_datagen.run.frames import check_channels
 from calq_datagen.run.output import ShardResult, write_sidecar
-from calq_datagen.run.plan import FrameSamples, ShardJob, disturbance_for
+from calq_datagen.run.plan import FrameSamples, ShardJob
+from calq_datagen.run.sampling import disturbance_of
+from calq_datagen.run.sequence import SPLIT as SEQUENCE_SPLIT
+from calq_datagen.run.sequence import SequenceLayout
 from calq_datagen.shards import SampleRecord, ShardLayout, ShardWriter
 from calq_datagen.synthetic.depthmap import read_frame_inverse_depth
 
@@ -50,12 +60,14 @@ class LabelSpec:
         harm: the harm labels asked for (``misalignment_px``, ``depth_error``).
         disparities_px: their disparities, full-size rectified pixels.
         exact: also their ``*_exact`` forms from each frame's rendered depth (synthetic source).
+        primary: ``labels[0]``, the label ``sampling: balanced`` balances.
     """
 
     geometry: str = "paper"
     harm: tuple[str, ...] = ()
     disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
     exact: bool = False
+    primary: str = "wode"
 
     @property
     def extra_labels(self) -> tuple[str, ...]:
@@ -71,6 +83,7 @@ def label_spec(config: PipelineConfig) -> LabelSpec:
         harm=harm,
         disparities_px=config.disparities_px,
         exact=bool(harm) and config.source.kind == "synthetic",
+        primary=config.labels[0],
     )
 
 
@@ -103,7 +116,9 @@ def label_attrs(
 
 @dataclass(frozen=True)
 class RunSpec:
-    """What every task needs besides its job: the sample recipe and the shard attributes."""
+    """What every task needs besides its job: the sample recipe and the shard attributes
+    (``sampling``: ``"uniform"`` | ``"balanced"``; ``sequence``: where the sequence split's
+    samples lie, when the run has one)."""
 
     out: str
     d_thr: tuple[float, ...]
@@ -119,6 +134,8 @@ class RunSpec:
     skip_bad: bool
     labels: LabelSpec = LabelSpec()
     drift: DriftSettings = field(default_factory=DriftSettings)
+    sampling: str = "uniform"
+    sequence: SequenceLayout | None = None
 
 
 def _reset_peak_rss() -> bool:
@@ -142,10 +159,17 @@ def _peak_rss_mb() -> float:
 
 
 def _make(
-    left: np.ndarray, right: np.ndarray, frame: Any, k: int, spec: RunSpec, ctx: FrameContext
+    left: np.ndarray,
+    right: np.ndarray,
+    frame: Any,
+    k: int,
+    spec: RunSpec,
+    split: str,
+    ctx: FrameContext,
 ) -> Sample:
-    """Global sample ``k`` of ``frame``; ``ctx`` holds what the frame's samples share."""
-    d = disturbance_for(spec.seed, k, spec.d_thr, spec.range_factor)
+    """Global sample ``k`` of ``frame`` of ``split``; ``ctx`` holds what the frame's samples
+    share."""
+    d = disturbance_of(spec, frame.calibration, split, k)
     return make_sample(
         left,
         right,
@@ -174,9 +198,11 @@ def _harm_extra(s: Sample | DriftSample, labels: LabelSpec) -> dict[str, float |
     return out
 
 
-def _record(frame: Any, k: int, s: Sample | DriftSample, spec: RunSpec) -> SampleRecord:
-    """What the shard stores of sample ``k`` (with its epipolar error when asked)."""
+def _record(frame: Any, k: int, s: Sample | DriftSample, spec: RunSpec, split: str) -> SampleRecord:
+    """What the shard stores of sample ``k`` (with its epipolar error when asked, and its
+    group and position in the ``sequence`` split)."""
     extra = _harm_extra(s, spec.labels)
+    seq = spec.sequence if split == SEQUENCE_SPLIT else None
     if spec.with_e_epi:
         e = epipolar_error(s.left, s.right)
         extra.update({"e_epi": e.e_epi, "matches": e.matches})
@@ -196,27 +222,42 @@ def _record(frame: Any, k: int, s: Sample | DriftSample, spec: RunSpec) -> Sampl
         R2=rect.R2,
         P1=rect.P1,
         P2=rect.P2,
+        sequence_id=None if seq is None else seq.group_of(k),
+        sequence_pos=None if seq is None else seq.position_of(k),
     )
 
 
-def _write_drift_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split: str) -> bool:
-    """Write one frame's samples in drift geometry, or of the ``drift`` split (method section
-    9); False when its images are bad and ``spec.skip_bad``."""
-    frame, (k0, *rest) = group.frame, group.sample_indices
-    ctx = None
-    try:
+def _load_drift_frame(frame: Any, spec: RunSpec, split: str) -> tuple[Any, Any, FrameContext]:
+    """The raw pair of a drift-path frame and its context; a ``sequence`` frame lies past the
+    rendered sequence, so its left image and depth are rendered (its right one is anyway)."""
+    if split != SEQUENCE_SPLIT:
         left, right = frame.load()
         check_channels(frame, left, right, spec.image_shape[2])
-        ctx = _frame_context(frame, spec.labels)
-        samples = make_drift_samples(frame, left, right, group.sample_indices, spec, split)
+        return left, right, _frame_context(frame, spec.labels)
+    left, inv_left = render_left(frame, spec.drift)
+    labels = spec.labels
+    if not labels.harm:
+        return left, None, FrameContext()
+    depth = inv_left if labels.exact else None
+    return left, None, FrameContext(disparities_px=labels.disparities_px, inv_depth_left=depth)
+
+
+def _write_drift_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split: str) -> bool:
+    """Write one frame's samples in drift geometry, or of the ``drift`` or ``sequence`` split
+    (method section 9); False when its images are bad and ``spec.skip_bad``."""
+    frame, (k0, *rest) = group.frame, group.sample_indices
+    ds = [disturbance_of(spec, frame.calibration, split, k) for k in group.sample_indices]
+    try:
+        left, right, ctx = _load_drift_frame(frame, spec, split)
+        samples = make_drift_samples(frame, left, right, ds, spec, split)
         first = _with_exact(next(samples), frame, ctx)  # checks the image sizes
     except ImageError:
         if not spec.skip_bad:
             raise
         return False
-    writer.append(_record(frame, k0, first, spec))
+    writer.append(_record(frame, k0, first, spec, split))
     for k, s in zip(rest, samples, strict=True):
-        writer.append(_record(frame, k, _with_exact(s, frame, ctx), spec))
+        writer.append(_record(frame, k, _with_exact(s, frame, ctx), spec, split))
     return True
 
 
@@ -234,22 +275,23 @@ def _with_exact(s: DriftSample, frame: Any, ctx: FrameContext) -> DriftSample:
     return replace(s, harm_exact=exact)
 
 
-def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec) -> bool:
+def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split: str) -> bool:
     """Write the samples of one frame; False when its images are bad and ``spec.skip_bad``."""
     frame, (k0, *rest) = group.frame, group.sample_indices
     try:
         left, right = frame.load()
         check_channels(frame, left, right, spec.image_shape[2])
         ctx = _frame_context(frame, spec.labels)  # shared by the frame's samples
-        first = _make(left, right, frame, k0, spec, ctx)  # checks the image sizes
+        first = _make(left, right, frame, k0, spec, split, ctx)  # checks the image sizes
     except ImageError:
         if not spec.skip_bad:
             raise
         return False
-    writer.append(_record(frame, k0, first, spec))
+    writer.append(_record(frame, k0, first, spec, split))
     del first
     for k in rest:
-        writer.append(_record(frame, k, _make(left, right, frame, k, spec, ctx), spec))
+        s = _make(left, right, frame, k, spec, split, ctx)
+        writer.append(_record(frame, k, s, spec, split))
     return True
 
 
@@ -270,6 +312,7 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
         spec.compression,
         (*spec.labels.extra_labels, *(("e_epi", "matches") if spec.with_e_epi else ())),
         rectification=True,
+        sequence=job.split == SEQUENCE_SPLIT,
     )
     drift = uses_drift(spec.labels.geometry, job.split)
     writer = ShardWriter(
@@ -286,7 +329,7 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
             if not (
                 _write_drift_group(writer, g, spec, job.split)
                 if drift
-                else _write_group(writer, g, spec)
+                else _write_group(writer, g, spec, job.split)
             )
         ]
     result = ShardResult(

@@ -131,6 +131,23 @@ def left_poses(seed: int, frames: int, rate_hz: float = FRAME_RATE_HZ) -> np.nda
     return np.stack([M0_inv @ Mi for Mi in M])
 
 
+def first_unseen_frame(seed: int, last: int, rate_hz: float = FRAME_RATE_HZ) -> int:
+    """The first frame after ``last`` that shows nothing frames ``0..last`` could see.
+
+    The drive goes on past any rendered sequence (the street is endless and the trajectory is
+    defined for every time). A camera sees at most :data:`MAX_DISTANCE_M` ahead and, looking
+    forward along ``+X``, nothing behind itself, so the first frame whose left camera lies that
+    far past frame ``last``'s (about 28 s of drive, 280 frames at 8 m/s) sees only street that
+    no earlier frame saw.
+    """
+    traj = st.make_trajectory(seed)
+    x_last = float(traj.pose(last / rate_hz)[0, 3])
+    i = int(last) + 1
+    while float(traj.pose(i / rate_hz)[0, 3]) < x_last + MAX_DISTANCE_M:
+        i += 1
+    return i
+
+
 class StereoRenderer:
     """Renders frames of seed ``seed``'s street through the rig ``calib``.
 
