@@ -151,9 +151,10 @@ class GenerateResult:
 
     def summary(self) -> str:
         t = self.totals
+        more = "".join(f", {k} {t[k]}" for k in ("drift", "sequence") if k in t)
         lines = [
             f"dataset {self.out}: {t.get('all', 0)} samples "
-            f"(train {t.get('train', 0)}, test {t.get('test', 0)}, seen {t.get('seen', 0)}), "
+            f"(train {t.get('train', 0)}, test {t.get('test', 0)}, seen {t.get('seen', 0)}{more}), "
             f"images {self.image_shape[1]}x{self.image_shape[0]}x{self.image_shape[2]}",
             f"made {self.generated_samples} samples in {self.generated_shards} shards "
             f"({self.kept_shards} kept) in {self.seconds:.1f} s = {self.samples_per_s:.1f} "

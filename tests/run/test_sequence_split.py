@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
+from calq_common.errors import ConfigError
 from calq_datagen.cli import main
 from calq_datagen.run.config import SequenceSplitConfig, from_dict
 from calq_datagen.run.generate import RunOptions, generate
@@ -105,6 +106,7 @@ def test_a_rerun_keeps_every_shard_and_another_run_is_identical(dataset, tmp_pat
     tmp, out, first = dataset
     again = generate(_config(tmp / "src"), out, RunOptions(workers=1))
     assert again.kept_shards == len(first.shards) and again.generated_shards == 0
+    assert f"seen 0, sequence {G * K})" in again.summary()
     other = generate(_config(tmp / "src"), tmp_path / "again", RunOptions(workers=2))
     for a, b in zip(first.shards, other.shards, strict=True):
         assert a.sha256 == b.sha256
@@ -122,6 +124,21 @@ def test_stats_and_inspect_accept_the_split(dataset, capsys, tmp_path):
         main(["inspect", str(out), "--split", "sequence", "--index", "4", "--out", str(png)])
     assert info.value.code in (0, None) and png.is_file()
     assert "sequence 1 position 1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ({"groups": 0}, "sequence_split.groups: expected an integer >= 1"),
+        ({"groups": 2, "frames": 0}, "sequence_split.frames: expected an integer >= 1"),
+        ({"frames": 3}, "missing required key sequence_split.groups"),
+        ({"groups": 2, "length": 3}, "unknown key sequence_split.'length'"),
+    ],
+)
+def test_bad_sequence_split_values_are_one_line(value, message):
+    with pytest.raises(ConfigError) as info:
+        _config("frames", sequence_split=value)
+    assert message in str(info.value) and "\n" not in str(info.value)
 
 
 def test_a_sequence_split_on_another_source_is_one_line_exit_2(tmp_path, capsys):
