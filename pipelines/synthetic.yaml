@@ -24,4 +24,8 @@ compression: none
 seed: 0
 labels: [wode, misalignment_px, depth_error]   # method section 10; + e_epi on request
 drift_split: {samples_per_frame: 8}   # the test frames, right camera truly drifted (as large as test)
+# sequence_split: {groups: 20, frames: 10}  # 20 runs of 10 consecutive unseen frames, one true
+#                                          # drift each (calq-train eval --frames K); docs/drift.md
+# sampling: balanced   # train and seen draws flat in wode on [0, L_hi] (default uniform, the
+#                      # paper's; test, drift, sequence stay uniform); docs/sampling.md
 method: fast
