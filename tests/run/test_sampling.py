@@ -12,12 +12,13 @@ import pytest
 import yaml
 
 from calq_common.errors import ConfigError
-from calq_datagen.analysis.stats import dataset_stats, format_stats
+from calq_datagen.analysis.stats import dataset_stats, format_stats, verify_dataset
 from calq_datagen.cli import main
+from calq_datagen.geometry.balance import draw_balanced, label_balance, wode_label_function
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.run.config import from_dict
 from calq_datagen.run.generate import RunOptions, generate
-from calq_datagen.run.plan import disturbance_for
+from calq_datagen.run.plan import disturbance_for, sample_rng
 from calq_datagen.run.sampling import BalanceRecipe, cached_balance, disturbance_of
 from calq_datagen.run.sequence import SequenceLayout
 from calq_datagen.run.worker import RunSpec
@@ -137,7 +138,7 @@ def test_balanced_train_labels_are_flatter_and_test_samples_the_same(runs):
     assert attrs["sampling"] == "balanced" and attrs["label_high"] > 2.0
     with ShardReader(shard_paths(uniform, "train")[0]) as r:
         assert r.attrs["sampling"] == "uniform" and "label_high" not in r.attrs
-    assert read_manifest(balanced)["sampling"] == "balanced"
+    assert read_manifest(balanced)["sampling"] == "balanced" and verify_dataset(balanced).ok
     assert "sampling" not in read_manifest(uniform)
     high = float(attrs["label_high"])
     flat_b = _flatness(_wode(balanced, "train"), high)
@@ -163,6 +164,23 @@ def test_a_balanced_run_does_not_depend_on_the_workers(runs, tmp_path):
     for a in shard_paths(balanced):
         b = tmp_path / "w2" / a.relative_to(balanced)
         assert hashlib.sha256(a.read_bytes()).digest() == hashlib.sha256(b.read_bytes()).digest()
+
+
+def test_drift_geometry_stores_the_balanced_draws(tmp_path):
+    cfg = _config(tmp_path / "src", sampling="balanced", geometry="drift", samples_per_frame=2)
+    generate(cfg, tmp_path / "out", RunOptions(workers=1))
+    path = shard_paths(tmp_path / "out", "train")[0]
+    with ShardReader(path) as r:
+        labels, calib, high = r.labels(), r.calibration, r.attrs["label_high"]
+    d_thr = np.full(6, 0.05)
+    balance = label_balance(wode_label_function(calib, d_thr, 1.5), d_thr, 1.5)
+    assert balance.high == high
+    for k, d, wode in zip(
+        labels["sample_index"], labels["disturbance"], labels["wode"], strict=True
+    ):
+        draw = draw_balanced(sample_rng(0, int(k)), balance)
+        np.testing.assert_array_equal(d, draw.disturbance)
+        assert wode == pytest.approx(draw.target, abs=1e-4)  # the stored label is the exact one
 
 
 @pytest.mark.parametrize("value", ["flat", 1])

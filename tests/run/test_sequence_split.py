@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from calq_common.errors import ConfigError
+from calq_datagen.analysis.stats import verify_dataset
 from calq_datagen.cli import main
 from calq_datagen.run.config import SequenceSplitConfig, from_dict
 from calq_datagen.run.generate import RunOptions, generate
@@ -90,6 +91,7 @@ def test_groups_of_consecutive_unseen_frames_share_one_drift(dataset):
         left1, _ = r.pair(1)
         assert r.split == "sequence" and r.attrs["sampling"] == "uniform"
     assert not np.array_equal(left0, left1)
+    assert verify_dataset(out).ok
 
 
 def test_other_splits_are_unchanged_by_a_sequence_split(dataset):
