@@ -9,7 +9,7 @@ SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 """Schema versions the reader reads (1: no rectification, no harm labels, paper geometry)."""
 MANIFEST_NAME = "manifest.json"
-SPLITS = ("train", "test", "seen", "drift")
+SPLITS = ("train", "test", "seen", "drift", "sequence")
 GEOMETRIES = ("paper", "drift")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LIBVER = ("v110", "v110")

@@ -155,7 +155,7 @@ def test_an_unknown_version_is_one_line(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_the_drift_split_is_a_split(tmp_path: Path) -> None:
-    assert SPLITS == ("train", "test", "seen", "drift")
+    assert SPLITS == ("train", "test", "seen", "drift", "sequence")
     path = tmp_path / "drift" / "shard-00000.h5"
     with ShardWriter(path, ShardLayout((H, W, 3)), capacity=1, attrs=_attrs(split="drift")) as w:
         w.append(_record(0, {}, None))
