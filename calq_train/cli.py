@@ -153,11 +153,12 @@ def fit(
 @click.option("--shards", required=True, type=_PATH, help="Dataset folder (manifest.json).")
 @click.option(
     "--split",
-    type=click.Choice(["test", "seen", "train", "drift"]),
+    type=click.Choice(["test", "seen", "train", "drift", "sequence"]),
     default="test",
     show_default=True,
     help="test: new scenes; seen: training frames, new disturbances; drift: the test "
-    "frames with the right camera truly drifted (synthetic).",
+    "frames with the right camera truly drifted (synthetic); sequence: groups of frames "
+    "sharing one true drift (for --frames).",
 )
 @click.option("--out", required=True, type=_PATH, help="Folder for metrics.json and scatter.png.")
 @click.option(
@@ -172,7 +173,17 @@ def fit(
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
 @_tolerance_options
 @click.option(
-    "--store-sigma", is_flag=True, help="Store sigma in the checkpoint (its own test split only)."
+    "--frames",
+    "frames",
+    type=int,
+    multiple=True,
+    help="Decide over the median of K frames of one drift (repeatable; the sequence split).",
+)
+@click.option(
+    "--store-sigma",
+    is_flag=True,
+    help="Store sigma in the checkpoint (its own test split; with --frames, the sequence "
+    "split's sigma per K).",
 )
 @click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 def eval_cmd(
@@ -184,15 +195,19 @@ def eval_cmd(
     batch_size,
     workers,
     device,
+    frames,
     store_sigma,
     no_verify,
     **tolerances,
 ) -> None:
-    """Evaluate a checkpoint on a split; --store-sigma makes a test sigma the decision sigma."""
+    """Evaluate a checkpoint on a split; --store-sigma makes a test sigma the decision sigma.
+    predictions.csv holds every sample's truth and prediction."""
     from calq_train.evaluate import EvalOptions, evaluate
 
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
+    if any(k < 1 for k in frames):
+        raise ConfigError(f"--frames: expected positive numbers of frames, got {min(frames)}")
     tol = _tolerances(tolerances)
     options = EvalOptions(
         split,
@@ -203,6 +218,7 @@ def eval_cmd(
         store_sigma,
         verify=not no_verify,
         tolerances=tol,
+        frames=tuple(frames),
     )
     r = evaluate(checkpoint, shards, out, options)
     click.echo(_format_eval(r.metrics, r.metrics_path))
@@ -240,8 +256,26 @@ def _format_eval(m: dict, path: Path) -> str:
             f"{_ratio(d['accuracy'])}, precision {_ratio(d['precision'])}, recall "
             f"{_ratio(d['recall'])}"
         )
+    lines += _frames_text(m.get("frames") or [], next(iter(m["labels"])))
     lines.append(f"-> {path}")
     return "\n".join(lines)
+
+
+def _frames_text(rows: list, primary: str) -> list[str]:
+    """The k-table of ``eval --frames``: the primary label's sigma, the overall rule."""
+    if not rows:
+        return []
+    lines = [
+        f"  median of k frames of one drift (sigma: {primary}; rule: overall, with sigma_k):",
+        "    k  windows  sigma    if independent  decided  accuracy  precision  recall",
+    ]
+    for r in rows:
+        lines.append(
+            f"  {r['k']:>3}  {r['n']:>7}  {r['sigma']:.4f}   {r['sigma_if_independent']:.4f}"
+            f"          {_ratio(r['decided_share']):>7}  {_ratio(r['accuracy']):>8}  "
+            f"{_ratio(r['precision']):>9}  {_ratio(r['recall']):>6}"
+        )
+    return lines
 
 
 def _format_check(result, as_json: bool) -> str:

@@ -5,7 +5,8 @@ Method section 8, per label of the checkpoint (``wode``, ``misalignment_px``,
 (population, ddof 0), in label units. ``metrics.json`` holds every label under ``labels``
 (n, mse, mae, bias, sigma, Spearman, the error per bin of the true label, bins of a quarter of
 the label's threshold) and, at the top level, the first label's, as before; ``metrics.csv``
-the same as rows (``bin`` ``all`` first); ``scatter.png`` one panel per label.
+the same as rows (``bin`` ``all`` first); ``scatter.png`` one panel per label;
+``predictions.csv`` every sample's truth and prediction (:mod:`calq_train.predictions`).
 
 Two rules. The tolerance rule (:mod:`calq_train.verdict`, positive = recalibrate) against the
 truth "the true label exceeds the tolerance", per label and overall. The paper's rule (WODE
@@ -17,6 +18,14 @@ The decision sigma is the one measured on the ``test`` split (new scenes) of the
 ``fit`` stores it in the checkpoint (``sigma``, per label); an evaluation stores its own only
 when asked (``store_sigma``), and only for that very split; evaluations apply the stored one
 otherwise.
+
+Over k frames (``frames``, a split with ``sequence_id``: the ``sequence`` split, frames sharing
+one true drift): ``metrics.json`` ``frames`` holds one row per k of
+:func:`calq_train.aggregate.frames_table` (windows, the sigma of the median's error, the
+tolerance rule on the median with that sigma). ``store_sigma`` on the sequence split of the
+training data keeps those sigmas in the checkpoint as ``sigma_frames`` ``{label: {k: sigma}}``
+(the running aggregation of ``check --pairs`` and ``monitor`` uses them); the decision sigma
+stays the test split's.
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
 from calq_datagen.shards.reader import verify_splits
+from calq_train.aggregate import frames_table
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -46,9 +56,10 @@ from calq_train.checkpoint import (
     tolerances_of,
     update_checkpoint,
 )
-from calq_train.data import LoaderSpec, ShardDataset, make_loader
+from calq_train.data import LoaderSpec, ShardDataset, make_loader, split_index
 from calq_train.distributed import resolve_device
 from calq_train.loop import predict
+from calq_train.predictions import SplitColumns, read_split_columns, write_predictions
 from calq_train.verdict import QUANTITIES, RECALIBRATE, VALID, Quantity, tolerance_rule_metrics
 
 DEFAULT_WORKS_BELOW = 1.0
@@ -58,6 +69,7 @@ SCENES = {
     "seen": "seen",
     "train": "training samples of seen",
     "drift": "new, truly drifted",
+    "sequence": "new, truly drifted",
 }
 CSV_COLUMNS = ("label", "bin_from", "bin_to", "n", "mse", "mae", "bias", "sigma", "spearman")
 
@@ -237,6 +249,7 @@ class EvalResult:
     metrics_path: Path
     scatter_path: Path
     csv_path: Path
+    predictions_path: Path
 
     @property
     def sigma(self) -> float:
@@ -246,12 +259,13 @@ class EvalResult:
 
 @dataclass(frozen=True)
 class EvalOptions:
-    """How :func:`evaluate` runs: the split (``test``, ``seen`` or ``train``), the true WODE up
-    to which the rig still works (the paper's rule), pairs per batch, loader workers, the
-    device (``auto``, ``cpu``, ``cuda``), whether to store its sigma in the checkpoint (only for
-    the test split of the data the checkpoint was trained on), whether to check the shards
-    against the manifest first, and the user's tolerances ({label: value}, label units;
-    missing: the checkpoint's)."""
+    """How :func:`evaluate` runs: the split (``test``, ``seen``, ``train``, ``drift`` or
+    ``sequence``), the true WODE up to which the rig still works (the paper's rule), pairs per
+    batch, loader workers, the device (``auto``, ``cpu``, ``cuda``), whether to store its sigma
+    in the checkpoint (only for the test split, or with ``frames`` the sequence split, of the
+    data the checkpoint was trained on), whether to check the shards against the manifest
+    first, the user's tolerances ({label: value}, label units; missing: the checkpoint's), and
+    the numbers of frames k to decide over (a split with ``sequence_id`` only)."""
 
     split: str = "test"
     works_below: float = DEFAULT_WORKS_BELOW
@@ -261,6 +275,7 @@ class EvalOptions:
     store_sigma: bool = False
     verify: bool = True
     tolerances: Mapping[str, float | None] | None = None
+    frames: tuple[int, ...] = ()
 
 
 def _predict_split(
@@ -270,21 +285,38 @@ def _predict_split(
     options: EvalOptions,
     progress: Progress | None,
 ) -> tuple[ShardDataset, np.ndarray, np.ndarray]:
-    """Predictions and truth (n, L), label units, of every sample of ``options.split``."""
+    """Predictions and truth (n, L), label units, of every sample of ``options.split``, in
+    split order."""
     model = model_from_checkpoint(ckpt, checkpoint)
     spec, labels = model.spec, labels_of(ckpt)
-    if options.verify:
-        verify_splits(shards, (options.split,))
     dataset = ShardDataset(shards, options.split, spec.input_size, spec.in_channels, labels=labels)
-    _check_store_sigma(options, dataset.index.manifest_sha256, ckpt, checkpoint)
     dev = resolve_device(options.device)
     model = model.to(dev)
     channels_last = bool(ckpt["config"].get("channels_last", True))
     loader = make_loader(dataset, LoaderSpec(options.batch_size, options.workers))
     scale = tuple(thresholds_of(ckpt).values())
-    _, pred, truth = predict(model, loader, dev, False, channels_last, progress, scale)
+    pos, pred, truth = predict(model, loader, dev, False, channels_last, progress, scale)
     dataset.close()
-    return dataset, pred, truth
+    order = np.argsort(pos, kind="stable")
+    return dataset, pred[order], truth[order]
+
+
+def _split_columns(
+    ckpt: dict[str, Any], checkpoint: str | Path, shards: str | Path, options: EvalOptions
+) -> SplitColumns:
+    """The split's per-sample columns, once its shards are checked (``options.verify``) and
+    the options fit it (``frames`` needs sequence ids; ``store_sigma`` the training data)."""
+    if options.verify:
+        verify_splits(shards, (options.split,))
+    index = split_index(shards, options.split)
+    _check_store_sigma(options, index.manifest_sha256, ckpt, checkpoint)
+    columns = read_split_columns(index)
+    if options.frames and columns.sequences is None:
+        raise ConfigError(
+            f"--frames: split {options.split!r} of {shards} has no sequence_id (frames sharing "
+            "one drift), expected the sequence split"
+        )
+    return columns
 
 
 def _decision_sigma(
@@ -318,6 +350,7 @@ def evaluate(
     ckpt = load_checkpoint(checkpoint)
     labels, thresholds = labels_of(ckpt), thresholds_of(ckpt)
     tolerances = tolerances_of(ckpt, options.tolerances)
+    columns = _split_columns(ckpt, checkpoint, shards, options)
     dataset, pred, truth = _predict_split(ckpt, checkpoint, shards, options, progress)
     by_label = {
         k: regression_metrics(pred[:, c], truth[:, c], DEFAULT_BIN_WIDTH * thresholds[k])
@@ -333,6 +366,10 @@ def evaluate(
         c = labels.index("wode")
         metrics["decision"] = decision_metrics(pred[:, c], truth[:, c], sigma["wode"], works_below)
         metrics["decision"]["sigma_source"] = source
+    if options.frames and columns.sequences is not None:
+        metrics["frames"] = frames_table(
+            pred, truth, columns.sequences, options.frames, labels, tolerances
+        )
     metrics.update(
         {
             "split": split,
@@ -345,24 +382,33 @@ def evaluate(
             "input_size": list(ckpt["model_spec"]["input_size"]),
         }
     )
-    result = _write_outputs(Path(out), metrics, pred, truth)
+    result = _write_outputs(Path(out), metrics, columns, pred, truth)
     if options.store_sigma:
-        _store_sigma(checkpoint, ckpt, split, shards, {k: m["sigma"] for k, m in by_label.items()})
+        _store_sigma(checkpoint, ckpt, shards, metrics)
     return result
 
 
 def _write_outputs(
-    out_dir: Path, metrics: dict[str, Any], pred: np.ndarray, truth: np.ndarray
+    out_dir: Path,
+    metrics: dict[str, Any],
+    columns: SplitColumns,
+    pred: np.ndarray,
+    truth: np.ndarray,
 ) -> EvalResult:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CalqError(f"{out_dir}: cannot create the output folder ({exc.strerror})") from None
     paths = EvalResult(
-        metrics, out_dir / "metrics.json", out_dir / "scatter.png", out_dir / "metrics.csv"
+        metrics,
+        out_dir / "metrics.json",
+        out_dir / "scatter.png",
+        out_dir / "metrics.csv",
+        out_dir / "predictions.csv",
     )
     write_json(paths.metrics_path, metrics)
     write_csv(paths.csv_path, metrics["labels"])
+    write_predictions(paths.predictions_path, columns, list(metrics["labels"]), pred, truth)
     split = metrics["split"]
     summary = ", ".join(
         f"{k}: σ = {m['sigma']:.3g}, ρ = {m['spearman']:.3f}" for k, m in metrics["labels"].items()
@@ -377,28 +423,39 @@ def _write_outputs(
 
 
 def _store_sigma(
-    checkpoint: str | Path,
-    ckpt: dict[str, Any],
-    split: str,
-    shards: str | Path,
-    sigma: dict[str, float],
+    checkpoint: str | Path, ckpt: dict[str, Any], shards: str | Path, metrics: dict[str, Any]
 ) -> None:
-    """Record this split's sigma per label; a ``test`` evaluation's becomes the decision sigma."""
+    """Record this split's sigma per label; a ``test`` evaluation's becomes the decision sigma,
+    a ``sequence`` one's per-k sigmas (``metrics["frames"]``) join ``sigma_frames``."""
+    split = metrics["split"]
+    sigma = {k: float(m["sigma"]) for k, m in metrics["labels"].items()}
     by_split = dict(ckpt.get("sigma_by_split") or {})
     by_split[split] = sigma
     values: dict[str, Any] = {"sigma_by_split": by_split}
     if split == "test":
         values.update(sigma=sigma, sigma_source=f"eval: test split of {shards}")
+    if metrics.get("frames"):
+        stored = {k: dict(v) for k, v in (ckpt.get("sigma_frames") or {}).items()}
+        for row in metrics["frames"]:
+            for label, m in row["labels"].items():
+                stored.setdefault(label, {})[int(row["k"])] = float(m["sigma"])
+        values.update(sigma_frames=stored, sigma_frames_source=f"eval: {split} split of {shards}")
     update_checkpoint(checkpoint, **values)
 
 
 def _check_store_sigma(
     options: EvalOptions, manifest_sha256: str, ckpt: dict[str, Any], checkpoint: str | Path
 ) -> None:
-    """Refuse ``store_sigma`` unless the data is the test split of the training data."""
+    """Refuse ``store_sigma`` unless the data is the test split (or, with ``frames``, the
+    sequence split) of the training data."""
     if not options.store_sigma:
         return
-    if options.split != "test":
+    if options.split == "sequence" and not options.frames:
+        raise ConfigError(
+            "--store-sigma: on the sequence split it stores the sigma of the median of k "
+            "frames, give --frames K"
+        )
+    if options.split not in ("test", "sequence"):
         raise ConfigError(
             f"--store-sigma: the decision sigma comes from the test split, not {options.split!r}"
         )

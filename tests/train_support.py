@@ -4,7 +4,10 @@ The images are smooth random textures; the right image is the left one shifted d
 ``s`` pixels and the label is ``wode = s / 2``, a learnable function of the pair (a vertical
 misalignment, like a drifted rig's). With ``harm_labels`` the shards also hold
 ``misalignment_px = s`` and ``depth_error = 0.01 s^2`` and their ``label_thresholds``
-(:data:`THRESHOLDS`). Only :mod:`calq_datagen.shards` writes HDF5.
+(:data:`THRESHOLDS`). With ``sequence_frames`` the ``sequence`` split comes in groups of that
+many consecutive samples sharing one shift, with the per-sample ``sequence_id`` and
+``sequence_pos`` of issue 16's contract, added with h5py after the writer (which does not take
+them yet); everything else is written by :mod:`calq_datagen.shards`.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import json
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 
 from calq_datagen import shards
@@ -22,6 +26,7 @@ from calq_datagen.shards import (
     SampleRecord,
     ShardLayout,
     ShardWriter,
+    sha256_file,
     shard_name,
     write_manifest,
 )
@@ -75,8 +80,11 @@ def write_shards(
     compression: str | None = None,
     pipeline: dict | None = None,
     harm_labels: bool = False,
+    sequence_frames: int = 0,
 ) -> Path:
-    """A dataset folder with ``counts[split]`` samples per split and its manifest."""
+    """A dataset folder with ``counts[split]`` samples per split and its manifest; with
+    ``sequence_frames`` K, the ``sequence`` split's samples form groups of K consecutive ones
+    (the last may be shorter) sharing one shift, with ``sequence_id`` and ``sequence_pos``."""
     root = Path(root)
     calib = calibration or pinhole_calibration(size)
     config = {"name": "test", "output_size": list(size), "alpha": 0.0, "method": "fast"}
@@ -98,6 +106,8 @@ def write_shards(
     entries, start = [], 0
     w, h = size
     for split, n in counts.items():
+        grouped = split == "sequence" and sequence_frames > 0
+        group_shifts = rng.integers(0, MAX_SHIFT + 1, size=n) if grouped else None
         for k, s0 in enumerate(range(0, n, per_shard)):
             m = min(per_shard, n - s0)
             path = root / split / shard_name(k)
@@ -109,6 +119,8 @@ def write_shards(
             ) as writer:
                 for i in range(m):
                     shift = int(rng.integers(0, MAX_SHIFT + 1))
+                    if group_shifts is not None:
+                        shift = int(group_shifts[(s0 + i) // sequence_frames])
                     left, right = shifted_pair(rng, size, channels, shift)
                     writer.append(
                         SampleRecord(
@@ -124,6 +136,9 @@ def write_shards(
                             extra=harm_values(shift) if harm_labels else {},
                         )
                     )
+            digest = writer.sha256
+            if grouped:
+                digest = _add_sequence_columns(path, np.arange(s0, s0 + m), sequence_frames)
             entries.append(
                 {
                     "path": f"{split}/{shard_name(k)}",
@@ -131,7 +146,7 @@ def write_shards(
                     "count": m,
                     "start": start,
                     "stop": start + m,
-                    "sha256": writer.sha256,
+                    "sha256": digest,
                 }
             )
             start += m
@@ -148,6 +163,15 @@ def write_shards(
         },
     )
     return root
+
+
+def _add_sequence_columns(path: Path, positions: np.ndarray, frames: int) -> str:
+    """Add ``sequence_id`` (position // frames) and ``sequence_pos`` (position % frames), int32,
+    to a finished shard; its new sha256."""
+    with h5py.File(path, "a") as f:
+        f.create_dataset("sequence_id", data=(positions // frames).astype(np.int32))
+        f.create_dataset("sequence_pos", data=(positions % frames).astype(np.int32))
+    return sha256_file(path)
 
 
 _RUNS: dict[str, Path] = {}
