@@ -10,8 +10,9 @@ misalignment in pixels, depth error) and :mod:`calq_train.verdict` judges each a
 user's tolerance ("tolerance" rule: recalibrate / valid / uncertain), or WODE alone by the
 paper's rule ("paper": valid within 2 sigma of zero).
 
-Over a folder of pairs (``left/`` and ``right/`` with matching file names, or a sequence source)
-the verdict is taken on the median prediction per label, which one odd frame cannot swing.
+Over many pairs (``check --pairs``, ``monitor``: :mod:`calq_train.monitor`) the verdict is
+taken on the running median prediction per label, which one odd frame cannot swing, with the
+sigma of a median of n frames (:mod:`calq_train.aggregate`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,15 @@ import torch
 from calq_common.errors import CheckpointError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_train.aggregate import (
+    DEFAULT_RULE,
+    FrameSigmas,
+    Judgement,
+    Rule,
+    Step,
+    judge_medians,
+    parse_sigma_frames,
+)
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -39,9 +49,6 @@ from calq_train.checkpoint import (
 from calq_train.data import to_network_input
 from calq_train.distributed import resolve_device
 from calq_train.model import PixelModel
-from calq_train.verdict import overall_verdict, paper_verdict, tolerance_verdict
-
-RULES = ("tolerance", "paper")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
@@ -71,6 +78,8 @@ class Predictor:
         labels, thresholds: the predicted labels in output order, and what each output is
             multiplied by to give label units.
         tolerances: the checkpoint's default tolerance per label, label units.
+        sigma_frames: the sigma of the median of k frames per label, ``{label: {k: sigma}}``,
+            measured on a sequence split (empty when the checkpoint stores none).
         crop: a drift-geometry dataset's fixed crop ``(x, y, w, h)`` (every live frame is cut
             with it, as the training samples were); None: each pair's own validity crop.
     """
@@ -90,6 +99,12 @@ class Predictor:
     tolerances: dict[str, float] = field(default_factory=dict)
     crop: tuple[int, int, int, int] | None = None
     source_kind: str | None = None
+    sigma_frames: dict[str, dict[int, float]] = field(default_factory=dict)
+
+    @property
+    def frame_sigmas(self) -> FrameSigmas:
+        """The sigma of a median of n frames (:class:`calq_train.aggregate.FrameSigmas`)."""
+        return FrameSigmas(self.sigmas, self.sigma_frames)
 
     @property
     def sigma(self) -> float:
@@ -137,6 +152,7 @@ class Predictor:
             tolerances=tolerances_of(ckpt),
             crop=crop,
             source_kind=data.get("source_kind"),
+            sigma_frames=parse_sigma_frames(ckpt.get("sigma_frames"), labels),
         )
 
     def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
@@ -200,21 +216,11 @@ class Predictor:
 
 
 @dataclass(frozen=True)
-class Judgement:
-    """The verdict on one label: the median prediction over the frames and its sigma (label
-    units), the tolerance it was judged against (None under the paper's rule) and the verdict."""
-
-    label: str
-    median: float
-    sigma: float
-    tolerance: float | None
-    verdict: str
-
-
-@dataclass(frozen=True)
 class CheckResult:
     """Per-frame predictions (name, (L,) label values), the judgement per label of the median,
-    the overall verdict, and which rule gave them."""
+    the overall verdict, and which rule gave them. Over many pairs also the running
+    aggregation's ``steps`` (one per frame used, :class:`calq_train.aggregate.Step`) and where
+    the sigma of the median came from (``sigma_basis``)."""
 
     frames: tuple[tuple[str, tuple[float, ...]], ...]
     labels: tuple[str, ...]
@@ -224,8 +230,18 @@ class CheckResult:
     calibration: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    steps: tuple[Step, ...] = ()
+    sigma_basis: str = ""
 
     def to_dict(self) -> dict[str, Any]:
+        running = {}
+        if self.steps:
+            running = {
+                "frames_used": len(self.steps),
+                "decided": self.steps[-1].decided,
+                "sigma_basis": self.sigma_basis,
+                "running": [_step_dict(s) for s in self.steps],
+            }
         return {
             "frames": [
                 {"frame": n, **dict(zip(self.labels, v, strict=True))} for n, v in self.frames
@@ -244,40 +260,31 @@ class CheckResult:
             "note": "median is a prediction of CalQNet; sigma its error on new scenes",
             "calibration": self.calibration,
             "warnings": list(self.warnings),
+            **running,
             **self.extra,
         }
 
 
-@dataclass(frozen=True)
-class Rule:
-    """How ``check`` judges: ``tolerance`` (against ``tolerances``, {label: value}; None values
-    and missing labels: the checkpoint's defaults) or ``paper`` (WODE within 2 sigma of 0)."""
-
-    name: str = "tolerance"
-    tolerances: dict[str, float | None] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.name not in RULES:
-            raise CheckpointError(f"rule: expected one of {', '.join(RULES)}, got {self.name!r}")
+def _step_dict(s: Step) -> dict[str, Any]:
+    return {
+        "index": s.index,
+        "frame": s.name,
+        "n": s.estimate.n,
+        "labels": {j.label: {"median": j.median, "sigma": j.sigma} for j in s.estimate.judgements},
+        "verdict": s.estimate.verdict,
+        "sigma_assumes_independent_frames": s.estimate.independent,
+    }
 
 
 def judge(p: Predictor, values: np.ndarray, rule: Rule) -> tuple[tuple[Judgement, ...], str]:
-    """The judgement per label of the medians of ``values`` (n, L) and the overall verdict."""
+    """The judgement per label of the medians of ``values`` (n, L) with the one-frame sigma,
+    and the overall verdict."""
     medians = np.median(np.asarray(values).reshape(len(values), -1), axis=0)
-    if rule.name == "paper":
-        m, s = float(medians[p.labels.index("wode")]), p.sigma
-        v = paper_verdict(m, s)
-        return (Judgement("wode", m, s, None, v),), v
-    given = {k: t for k, t in rule.tolerances.items() if t is not None}
-    out = []
-    for c, k in enumerate(p.labels):
-        tol = float(given.get(k, p.tolerances[k]))
-        m, s = float(medians[c]), p.sigmas[k]
-        out.append(Judgement(k, m, s, tol, tolerance_verdict(m, s, tol)))
-    return tuple(out), overall_verdict([j.verdict for j in out])
+    by_label = dict(zip(p.labels, (float(m) for m in medians), strict=True))
+    return judge_medians(by_label, p.sigmas, rule.resolve(p.tolerances), rule)
 
 
-def _check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalibration) -> None:
+def check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalibration) -> None:
     for p, img in ((path_l, left), (path_r, right)):
         h, w = img.shape[:2]
         if (w, h) != calib.image_size:
@@ -351,19 +358,20 @@ def check_pair(
     right: str | Path,
     calib: StereoCalibration | None = None,
     device: str = "cpu",
-    rule: Rule = Rule(),
+    rule: Rule = DEFAULT_RULE,
 ) -> CheckResult:
     """Verdict on one raw pair (files) rectified with ``calib`` (default: the trained rig's)."""
     p = Predictor.load(checkpoint, device)
-    _check_rule(p, rule)
+    check_rule(p, rule)
     cal = p.resolve_calibration(calib)
     img_l, img_r = read_image(left), read_image(right)
-    _check_pair_size(Path(left), Path(right), img_l, img_r, cal)
+    check_pair_size(Path(left), Path(right), img_l, img_r, cal)
     x_l, x_r = p.prepare(img_l, img_r, cal)
     return _result(p, [Path(left).name], p.predict_labels([x_l], [x_r]), [cal], rule)
 
 
-def _check_rule(p: Predictor, rule: Rule) -> None:
+def check_rule(p: Predictor, rule: Rule) -> None:
+    """CheckpointError when ``rule`` judges a label the network does not predict."""
     if rule.name == "paper" and "wode" not in p.labels:
         raise CheckpointError(
             f"{p.checkpoint}: the paper's rule judges wode, which this network does not predict"
@@ -392,53 +400,3 @@ def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
             raise SourceError(f"{f}: no right image {partner}")
         pairs.append((f.stem, f, partner))
     return pairs
-
-
-def check_pairs(
-    checkpoint: str | Path,
-    root: str | Path,
-    calib: StereoCalibration | None = None,
-    source: str | None = None,
-    device: str = "cpu",
-    limit: int | None = None,
-    rule: Rule = Rule(),
-) -> CheckResult:
-    """Verdict on the median WODE over many raw pairs.
-
-    ``root`` is a folder with ``left/`` and ``right/`` (``source`` None), or the root of a
-    sequence of kind ``source`` (``kitti``, ``euroc``, ``folder``, ``synthetic``: see
-    :func:`calq_datagen.sources.open_source`), whose frames carry their own calibration unless
-    ``calib`` is given. ``limit`` keeps the first frames only.
-    """
-    p = Predictor.load(checkpoint, device)
-    _check_rule(p, rule)
-    names: list[str] = []
-    lefts: list[np.ndarray] = []
-    rights: list[np.ndarray] = []
-    used = [p.resolve_calibration(calib)]
-    if source is None:
-        items = folder_pairs(root)[:limit]
-        for name, fl, fr in items:
-            img_l, img_r = read_image(fl), read_image(fr)
-            _check_pair_size(fl, fr, img_l, img_r, used[0])
-            x_l, x_r = p.prepare(img_l, img_r, used[0])
-            names.append(name)
-            lefts.append(x_l)
-            rights.append(x_r)
-    else:
-        from calq_datagen.sources import open_source
-
-        frames = open_source(source, Path(root)).frames()[:limit]
-        if not frames:
-            raise SourceError(f"{root}: source {source!r} has no frames")
-        for frame in frames:
-            cal = p.resolve_calibration(calib if calib is not None else frame.calibration)
-            img_l, img_r = frame.load()
-            _check_pair_size(frame.left_path, frame.right_path, img_l, img_r, cal)
-            x_l, x_r = p.prepare(img_l, img_r, cal)
-            names.append(frame.frame_id)
-            lefts.append(x_l)
-            rights.append(x_r)
-            used.append(cal)
-        used = used[1:]
-    return _result(p, names, p.predict_labels(lefts, rights), used, rule)

@@ -1,4 +1,4 @@
-"""``calq-train``: fit, eval, check and export CalQNet. Each verb loads, calls one library
+"""``calq-train``: fit, eval, check, monitor and export CalQNet. Each verb loads, calls one library
 function and reports; user errors are one line on stderr and exit code 2 (``run_cli``)."""
 
 from __future__ import annotations
@@ -53,6 +53,9 @@ def _batch_bar(enabled: bool) -> Iterator[Progress]:
 
 _PATH = click.Path(path_type=Path)
 _DEVICE = click.Choice(["auto", "cpu", "cuda"])
+_KINDS = click.Choice(["kitti", "euroc", "folder", "synthetic", "rosbag"])
+_RULE = click.Choice(["tolerance", "paper"])
+_RULE_HELP = "tolerance: each label against your tolerance; paper: WODE within 2 sigma of 0."
 
 
 _TOLERANCES = {
@@ -284,7 +287,15 @@ def _format_check(result, as_json: bool) -> str:
     if as_json:
         return json.dumps(result.to_dict(), indent=2)
     lines = []
-    if len(result.frames) > 1:
+    if result.steps:
+        from calq_train.monitor import step_line
+
+        lines += [step_line(s, result.labels) for s in result.steps]
+        first, last = result.steps[0].name, result.steps[-1].name
+        how = "decided" if result.steps[-1].decided else "not decided"
+        n = len(result.steps)
+        lines.append(f"median over {n} pair{'s' * (n > 1)} ({first} .. {last}), {how}:")
+    elif len(result.frames) > 1:
         width = max(len(n) for n, _ in result.frames)
         for n, values in result.frames:
             cells = "  ".join(f"{k} {v:.4f}" for k, v in zip(result.labels, values, strict=True))
@@ -298,6 +309,8 @@ def _format_check(result, as_json: bool) -> str:
             )
         else:
             lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
+    if result.sigma_basis:
+        lines.append(f"({result.sigma_basis})")
     if result.rule == "tolerance":
         lines.append(f"({PREDICTION_NOTE})")
         more = " (look at more frames)" if result.verdict == "uncertain" else ""
@@ -315,29 +328,35 @@ def _format_check(result, as_json: bool) -> str:
 @click.option("--left", type=_PATH, help="Raw left image.")
 @click.option("--right", type=_PATH, help="Raw right image.")
 @click.option("--pairs", type=_PATH, help="Folder with left/ and right/ (or a source root).")
-@click.option(
-    "--source",
-    type=click.Choice(["kitti", "euroc", "folder", "synthetic"]),
-    help="Read --pairs as a sequence source of this kind.",
-)
+@click.option("--source", type=_KINDS, help="Read --pairs as a frame source of this kind.")
 @click.option("--limit", type=int, help="Use the first N pairs of --pairs only.")
+@click.option(
+    "--all", "all_pairs", is_flag=True, help="Judge every pair of --pairs, not up to a decision."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @click.option("--device", type=_DEVICE, default="cpu", show_default=True)
-@click.option(
-    "--rule",
-    type=click.Choice(["tolerance", "paper"]),
-    default="tolerance",
-    show_default=True,
-    help="tolerance: each label against your tolerance; paper: WODE within 2 sigma of 0.",
-)
+@click.option("--rule", type=_RULE, default="tolerance", show_default=True, help=_RULE_HELP)
 @_tolerance_options
 def check(
-    checkpoint, calib, left, right, pairs, source, limit, as_json, device, rule, **tolerances
+    checkpoint,
+    calib,
+    left,
+    right,
+    pairs,
+    source,
+    limit,
+    all_pairs,
+    as_json,
+    device,
+    rule,
+    **tolerances,
 ) -> None:
-    """Verdict (valid / recalibrate / uncertain) on a raw pair, or on the median over many
-    pairs: recalibrate when prediction - 2 sigma exceeds the tolerance, valid when
-    prediction + 2 sigma is below it."""
-    from calq_train.check import Rule, check_pair, check_pairs
+    """Verdict (valid / recalibrate / uncertain) on a raw pair, or on the running median over
+    many pairs, stopping at the first decision (unless --all): recalibrate when prediction -
+    2 sigma exceeds the tolerance, valid when prediction + 2 sigma is below it."""
+    from calq_train.aggregate import Rule, StreamOptions
+    from calq_train.check import check_pair
+    from calq_train.monitor import StreamSource, check_pairs
 
     single = left is not None or right is not None
     if single == (pairs is not None) or (single and (left is None or right is None)):
@@ -346,19 +365,91 @@ def check(
         raise ConfigError("check: --source needs --pairs")
     if limit is not None and limit < 1:
         raise ConfigError(f"--limit: expected a positive integer, got {limit}")
-    cal = None
-    if calib is not None:
-        from calq_datagen.formats import load_calibration
-
-        cal = load_calibration(calib)
+    if all_pairs and pairs is None:
+        raise ConfigError("check: --all needs --pairs")
+    cal = _calibration(calib)
     how = Rule(rule, _tolerances(tolerances))
     if single:
         result = check_pair(checkpoint, left, right, cal, device, how)
     else:
-        result = check_pairs(checkpoint, pairs, cal, source, device, limit, how)
+        options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
+        result = check_pairs(checkpoint, StreamSource(pairs, source), cal, device, how, options)
     for line in result.warnings:
         click.echo(f"warning: {line}", err=True)
     click.echo(_format_check(result, as_json))
+
+
+def _calibration(path: Path | None):
+    if path is None:
+        return None
+    from calq_datagen.formats import load_calibration
+
+    return load_calibration(path)
+
+
+@cli.command()
+@click.argument("source", type=_PATH)
+@click.option("--checkpoint", required=True, type=_PATH, help="A checkpoint with sigma.")
+@click.option(
+    "--kind",
+    type=_KINDS,
+    help="SOURCE is a frame source of this kind (default: a folder with left/ and right/, "
+    "or a ROS bag).",
+)
+@click.option(
+    "--calib",
+    type=_PATH,
+    help="The rig's stored calibration (any calq format; default: the source's, else the "
+    "trained rig's).",
+)
+@click.option("--max-frames", type=int, help="Read at most N frames.")
+@click.option(
+    "--continuous",
+    is_flag=True,
+    help="Go on after a decision, starting a new window (Ctrl-C ends with the summary).",
+)
+@click.option("--device", type=_DEVICE, default="cpu", show_default=True)
+@click.option("--rule", type=_RULE, default="tolerance", show_default=True, help=_RULE_HELP)
+@_tolerance_options
+def monitor(
+    source, checkpoint, kind, calib, max_frames, continuous, device, rule, **tolerances
+) -> None:
+    """Judge a stream of raw pairs frame by frame: one line per frame (its prediction, the
+    running median +- 2 sigma, the verdict so far), stopping at the first decision unless
+    --continuous, then a summary."""
+    from calq_train.aggregate import Rule, StreamOptions
+    from calq_train.check import Predictor
+    from calq_train.monitor import (
+        Stream,
+        StreamLog,
+        StreamSource,
+        decision_line,
+        step_line,
+        summary_lines,
+    )
+
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
+    cal = _calibration(calib)
+    p = Predictor.load(checkpoint, device)
+    options = StreamOptions(continuous=continuous, max_frames=max_frames)
+    stream = Stream(
+        p, StreamSource(source, kind), cal, Rule(rule, _tolerances(tolerances)), options
+    )
+    log, interrupted = StreamLog(), False
+    try:
+        for step in stream:
+            if not log.frames:
+                for line in stream.warnings():
+                    click.echo(f"warning: {line}", err=True)
+            decision = log.add(step)
+            click.echo(step_line(step, p.labels))
+            if decision is not None and continuous:
+                click.echo(decision_line(decision))
+    except KeyboardInterrupt:
+        interrupted = True
+    for line in summary_lines(log, stream.sigma_basis, interrupted):
+        click.echo(line)
 
 
 @cli.command()

@@ -14,8 +14,10 @@ from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import make_sample
-from calq_train.check import Predictor, Rule, check_pair, check_pairs, folder_pairs
+from calq_train.aggregate import Rule, StreamOptions
+from calq_train.check import Predictor, check_pair, folder_pairs
 from calq_train.checkpoint import update_checkpoint
+from calq_train.monitor import StreamSource, check_pairs
 from calq_train.verdict import paper_verdict, tolerance_verdict
 
 FRAMES = [f"00000000{n:02d}.png" for n in range(5, 10)]
@@ -100,14 +102,16 @@ def test_check_a_folder_and_a_source(run, tmp_path):
         (tmp_path / side).mkdir()
         for name in FRAMES:
             shutil.copy(KITTI_EXTRACT / cam / "data" / name, tmp_path / side / name)
-    folder = check_pairs(run / "best.pt", tmp_path)
+    every = StreamOptions(stop_at_decision=False)
+    folder = check_pairs(run / "best.pt", StreamSource(tmp_path), options=every)
     values = np.array([w for _, (w,) in folder.frames])
     (j,) = folder.judgements
     assert len(values) == 5 and j.median == pytest.approx(float(np.median(values)))
     assert folder.verdict == tolerance_verdict(j.median, j.sigma, 1.0)
     single = check_pair(run / "best.pt", *_raw(FRAMES[2]))
     assert values[2] == pytest.approx(single.judgements[0].median, abs=1e-6)
-    source = check_pairs(run / "best.pt", KITTI_ROOT, source="kitti", limit=3)
+    first3 = StreamOptions(stop_at_decision=False, max_frames=3)
+    source = check_pairs(run / "best.pt", StreamSource(KITTI_ROOT, "kitti"), options=first3)
     assert [n.split("/")[-1] for n, _ in source.frames] == [f[:-4] for f in FRAMES[:3]]
     np.testing.assert_allclose([w for _, (w,) in source.frames], values[:3], atol=1e-6)
     assert source.to_dict()["labels"]["wode"]["verdict"] in ("valid", "recalibrate", "uncertain")

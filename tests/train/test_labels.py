@@ -212,7 +212,8 @@ def test_check_output_per_label(harm_run):
     p = type(p)(
         **{**p.__dict__, "sigmas": {"wode": 0.1, "misalignment_px": 0.3, "depth_error": 0.002}}
     )
-    from calq_train.check import CheckResult, Rule
+    from calq_train.aggregate import Rule
+    from calq_train.check import CheckResult
 
     values = np.array([[0.5, 1.4, 0.01], [0.6, 1.6, 0.012], [0.7, 1.5, 0.011]])
     judgements, overall = judge(p, values, Rule())

@@ -1,0 +1,211 @@
+"""The running aggregation on live pairs: ``check --pairs`` stops at the first decision and
+reports the frames used; ``monitor`` streams a folder or a ROS bag frame by frame, stops at the
+decision (or goes on with --continuous), honours --max-frames and Ctrl-C; one-line errors.
+
+The checkpoint is the tiny 1-epoch run of train_support with stored per-k sigmas that make
+the decision fall at the third frame whatever the tiny network predicts: sigma 1000 for one
+or two frames (uncertain against a tolerance of 100), 1e-6 from three frames on (valid)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from test_cli_train import assert_one_line_error, run_cli
+from train_support import shifted_pair, trained_run
+
+from calq_common.images import write_image
+from calq_train.aggregate import Rule, StreamOptions
+from calq_train.check import Predictor
+from calq_train.checkpoint import update_checkpoint
+from calq_train.monitor import StreamSource, check_pairs
+
+N_PAIRS = 8
+TOLERANCE = ["--max-wode", "100"]
+DECIDES_AT_3 = {"wode": {1: 1000.0, 3: 1e-6}}
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    path = tmp_path_factory.mktemp("monitor") / "best.pt"
+    shutil.copy(trained_run(tmp_path_factory) / "best.pt", path)
+    update_checkpoint(path, sigma_frames=DECIDES_AT_3)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory):
+    """``left/`` and ``right/`` of 8 raw 128x128 gray pairs (the trained rig's size)."""
+    root = tmp_path_factory.mktemp("pairs")
+    rng = np.random.default_rng(11)
+    for i in range(N_PAIRS):
+        left, right = shifted_pair(rng, (128, 128), 1, i % 3)
+        for side, img in (("left", left), ("right", right)):
+            (root / side).mkdir(exist_ok=True)
+            write_image(root / side / f"f{i:02d}.png", img[:, :, 0])
+    return root
+
+
+def rule_tolerance(t: float) -> Rule:
+    return Rule(tolerances={"wode": t})
+
+
+def _frame_lines(out: str) -> list[str]:
+    return [line for line in out.splitlines() if " | median of " in line]
+
+
+def test_check_pairs_stops_at_the_decision_and_reports_the_frames_used(ckpt, pairs):
+    result = check_pairs(ckpt, StreamSource(pairs), rule=rule_tolerance(100.0))
+    assert [n for n, _ in result.frames] == ["f00", "f01", "f02"]
+    assert result.verdict == "valid" and result.steps[-1].decided
+    assert [s.estimate.verdict for s in result.steps] == ["uncertain", "uncertain", "valid"]
+    (j,) = result.judgements
+    assert j.sigma == 1e-6
+    assert j.median == pytest.approx(np.median([v for _, (v,) in result.frames]))
+    d = result.to_dict()
+    assert d["frames_used"] == 3 and d["decided"] and "measured" in d["sigma_basis"]
+    assert [r["n"] for r in d["running"]] == [1, 2, 3]
+
+    rule = rule_tolerance(100.0)
+    every = check_pairs(ckpt, StreamSource(pairs), rule=rule, options=StreamOptions(False))
+    assert len(every.frames) == N_PAIRS and every.frames[:3] == result.frames
+    two = check_pairs(ckpt, StreamSource(pairs), rule=rule, options=StreamOptions(max_frames=2))
+    assert len(two.frames) == 2 and two.verdict == "uncertain"
+
+
+def test_check_pairs_on_the_command_line(capsys, ckpt, pairs, tmp_path):
+    code, out, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
+    assert code == 0, err
+    assert len(_frame_lines(out)) == 3 and _frame_lines(out)[0].startswith("f00  wode ")
+    assert "median over 3 pairs (f00 .. f02), decided:" in out
+    assert out.strip().endswith("overall: valid")
+    code, out, _ = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--all", *TOLERANCE
+    )
+    assert code == 0 and json.loads(out)["frames_used"] == N_PAIRS
+    code, out, _ = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--limit", "2"
+    )
+    assert code == 0 and len(json.loads(out)["frames"]) == 2
+    bare = tmp_path / "bare.pt"  # no per-k sigmas: independence assumed, and said
+    shutil.copy(ckpt, bare)
+    update_checkpoint(bare, sigma_frames=None)
+    code, out, _ = run_cli(capsys, "check", "--checkpoint", bare, "--pairs", pairs, "--all")
+    assert code == 0 and "assumed 1.2533 sigma / sqrt(n) (independent frames" in out
+    left, right = pairs / "left" / "f00.png", pairs / "right" / "f00.png"
+    code, _, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--left", left, "--right", right, "--all"
+    )
+    assert_one_line_error(code, err, "--all needs --pairs")
+
+
+def test_monitor_a_folder_stops_at_the_decision(capsys, ckpt, pairs):
+    code, out, err = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, *TOLERANCE)
+    assert code == 0, err
+    lines = _frame_lines(out)
+    assert [line.split()[0] for line in lines] == ["f00", "f01", "f02"]
+    assert lines[0].endswith(": uncertain") and lines[2].endswith(": valid")
+    assert "median of 3 (+- 2 sigma): wode " in lines[2]
+    assert "summary: 3 frames read" in out
+    assert "decided valid after 3 frames (0 .. 2: f00 .. f02)" in out
+    assert out.strip().endswith("overall: valid")
+
+
+def test_monitor_max_frames_and_continuous(capsys, ckpt, pairs):
+    code, out, _ = run_cli(
+        capsys, "monitor", pairs, "--checkpoint", ckpt, "--max-frames", "2", *TOLERANCE
+    )
+    assert code == 0 and len(_frame_lines(out)) == 2
+    assert "not decided: uncertain over 2 frames (0 .. 1: f00 .. f01)" in out
+    code, out, _ = run_cli(
+        capsys, "monitor", pairs, "--checkpoint", ckpt, "--continuous", "--max-frames", "7",
+        *TOLERANCE,
+    )  # fmt: skip
+    assert code == 0 and len(_frame_lines(out)) == 7
+    assert out.count("decided valid after 3 frames (0 .. 2: f00 .. f02)") == 2  # line + summary
+    assert out.count("decided valid after 3 frames (3 .. 5: f03 .. f05)") == 2
+    assert "not decided: uncertain over 1 frame (6 .. 6: f06 .. f06)" in out
+
+
+def test_monitor_ctrl_c_gives_the_summary_so_far(capsys, ckpt, pairs, monkeypatch):
+    calls = []
+    predict = Predictor.predict_labels
+
+    def interrupted(self, lefts, rights):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return predict(self, lefts, rights)
+
+    monkeypatch.setattr(Predictor, "predict_labels", interrupted)
+    code, out, err = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, *TOLERANCE)
+    assert code == 0, err
+    assert len(_frame_lines(out)) == 1 and "summary: 1 frame read (interrupted)" in out
+
+
+def test_monitor_a_ros_bag(capsys, ckpt, pairs, tmp_path):
+    pytest.importorskip("rosbags")
+    from bag_support import BagWriter
+
+    from calq_common.images import read_image
+    from calq_datagen.formats import write_json
+
+    bag = tmp_path / "rig.bag"
+    w = BagWriter(bag)
+    for i in range(N_PAIRS):
+        stamp = 10**9 + i * 10**8
+        for side, topic in (("left", "/cam0/image_raw"), ("right", "/cam1/image_raw")):
+            w.image(topic, stamp, read_image(pairs / side / f"f{i:02d}.png"))
+    w.close()
+    calib = write_json(tmp_path / "rig.json", Predictor.load(ckpt).calibration)
+    for kind in ([], ["--kind", "rosbag"]):
+        code, out, err = run_cli(
+            capsys, "monitor", bag, "--checkpoint", ckpt, "--calib", calib, *kind, *TOLERANCE
+        )
+        assert code == 0, err
+        names = [line.split()[0] for line in _frame_lines(out)]
+        assert names == [f"rig/{10**9 + i * 10**8}" for i in range(3)]
+        assert "decided valid after 3 frames" in out
+    folder = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, *TOLERANCE)[1]
+    # the same pixels give the same predictions, frame by frame
+    assert [line.split()[2] for line in _frame_lines(folder)] == [
+        line.split()[2] for line in _frame_lines(out)
+    ]
+
+
+def test_monitor_bad_source_is_one_line(capsys, ckpt, pairs, tmp_path):
+    code, _, err = run_cli(capsys, "monitor", tmp_path / "nope", "--checkpoint", ckpt)
+    assert_one_line_error(code, err, "nope: no such folder or ROS bag")
+    (tmp_path / "half" / "left").mkdir(parents=True)
+    code, _, err = run_cli(capsys, "monitor", tmp_path / "half", "--checkpoint", ckpt)
+    assert_one_line_error(code, err, "expected folders left/ and right/")
+    code, _, err = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, "--kind", "kitti")
+    assert_one_line_error(code, err)
+    code, _, err = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, "--max-frames", 0)
+    assert_one_line_error(code, err, "--max-frames")
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"not a bag")
+    code, _, err = run_cli(capsys, "monitor", junk, "--checkpoint", ckpt)
+    assert_one_line_error(code, err, "junk.bag")
+
+
+def test_a_long_continuous_summary_lists_the_last_decisions_and_counts_all():
+    from calq_train.aggregate import FrameSigmas, RunningVerdict, run_stream
+    from calq_train.monitor import KEPT_DECISIONS, StreamLog, summary_lines
+
+    running = RunningVerdict(["wode"], FrameSigmas({"wode": 0.1}), {"wode": 1.0}, Rule())
+    items = ((f"f{i}", np.array([0.1 if i % 2 else 3.0])) for i in range(25))
+    log = StreamLog()
+    for step in run_stream(items, running, StreamOptions(continuous=True)):
+        log.add(step)
+    lines = summary_lines(log, "basis")
+    assert log.frames == 25 and sum(log.counts.values()) == 25
+    assert f"  25 decisions (recalibrate 13, valid 12); the last {KEPT_DECISIONS}:" in lines
+    assert lines[-3:] == [
+        "  WODE 3.000 +- 0.100 (tolerance 1.000): recalibrate",
+        "  (basis)",
+        "  overall: recalibrate",
+    ]
+    assert sum("decided " in line for line in lines) == KEPT_DECISIONS
