@@ -233,8 +233,10 @@ def run_eval(args: argparse.Namespace) -> None:
 
     state = _load_state()
     for key, row in state["rows"].items():
-        if not (REPO / row["run"] / "best.pt").is_file():
+        if not (REPO / row["run"] / "best.pt").is_file() or _epochs_done(row["run"]) < 8:
             continue
+        if {"test", "drift"} <= set(row.get("eval", {})):
+            continue  # evaluated already
         for split in ("test", "drift"):
             _eval(state, key, split)
         ckpt = load_checkpoint(REPO / row["run"] / "best.pt")
@@ -267,34 +269,49 @@ def _decide_balanced(state: dict[str, Any]) -> None:
         state.setdefault("balanced", {})[scale] = {"arch": arch, "low_se": se, "helps": helps}
 
 
+def _best_visible(state: dict[str, Any]) -> str | None:
+    """The rule (e) row with the lowest drift-split sigma (None before eval)."""
+    keys = [f"paper-uniform-{arch}-{VISIBLE}" for arch in ARCHS]
+    sigmas = {
+        k: state["rows"][k]["eval"]["drift"]["sigma"]
+        for k in keys
+        if "drift" in state["rows"].get(k, {}).get("eval", {})
+    }
+    return min(sigmas, key=sigmas.__getitem__) if sigmas else None
+
+
 def _frames(state: dict[str, Any]) -> None:
-    arch = _best_arch(state, "paper")
-    key = f"paper-uniform-{arch}"
+    """Rule (c): the best paper-scale uniform wode model and the best rule (e) model on the
+    sequence split of the same recipe."""
     shards = _shards("paper", "uniform", state["commands"], sequence=True)
-    row = dict(state["rows"][key])
-    state["rows"][f"{key}-sequence"] = {**row, "shards": shards}
+    best = _best_arch(state, "paper")
+    keys = [k for k in (f"paper-uniform-{best}" if best else None, _best_visible(state)) if k]
     frames = [a for k in FRAMES for a in ("--frames", str(k))]
-    _eval_frames(state, f"{key}-sequence", frames)
-
-
-def _eval_frames(state: dict[str, Any], key: str, frames: list[str]) -> None:
-    row = state["rows"][key]
-    out = f"{row['run']}/eval_sequence"
-    argv = [_tool("calq-train"), "eval", "--checkpoint", f"{row['run']}/best.pt"]
-    argv += ["--shards", row["shards"], "--split", "sequence", "--out", out, *frames]
-    _run(argv, state["commands"])
-    metrics = json.loads((REPO / out / "metrics.json").read_text())
-    state["frames"] = {"row": key, "table": metrics["frames"]}
+    state["frames"] = {}
+    for key in keys:
+        row = state["rows"][key]
+        out = f"{row['run']}/eval_sequence"
+        argv = [_tool("calq-train"), "eval", "--checkpoint", f"{row['run']}/best.pt"]
+        argv += ["--shards", shards, "--split", "sequence", "--out", out, *frames]
+        _run(argv, state["commands"])
+        metrics = json.loads((REPO / out / "metrics.json").read_text())
+        state["frames"][key] = {"label": row.get("label", "wode"), "table": metrics["frames"]}
+        _save_state(state)
 
 
 def _row_line(key: str, row: dict[str, Any]) -> str:
     t, d = row["eval"]["test"], row["eval"]["drift"]
     scale, sampling = key.split("-")[:2]
     size = "696x256" if key.endswith("696x256") else "348x128"
+    label = row.get("label", "wode")
+    if label == "wode":
+        high = f"{_f(d['high_rmse'])} ({d['n_high']}) | {_f(d['low_rmse'])}"
+    else:
+        high = f"spread {_f(d['spread'])} | n/a"
     return (
-        f"| {scale} | {row['arch']} | {sampling} | {size} | {row['params']:,} | "
+        f"| {scale} | {row['arch']} | {label} | {sampling} | {size} | {row['params']:,} | "
         f"{row['train_samples_per_s']:.1f} | {_f(t['sigma'])} | {_f(d['sigma'])} | "
-        f"{_f(d['spearman'])} | {_f(d['high_rmse'])} ({d['n_high']}) | {_f(d['low_rmse'])} |"
+        f"{_f(d['spearman'])} | {high} |"
     )
 
 
@@ -303,11 +320,11 @@ def markdown(r: dict[str, Any]) -> list[str]:
     lines += [__doc__.split("\n\n", 1)[1].split("``python -m")[0].strip(), ""]
     lines += _commands(r)
     lines += [
-        "| d_thr | arch | sampling | input | params | samples/s (CPU fit) | sigma test | "
+        "| d_thr | arch | label | sampling | input | params | samples/s (CPU fit) | sigma test | "
         "sigma drift | Spearman drift | high-bin RMSE (n) | low-bin RMSE |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    lines += [_row_line(k, v) for k, v in r["rows"].items() if "eval" in v and "drift" in v["eval"]]
+    lines += [_row_line(k, v) for k, v in r["rows"].items() if "drift" in v.get("eval", {})]
     lines.append("")
     for scale, b in r.get("balanced", {}).items():
         verdict = "helps" if b["helps"] else "does not help"
@@ -315,14 +332,15 @@ def markdown(r: dict[str, Any]) -> list[str]:
             f"- {scale} scale, {b['arch']}: balanced sampling {verdict} by rule (b) "
             f"(bootstrap SE of the low-bin difference {b['low_se']:.3f})."
         )
-    if "frames" in r:
-        lines += ["", f"k-frame decisions ({r['frames']['row']}, `sequence` split):", ""]
-        lines += ["| k | windows | sigma of the median | decided share | accuracy of decided |"]
-        lines += ["|---:|---:|---:|---:|---:|"]
-        for k in r["frames"]["table"]:
+    for key, fr in r.get("frames", {}).items():
+        lines += ["", f"k-frame decisions of `{key}` ({fr['label']}, `sequence` split):", ""]
+        lines += ["| k | windows | sigma of the median | sigma if independent | decided share "]
+        lines[-1] += "| accuracy of decided |"
+        lines += ["|---:|---:|---:|---:|---:|---:|"]
+        for k in fr["table"]:
             lines.append(
-                f"| {k['k']} | {k['n']} | {_f(k['sigma'])} | {_f(k['decided_share'], '.2f')} | "
-                f"{_f(k['accuracy'])} |"
+                f"| {k['k']} | {k['n']} | {_f(k['sigma'])} | {_f(k.get('sigma_if_independent'))} "
+                f"| {_f(k['decided_share'], '.2f')} | {_f(k['accuracy'])} |"
             )
     return [*lines, ""]
 
