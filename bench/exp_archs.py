@@ -152,11 +152,11 @@ def run_fit(args: argparse.Namespace) -> None:
             for arch in ARCHS:
                 _fit(state, f"{scale}-uniform-{arch}", shards, arch, config)
         if "balanced" in args.stages:
-            arch = _best_arch(state, scale)
-            if arch is None:
+            best = _best_arch(state, scale)
+            if best is None:
                 raise SystemExit(f"{scale}: evaluate the uniform rows first (... eval)")
             shards = _shards(scale, "balanced", state["commands"])
-            _fit(state, f"{scale}-balanced-{arch}", shards, arch, config)
+            _fit(state, f"{scale}-balanced-{best}", shards, best, config)
     if "visible" in args.stages:
         shards = _shards("paper", "uniform", state["commands"])
         config_mis = _config(label=VISIBLE)
