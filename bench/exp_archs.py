@@ -332,6 +332,7 @@ def markdown(r: dict[str, Any]) -> list[str]:
             f"- {scale} scale, {b['arch']}: balanced sampling {verdict} by rule (b) "
             f"(bootstrap SE of the low-bin difference {b['low_se']:.3f})."
         )
+        lines += ["", *_bin_table(r, scale, b["arch"])]
     for key, fr in r.get("frames", {}).items():
         lines += ["", f"k-frame decisions of `{key}` ({fr['label']}, `sequence` split):", ""]
         lines += ["| k | windows | sigma of the median | sigma if independent | decided share "]
@@ -342,6 +343,22 @@ def markdown(r: dict[str, Any]) -> list[str]:
                 f"| {k['k']} | {k['n']} | {_f(k['sigma'])} | {_f(k.get('sigma_if_independent'))} "
                 f"| {_f(k['decided_share'], '.2f')} | {_f(k['accuracy'])} |"
             )
+    return [*lines, ""]
+
+
+def _bin_table(r: dict[str, Any], scale: str, arch: str) -> list[str]:
+    """RMSE per true-wode bin on the drift split, uniform against balanced training."""
+    bins = {}
+    for sampling in SAMPLINGS:
+        row = r["rows"][f"{scale}-{sampling}-{arch}"]
+        m = json.loads((REPO / row["run"] / "eval_drift" / "metrics.json").read_text())
+        bins[sampling] = {(b["from"], b["to"]): b for b in m["by_bin"]}
+    lines = ["| true wode bin | n | RMSE uniform | RMSE balanced |", "|---|---:|---:|---:|"]
+    for key, u in bins["uniform"].items():
+        b = bins["balanced"].get(key, {})
+        lines.append(
+            f"| {key[0]:.2f}-{key[1]:.2f} | {u['n']} | {_f(u['rmse'])} | {_f(b.get('rmse'))} |"
+        )
     return [*lines, ""]
 
 
