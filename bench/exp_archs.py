@@ -40,6 +40,12 @@ Decided before any of it ran (this docstring was committed before the first fit)
   signal the images do show; the number read is its ``drift`` sigma against its spread. The
   k-frame table (c) is also made for the best of these.
 
+  (f) Added with (e), before it ran: what the images hold at each input size, without
+  learning. On each scale's ``drift`` split, SIFT ``e_epi`` (method section 6) of every pair
+  at 696x256 and area-downscaled to 348x128, in full-size pixels; its Spearman with the true
+  ``misalignment_px``. A size holds a detectable signal for a classical matcher when that
+  Spearman is at least 0.5.
+
 ``python -m bench.exp_archs fit`` trains what is missing (resumable), ``... eval`` evaluates
 every trained row with the current ``calq-train eval`` and stores the table in
 ``bench/long_results.json`` (``make bench`` copies it into BENCHMARKS.md).
@@ -269,6 +275,53 @@ def _decide_balanced(state: dict[str, Any]) -> None:
         state.setdefault("balanced", {})[scale] = {"arch": arch, "low_se": se, "helps": helps}
 
 
+def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, Any]:
+    """Rule (f): Spearman of SIFT ``e_epi`` (full-size px) with ``misalignment_px`` and with
+    ``wode`` over the drift split of ``shards``, per input size."""
+    import cv2
+    from scipy.stats import spearmanr
+
+    from calq_datagen.geometry.epipolar import epipolar_error
+    from calq_datagen.shards import shard_paths
+    from calq_datagen.shards.reader import ShardReader
+
+    full_w = 1392  # the synthetic rig's raw width: full-size pixels
+    e = {size: [] for size in sizes}
+    mis, wode = [], []
+    for path in shard_paths(REPO / shards, "drift"):
+        with ShardReader(path) as r:
+            labels = r.labels()
+            mis += list(labels["misalignment_px"])
+            wode += list(labels["wode"])
+            for i in range(len(r)):
+                left, right = r.pair(i)
+                for size in sizes:
+                    a = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+                    b = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+                    e[size].append(epipolar_error(a, b).e_epi * full_w / size[0])
+    out = {}
+    for size, values in e.items():
+        v = np.asarray(values)
+        ok = np.isfinite(v)
+        out["x".join(map(str, size))] = {
+            "valid": int(ok.sum()),
+            "n": int(v.size),
+            "spearman_misalignment": float(spearmanr(v[ok], np.asarray(mis)[ok])[0]),
+            "spearman_wode": float(spearmanr(v[ok], np.asarray(wode)[ok])[0]),
+        }
+    return out
+
+
+def run_detect(args: argparse.Namespace) -> None:
+    state = _load_state()
+    state["detect"] = {
+        scale: detectability(f"data/shards/a16_{scale}_uniform", ((696, 256), (348, 128)))
+        for scale in SCALES
+    }
+    _save_state(state)
+    print(json.dumps(state["detect"], indent=1))
+
+
 def _best_visible(state: dict[str, Any]) -> str | None:
     """The rule (e) row with the lowest drift-split sigma (None before eval)."""
     keys = [f"paper-uniform-{arch}-{VISIBLE}" for arch in ARCHS]
@@ -364,11 +417,11 @@ def _bin_table(r: dict[str, Any], scale: str, arch: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.exp_archs", description=__doc__)
-    ap.add_argument("what", choices=("fit", "eval"))
+    ap.add_argument("what", choices=("fit", "eval", "detect"))
     stages = ("uniform", "balanced", "visible", "size", "frames")
     ap.add_argument("--stages", nargs="+", default=["uniform"], choices=stages)
     args = ap.parse_args(argv)
-    {"fit": run_fit, "eval": run_eval}[args.what](args)
+    {"fit": run_fit, "eval": run_eval, "detect": run_detect}[args.what](args)
     if args.what == "eval":
         print("\n".join(_load()["markdown"]))
     return 0
