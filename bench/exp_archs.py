@@ -286,8 +286,9 @@ def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, 
     from calq_datagen.shards.reader import ShardReader
 
     full_w = 1392  # the synthetic rig's raw width: full-size pixels
-    e = {size: [] for size in sizes}
-    mis, wode = [], []
+    e: dict[tuple[int, int], list[float]] = {size: [] for size in sizes}
+    mis: list[float] = []
+    wode: list[float] = []
     for path in shard_paths(REPO / shards, "drift"):
         with ShardReader(path) as r:
             labels = r.labels()
@@ -296,8 +297,8 @@ def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, 
             for i in range(len(r)):
                 left, right = r.pair(i)
                 for size in sizes:
-                    a = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
-                    b = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+                    a = cv2.resize(left, size, interpolation=cv2.INTER_AREA).astype(np.uint8)
+                    b = cv2.resize(right, size, interpolation=cv2.INTER_AREA).astype(np.uint8)
                     e[size].append(epipolar_error(a, b).e_epi * full_w / size[0])
     out = {}
     for size, values in e.items():
