@@ -250,6 +250,8 @@ def run_eval(args: argparse.Namespace) -> None:
         row["train_samples_per_s"] = _throughput(row)
         _save_state(state)
     _decide_balanced(state)
+    if DETECT.is_file():
+        state["detect"] = json.loads(DETECT.read_text())
     if "frames" in args.stages:
         _frames(state)
     _save_state(state)
@@ -313,14 +315,16 @@ def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, 
     return out
 
 
+DETECT = REPO / EXP / "detect.json"  # its own file: a running fit rewrites the state
+
+
 def run_detect(args: argparse.Namespace) -> None:
-    state = _load_state()
-    state["detect"] = {
+    detect = {
         scale: detectability(f"data/shards/a16_{scale}_uniform", ((696, 256), (348, 128)))
         for scale in SCALES
     }
-    _save_state(state)
-    print(json.dumps(state["detect"], indent=1))
+    DETECT.write_text(json.dumps(detect, indent=1))
+    print(json.dumps(detect, indent=1))
 
 
 def _best_visible(state: dict[str, Any]) -> str | None:
