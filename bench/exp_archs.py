@@ -391,6 +391,17 @@ def markdown(r: dict[str, Any]) -> list[str]:
             f"(bootstrap SE of the low-bin difference {b['low_se']:.3f})."
         )
         lines += ["", *_bin_table(r, scale, b["arch"])]
+    if "detect" in r:
+        lines += ["", "Rule (f), SIFT `e_epi` on the `drift` split (no learning):", ""]
+        lines += ["| d_thr | input | pairs with matches | Spearman with misalignment_px | "]
+        lines[-1] += "Spearman with wode |"
+        lines += ["|---|---|---:|---:|---:|"]
+        for scale, sizes in r["detect"].items():
+            for size, v in sizes.items():
+                lines.append(
+                    f"| {scale} | {size} | {v['valid']}/{v['n']} | "
+                    f"{_f(v['spearman_misalignment'])} | {_f(v['spearman_wode'])} |"
+                )
     for key, fr in r.get("frames", {}).items():
         lines += ["", f"k-frame decisions of `{key}` ({fr['label']}, `sequence` split):", ""]
         lines += ["| k | windows | sigma of the median | sigma if independent | decided share "]
