@@ -8,6 +8,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from shard_support import unit_attrs
 
 from calq_common.errors import ShardError
 from calq_datagen.shards import (
@@ -24,17 +25,7 @@ H, W = 8, 16
 
 
 def _attrs(**more) -> dict:
-    return {
-        "calibration": "{}",
-        "d_thr": [0.05] * 6,
-        "delta_thr": 0.01,
-        "range_factor": 1.5,
-        "seed": 0,
-        "split": "sequence",
-        "output_size": [W, H],
-        "pipeline": {"name": "unit"},
-        **more,
-    }
+    return unit_attrs(more.pop("split", "sequence"), (W, H), **more)
 
 
 def _record(k: int, group: int | None, pos: int | None) -> SampleRecord:

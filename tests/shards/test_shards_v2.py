@@ -9,6 +9,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from shard_support import unit_attrs
 
 from calq_common.errors import ShardError
 from calq_datagen.shards import (
@@ -29,17 +30,7 @@ HARM = ("misalignment_px", "depth_error", "misalignment_px_exact", "depth_error_
 
 
 def _attrs(**more) -> dict:
-    return {
-        "calibration": "{}",
-        "d_thr": [0.05] * 6,
-        "delta_thr": 0.01,
-        "range_factor": 1.5,
-        "seed": 0,
-        "split": "train",
-        "output_size": [W, H],
-        "pipeline": {"name": "unit"},
-        **more,
-    }
+    return unit_attrs(more.pop("split", "train"), (W, H), **more)
 
 
 def _rect(k: int) -> dict[str, np.ndarray]:
