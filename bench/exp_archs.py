@@ -114,8 +114,18 @@ def _load_state() -> dict[str, Any]:
 
 
 def _save_state(state: dict[str, Any]) -> None:
+    """Write ``state`` merged into what is on disk (a fit and an eval may run side by side):
+    rows are merged key by key, commands united in order, other keys replaced."""
     STATE.parent.mkdir(parents=True, exist_ok=True)
-    STATE.write_text(json.dumps(state, indent=1))
+    disk = _load_state()
+    for key, row in state["rows"].items():
+        disk["rows"][key] = {**disk["rows"].get(key, {}), **row}
+    state["rows"] = disk["rows"]
+    seen = {json.dumps(c, sort_keys=True) for c in disk["commands"]}
+    disk["commands"] += [c for c in state["commands"] if json.dumps(c, sort_keys=True) not in seen]
+    state["commands"] = disk["commands"]
+    disk.update({k: v for k, v in state.items() if k not in ("rows", "commands")})
+    STATE.write_text(json.dumps(disk, indent=1))
 
 
 def _epochs_done(run_dir: str) -> int:
