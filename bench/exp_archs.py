@@ -46,6 +46,13 @@ Decided before any of it ran (this docstring was committed before the first fit)
   ``misalignment_px``. A size holds a detectable signal for a classical matcher when that
   Spearman is at least 0.5.
 
+  (g) Added after (e) had run (CalQNet learnt ``misalignment_px``, 5.1 px against a 21 px
+  spread, while the correlation network and every ``wode`` row learnt nothing): (d) is not
+  run, since a network that learns nothing at 348x128 on the paper scale's visible label
+  cannot tell what input size the small regime needs. Instead CalQNet on ``misalignment_px``
+  at the tolerance scale, 348x128, same budget; the small regime is detectable at that size
+  when its ``drift`` Spearman is at least 0.5.
+
 ``python -m bench.exp_archs fit`` trains what is missing (resumable), ``... eval`` evaluates
 every trained row with the current ``calq-train eval`` and stores the table in
 ``bench/long_results.json`` (``make bench`` copies it into BENCHMARKS.md).
@@ -178,6 +185,10 @@ def run_fit(args: argparse.Namespace) -> None:
         config_mis = _config(label=VISIBLE)
         for arch in ARCHS:
             _fit(state, f"paper-uniform-{arch}-{VISIBLE}", shards, arch, config_mis)
+    if "small" in args.stages:  # rule (g)
+        shards = _shards("tolerance", "uniform", state["commands"])
+        config_mis = _config(label=VISIBLE)
+        _fit(state, f"tolerance-uniform-calqnet-{VISIBLE}", shards, "calqnet", config_mis)
     if "size" in args.stages:
         shards = _shards("tolerance", "uniform", state["commands"])
         big = _config((696, 256))
@@ -444,7 +455,7 @@ def _bin_table(r: dict[str, Any], scale: str, arch: str) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.exp_archs", description=__doc__)
     ap.add_argument("what", choices=("fit", "eval", "detect"))
-    stages = ("uniform", "balanced", "visible", "size", "frames")
+    stages = ("uniform", "balanced", "visible", "small", "size", "frames")
     ap.add_argument("--stages", nargs="+", default=["uniform"], choices=stages)
     args = ap.parse_args(argv)
     {"fit": run_fit, "eval": run_eval, "detect": run_detect}[args.what](args)
