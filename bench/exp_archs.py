@@ -273,6 +273,7 @@ def run_eval(args: argparse.Namespace) -> None:
     _decide_balanced(state)
     if DETECT.is_file():
         state["detect"] = json.loads(DETECT.read_text())
+    state["structure"] = {s: label_structure(f"data/shards/a16_{s}_uniform") for s in SCALES}
     if "frames" in args.stages:
         _frames(state)
     _save_state(state)
@@ -337,6 +338,31 @@ def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, 
 
 
 DETECT = REPO / EXP / "detect.json"  # its own file: a running fit rewrites the state
+
+
+def label_structure(shards: str) -> dict[str, float]:
+    """What WODE is made of on the drift split of ``shards``: the share of its terms
+    ``|w_i d_i|`` from the translations (median, 10th percentile) and its Spearman with the
+    harm labels."""
+    from scipy.stats import spearmanr
+
+    from calq_datagen.shards import shard_paths
+    from calq_datagen.shards.reader import ShardReader
+
+    cols: dict[str, list[np.ndarray]] = {}
+    for path in shard_paths(REPO / shards, "drift"):
+        with ShardReader(path) as r:
+            for k, v in r.labels().items():
+                cols.setdefault(k, []).append(np.asarray(v))
+    a = {k: np.concatenate(v) for k, v in cols.items()}
+    terms = np.abs(a["weights"] * a["disturbance"])
+    share = terms[:, :3].sum(axis=1) / terms.sum(axis=1)
+    return {
+        "translation_share_median": float(np.median(share)),
+        "translation_share_p10": float(np.percentile(share, 10)),
+        "spearman_misalignment": float(spearmanr(a["wode"], a["misalignment_px"])[0]),
+        "spearman_depth_error": float(spearmanr(a["wode"], a["depth_error"])[0]),
+    }
 
 
 def run_detect(args: argparse.Namespace) -> None:
@@ -423,6 +449,17 @@ def markdown(r: dict[str, Any]) -> list[str]:
                     f"| {scale} | {size} | {v['valid']}/{v['n']} | "
                     f"{_f(v['spearman_misalignment'])} | {_f(v['spearman_wode'])} |"
                 )
+    if "structure" in r:
+        lines += ["", "What `wode` is made of on the `drift` split (its terms `|w_i d_i|`):", ""]
+        lines += ["| d_thr | translation share, median | 10th percentile | Spearman with "]
+        lines[-1] += "misalignment_px | Spearman with depth_error |"
+        lines += ["|---|---:|---:|---:|---:|"]
+        for scale, v in r["structure"].items():
+            lines.append(
+                f"| {scale} | {v['translation_share_median']:.2f} | "
+                f"{v['translation_share_p10']:.2f} | {_f(v['spearman_misalignment'])} | "
+                f"{_f(v['spearman_depth_error'])} |"
+            )
     for key, fr in r.get("frames", {}).items():
         lines += ["", f"k-frame decisions of `{key}` ({fr['label']}, `sequence` split):", ""]
         lines += ["| k | windows | sigma of the median | sigma if independent | decided share "]
