@@ -73,6 +73,17 @@ class LiveFrame:
     calibration: StereoCalibration
 
 
+def _rendered_synthetic(root: Path, given: dict) -> tuple[str, dict]:
+    """A synthetic sequence already rendered under ``root`` is read as it is, as the KITTI
+    source over it (the ``synthetic`` kind would render it again unless it matches the
+    default recipe); a folder without one keeps the ``synthetic`` kind (rendered first)."""
+    from calq_datagen.synthetic.sequence import CAMERAS, DATE, DRIVE, MARKER
+
+    if (root / DATE / DRIVE / MARKER).is_file():
+        return "kitti", {"drives": [DRIVE], "cameras": CAMERAS}
+    return "synthetic", given
+
+
 def open_frames(
     p: Predictor, src: StreamSource, calib: StereoCalibration | None
 ) -> Iterator[LiveFrame]:
@@ -96,6 +107,8 @@ def open_frames(
     from calq_datagen.sources import open_source
 
     given = {"calibration": calib} if calib is not None and kind in CALIBRATED_KINDS else {}
+    if kind == "synthetic":
+        kind, given = _rendered_synthetic(root, given)
     frames = open_source(kind, root, **given).frames()
     if not frames:
         raise SourceError(f"{root}: source {kind!r} has no frames")

@@ -209,3 +209,30 @@ def test_a_long_continuous_summary_lists_the_last_decisions_and_counts_all():
         "  overall: recalibrate",
     ]
     assert sum("decided " in line for line in lines) == KEPT_DECISIONS
+
+
+def test_monitor_reads_a_rendered_synthetic_sequence_as_it_is(capsys, ckpt, tmp_path, monkeypatch):
+    """A rendered sequence of another length than the synthetic kind's default (100 frames) is
+    read as it is: nothing is rendered again (that rewrote the user's data folder)."""
+    from calq_datagen.synthetic import sequence
+
+    sequence.render_sequence(tmp_path / "syn", frames=3, seed=0, image_size=(128, 128))
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("the rendered sequence was rendered again")
+
+    monkeypatch.setattr(sequence, "render_sequence", no_render)
+    code, out, err = run_cli(
+        capsys,
+        "monitor",
+        tmp_path / "syn",
+        "--kind",
+        "synthetic",
+        "--checkpoint",
+        ckpt,
+        *TOLERANCE,
+        "--max-frames",
+        "3",
+    )
+    assert code == 0, err
+    assert len(_frame_lines(out)) == 3
