@@ -259,14 +259,15 @@ def run_eval(args: argparse.Namespace) -> None:
     from calq_train.model import parameter_count
 
     state = _load_state()
-    for key, row in state["rows"].items():
-        if not (REPO / row["run"] / "best.pt").is_file() or _epochs_done(row["run"]) < 8:
+    for key in list(state["rows"]):
+        run = state["rows"][key]["run"]
+        if not (REPO / run / "best.pt").is_file() or _epochs_done(run) < 8:
             continue
-        if {"test", "drift"} <= set(row.get("eval", {})):
-            continue  # evaluated already
-        for split in ("test", "drift"):
-            _eval(state, key, split)
-        ckpt = load_checkpoint(REPO / row["run"] / "best.pt")
+        if not {"test", "drift"} <= set(state["rows"][key].get("eval", {})):
+            for split in ("test", "drift"):
+                _eval(state, key, split)
+        row = state["rows"][key]  # _save_state replaces the rows with merged copies
+        ckpt = load_checkpoint(REPO / run / "best.pt")
         row["params"] = parameter_count(model_from_checkpoint(ckpt))
         row["train_samples_per_s"] = _throughput(row)
         _save_state(state)
