@@ -431,7 +431,13 @@ def markdown(r: dict[str, Any]) -> list[str]:
         "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     lines += [_row_line(k, v) for k, v in r["rows"].items() if "drift" in v.get("eval", {})]
-    lines.append("")
+    lines += [
+        "",
+        "The fits shared the two cores with other work (tests, generation), so their "
+        "samples/s vary with the load; the quiet per-arch rates are in section 4. Rule (d) "
+        "was not run (rule (g)). No GPU was lent: no full-size rows.",
+        "",
+    ]
     for scale, b in r.get("balanced", {}).items():
         verdict = "helps" if b["helps"] else "does not help"
         lines.append(
