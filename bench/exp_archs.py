@@ -53,6 +53,14 @@ Decided before any of it ran (this docstring was committed before the first fit)
   at the tolerance scale, 348x128, same budget; the small regime is detectable at that size
   when its ``drift`` Spearman is at least 0.5.
 
+  (h) Exploratory, added after every row above had run and after a probe found the trained
+  correlation volume peaking at ``dy = 0`` for all 128 probed drift pairs: the
+  ``correlation-centred`` network, the same one with its matching features centred per
+  channel over the image before the cosine (so that the similarity reads local structure,
+  not each channel's image-wide offset). One run on ``misalignment_px`` at the paper scale,
+  same budget; it meets the 25 % goal if its ``drift`` sigma is at most 0.75 times CalQNet's
+  5.60 px, i.e. 4.20 px. Reported whatever it says.
+
 ``python -m bench.exp_archs fit`` trains what is missing (resumable), ``... eval`` evaluates
 every trained row with the current ``calq-train eval`` and stores the table in
 ``bench/long_results.json`` (``make bench`` copies it into BENCHMARKS.md).
@@ -189,6 +197,11 @@ def run_fit(args: argparse.Namespace) -> None:
         shards = _shards("tolerance", "uniform", state["commands"])
         config_mis = _config(label=VISIBLE)
         _fit(state, f"tolerance-uniform-calqnet-{VISIBLE}", shards, "calqnet", config_mis)
+    if "centred" in args.stages:  # rule (h)
+        shards = _shards("paper", "uniform", state["commands"])
+        config_mis = _config(label=VISIBLE)
+        key = f"paper-uniform-correlation-centred-{VISIBLE}"
+        _fit(state, key, shards, "correlation-centred", config_mis)
     if "size" in args.stages:
         shards = _shards("tolerance", "uniform", state["commands"])
         big = _config((696, 256))
@@ -499,7 +512,7 @@ def _bin_table(r: dict[str, Any], scale: str, arch: str) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.exp_archs", description=__doc__)
     ap.add_argument("what", choices=("fit", "eval", "detect"))
-    stages = ("uniform", "balanced", "visible", "small", "size", "frames")
+    stages = ("uniform", "balanced", "visible", "small", "centred", "size", "frames")
     ap.add_argument("--stages", nargs="+", default=["uniform"], choices=stages)
     args = ap.parse_args(argv)
     {"fit": run_fit, "eval": run_eval, "detect": run_detect}[args.what](args)
