@@ -91,7 +91,10 @@ def cli() -> None:
 @click.option("--batch-size", type=int, help="Samples per step and process (default 16).")
 @click.option("--lr", type=float, help="Adam learning rate (default 1e-4).")
 @click.option("--input-size", type=_Size(), help="Network input WxH (default: the shards').")
-@click.option("--arch", help="Network: calqnet (default), left-only, correlation, early-fusion.")
+@click.option(
+    "--arch",
+    help="Network: calqnet (default), left-only, correlation, correlation-centred, early-fusion.",
+)
 @click.option("--workers", type=int, help="DataLoader worker processes (default 2).")
 @click.option("--device", type=_DEVICE, help="auto (CUDA when available), cpu or cuda.")
 @click.option("--out", type=_PATH, help="Run folder (default runs/<shards folder name>).")

@@ -29,7 +29,13 @@ HEAD_UNITS: tuple[int, int] = (512, 128)
 DOWNSAMPLING = 2 ** len(BACKBONE_FILTERS)  # 128: seven 2x2 max-pools
 DEFAULT_INPUT_SIZE = (696, 256)  # (w, h): half of KITTI's 1392x512, the default shard size
 # The accepted ``arch`` names: the paper's Siamese first, then those of calq_train.archs.
-ARCHS: tuple[str, ...] = ("calqnet", "left-only", "correlation", "early-fusion")
+ARCHS: tuple[str, ...] = (
+    "calqnet",
+    "left-only",
+    "correlation",
+    "correlation-centred",
+    "early-fusion",
+)
 
 
 def feature_map_size(input_size: tuple[int, int]) -> tuple[int, int]:

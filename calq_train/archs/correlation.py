@@ -165,6 +165,8 @@ class CorrelationNet(PixelModel):
         """Pixel images (B, C, H, W) -> unit-norm matching features (B, 32, H/4, W/4)."""
         return functional.normalize(self.backbone(self.normalise(x)), dim=1)
 
+    # ``correlation-centred`` (:class:`CentredCorrelationNet`) overrides :meth:`features`.
+
     def volume(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """The cosine correlation volume (B, 17 * 18, H/4, W/4) of a pixel-unit pair."""
         b = left.shape[0]
@@ -180,3 +182,15 @@ class CorrelationNet(PixelModel):
         w, h = self.spec.input_size
         fw, fh = -(-w // FEATURE_STRIDE), -(-h // FEATURE_STRIDE)
         return f"volume {2 * MAX_VERTICAL + 1}x{len(DISPARITIES)} offsets (dy x d) at {fw}x{fh}"
+
+
+class CentredCorrelationNet(CorrelationNet):
+    """``correlation-centred``: :class:`CorrelationNet` whose matching features are centred
+    per channel over each image before the unit norm, so that the cosine reads local
+    structure rather than each channel's image-wide offset (in the same spirit as the zero
+    mean of ZNCC). Trained, the plain network's volume peaked at ``dy = 0`` for every probed
+    drift pair whatever its misalignment (BENCHMARKS.md section 6, rule (h))."""
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.backbone(self.normalise(x))
+        return functional.normalize(f - f.mean(dim=(2, 3), keepdim=True), dim=1)

@@ -98,6 +98,26 @@ def test_correlation_sees_a_vertical_shift_at_its_offset():
     assert (dy - 8, k - 4) == (4, 0) and float(mean.max()) == pytest.approx(1.0, abs=1e-5)
 
 
+def test_centred_correlation_features_ignore_a_channel_offset():
+    """The centred network's matching features are those of the backbone less each channel's
+    mean over the image: a constant added to a channel of the backbone output changes nothing
+    (the plain network's cosine is dominated by such offsets)."""
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, 64, 96) * 255
+    plain = build_model("correlation", (96, 64)).eval()
+    centred = build_model("correlation-centred", (96, 64)).eval()
+    centred.load_state_dict(plain.state_dict())
+    last = centred.backbone[-1]
+    with torch.no_grad():
+        before = centred.features(x)
+        plain_before = plain.features(x)
+        for net in (centred, plain):
+            net.backbone[-1].bias += 5.0 * torch.arange(last.out_channels, dtype=torch.float32)
+        torch.testing.assert_close(centred.features(x), before, atol=1e-5, rtol=1e-4)
+        assert (plain.features(x) - plain_before).abs().max() > 0.1
+    assert before.shape == (2, 32, 16, 24)
+
+
 def _checkpoint_of(arch: str, tmp_path_factory, tmp_path) -> tuple:
     """The tiny trained run's best.pt with a fresh ``arch`` network in place of its model."""
     ckpt = load_checkpoint(trained_run(tmp_path_factory) / "best.pt")
