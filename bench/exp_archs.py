@@ -80,6 +80,7 @@ import yaml
 
 from bench.experiments import LABELS, TOLERANCE_D_THR, _f, _write_yaml
 from bench.long import REPO, _commands, _load, _now, _run, _store, _tool
+from bench.probes import detectability, label_structure
 
 EXP = "runs/exp_archs"
 STATE = REPO / EXP / "state.json"
@@ -313,70 +314,7 @@ def _decide_balanced(state: dict[str, Any]) -> None:
         state.setdefault("balanced", {})[scale] = {"arch": arch, "low_se": se, "helps": helps}
 
 
-def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, Any]:
-    """Rule (f): Spearman of SIFT ``e_epi`` (full-size px) with ``misalignment_px`` and with
-    ``wode`` over the drift split of ``shards``, per input size."""
-    import cv2
-    from scipy.stats import spearmanr
-
-    from calq_datagen.geometry.epipolar import epipolar_error
-    from calq_datagen.shards import shard_paths
-    from calq_datagen.shards.reader import ShardReader
-
-    full_w = 1392  # the synthetic rig's raw width: full-size pixels
-    e: dict[tuple[int, int], list[float]] = {size: [] for size in sizes}
-    mis: list[float] = []
-    wode: list[float] = []
-    for path in shard_paths(REPO / shards, "drift"):
-        with ShardReader(path) as r:
-            labels = r.labels()
-            mis += list(labels["misalignment_px"])
-            wode += list(labels["wode"])
-            for i in range(len(r)):
-                left, right = r.pair(i)
-                for size in sizes:
-                    a = cv2.resize(left, size, interpolation=cv2.INTER_AREA).astype(np.uint8)
-                    b = cv2.resize(right, size, interpolation=cv2.INTER_AREA).astype(np.uint8)
-                    e[size].append(epipolar_error(a, b).e_epi * full_w / size[0])
-    out = {}
-    for size, values in e.items():
-        v = np.asarray(values)
-        ok = np.isfinite(v)
-        out["x".join(map(str, size))] = {
-            "valid": int(ok.sum()),
-            "n": int(v.size),
-            "spearman_misalignment": float(spearmanr(v[ok], np.asarray(mis)[ok])[0]),
-            "spearman_wode": float(spearmanr(v[ok], np.asarray(wode)[ok])[0]),
-        }
-    return out
-
-
 DETECT = REPO / EXP / "detect.json"  # its own file: a running fit rewrites the state
-
-
-def label_structure(shards: str) -> dict[str, float]:
-    """What WODE is made of on the drift split of ``shards``: the share of its terms
-    ``|w_i d_i|`` from the translations (median, 10th percentile) and its Spearman with the
-    harm labels."""
-    from scipy.stats import spearmanr
-
-    from calq_datagen.shards import shard_paths
-    from calq_datagen.shards.reader import ShardReader
-
-    cols: dict[str, list[np.ndarray]] = {}
-    for path in shard_paths(REPO / shards, "drift"):
-        with ShardReader(path) as r:
-            for k, v in r.labels().items():
-                cols.setdefault(k, []).append(np.asarray(v))
-    a = {k: np.concatenate(v) for k, v in cols.items()}
-    terms = np.abs(a["weights"] * a["disturbance"])
-    share = terms[:, :3].sum(axis=1) / terms.sum(axis=1)
-    return {
-        "translation_share_median": float(np.median(share)),
-        "translation_share_p10": float(np.percentile(share, 10)),
-        "spearman_misalignment": float(spearmanr(a["wode"], a["misalignment_px"])[0]),
-        "spearman_depth_error": float(spearmanr(a["wode"], a["depth_error"])[0]),
-    }
 
 
 def run_detect(args: argparse.Namespace) -> None:
