@@ -9,7 +9,8 @@ lr_step_epochs: 20          # halved every 20 epochs (the method)
 lr_gamma: 0.5
 dropout: 0.5
 # The network and its labels, at their defaults (calq_train/config.py):
-# arch: calqnet             # calqnet | left-only | correlation | early-fusion (or --arch)
+# arch: calqnet             # calqnet | left-only | correlation | correlation-centred |
+#                           # early-fusion (or --arch)
 # labels: [wode]            # one output each, out of wode, misalignment_px, depth_error;
 #                           # the shards must hold them (pipeline key labels)
 # label_weights: {}         # {label: weight} of its loss term; a missing label weighs 1.0
