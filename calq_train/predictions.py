@@ -15,17 +15,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import ShardError
 from calq_datagen.shards import ShardReader
-from calq_datagen.shards.reader import hdf5_errors
+from calq_datagen.shards.schema import SEQUENCE_DATASETS
 from calq_train.aggregate import Sequences
 from calq_train.data import SplitIndex
-
-SEQUENCE_DATASETS = ("sequence_id", "sequence_pos")
 
 
 @dataclass(frozen=True)
@@ -37,21 +34,12 @@ class SplitColumns:
     sequences: Sequences | None
 
 
-def _sequence_columns(path: Path, count: int) -> dict[str, np.ndarray]:
-    """``sequence_id``, ``sequence_pos`` (count,) int64 of one shard; {} when it has neither.
-
-    The one place that reads them (HDF5 directly, until the shard reader offers them)."""
-    with hdf5_errors(path), h5py.File(path, "r") as f:
-        present = [k for k in SEQUENCE_DATASETS if k in f]
-        if not present:
-            return {}
-        if len(present) != len(SEQUENCE_DATASETS):
-            missing = next(k for k in SEQUENCE_DATASETS if k not in f)
-            raise ShardError(f"{path}: has {present[0]} but no {missing}, expected both")
-        out = {k: np.asarray(f[k][()], dtype=np.int64).reshape(-1) for k in SEQUENCE_DATASETS}
+def _sequence_columns(reader: ShardReader, count: int) -> dict[str, np.ndarray]:
+    """``sequence_id``, ``sequence_pos`` (count,) int64 of one shard; {} when it has neither."""
+    out = {k: np.asarray(v, dtype=np.int64).reshape(-1) for k, v in reader.sequence().items()}
     for k, v in out.items():
         if v.size != count:
-            raise ShardError(f"{path}: {k} holds {v.size} values, the shard {count} samples")
+            raise ShardError(f"{reader.path}: {k} holds {v.size} values, the shard {count} samples")
     return out
 
 
@@ -64,7 +52,7 @@ def read_split_columns(index: SplitIndex) -> SplitColumns:
     for entry in index.shards:
         with ShardReader(entry.path) as reader:
             frames.append(reader.labels()["frame"])
-        parts.append(_sequence_columns(entry.path, entry.count))
+            parts.append(_sequence_columns(reader, entry.count))
     frame_id = np.concatenate(frames) if frames else np.zeros(0, str)
     if not any(parts):
         return SplitColumns(frame_id, None)

@@ -296,10 +296,15 @@ class ShardReader:
     def sequence(self) -> dict[str, np.ndarray]:
         """The ``sequence`` split's per-sample ``sequence_id`` (the group, unique in the split)
         and ``sequence_pos`` (the frame's position in its group, 0..K-1), each (N,) int32;
-        empty for shards without them (every other split)."""
+        empty for shards without them (every other split); ShardError when only one is
+        stored."""
         f = self._h5()
-        if not all(k in f for k in SEQUENCE_DATASETS):
+        present = [k for k in SEQUENCE_DATASETS if k in f]
+        if not present:
             return {}
+        if len(present) != len(SEQUENCE_DATASETS):
+            missing = next(k for k in SEQUENCE_DATASETS if k not in f)
+            raise ShardError(f"{self.path}: has {present[0]} but no {missing}, expected both")
         with hdf5_errors(self.path):
             return {k: f[k][()] for k in SEQUENCE_DATASETS}
 

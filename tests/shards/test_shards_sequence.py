@@ -107,6 +107,8 @@ def test_check_shard_reports_a_lone_or_mistyped_sequence_dataset(tmp_path: Path)
     with h5py.File(path, "a") as f:
         del f["sequence_pos"]
     assert any("stored together" in p for p in check_shard(path))
+    with ShardReader(path) as r, pytest.raises(ShardError, match="has sequence_id but no"):
+        r.sequence()  # a reader does not take a lone dataset for "no sequence"
     with h5py.File(path, "a") as f:
         f.create_dataset("sequence_pos", data=np.zeros(2, np.int64))
     assert any("sequence_pos must be int32" in p for p in check_shard(path))
