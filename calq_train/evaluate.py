@@ -60,7 +60,14 @@ from calq_train.data import LoaderSpec, ShardDataset, make_loader, split_index
 from calq_train.distributed import resolve_device
 from calq_train.loop import predict
 from calq_train.predictions import SplitColumns, read_split_columns, write_predictions
-from calq_train.verdict import QUANTITIES, RECALIBRATE, VALID, Quantity, tolerance_rule_metrics
+from calq_train.verdict import (
+    QUANTITIES,
+    RECALIBRATE,
+    VALID,
+    Quantity,
+    ratio,
+    tolerance_rule_metrics,
+)
 
 DEFAULT_WORKS_BELOW = 1.0
 DEFAULT_BIN_WIDTH = 0.25  # of the label's threshold
@@ -131,9 +138,6 @@ def decision_metrics(
     fn = int(np.sum(~valid & works))
     tn = int(np.sum(~valid & ~works))
     n = tp + fp + fn + tn
-
-    def ratio(a: int, b: int) -> float:
-        return a / b if b else math.nan
 
     return {
         "positive": f"positive = {VALID} (the paper's convention)",

@@ -103,7 +103,8 @@ PREDICTION_NOTE = (
 )
 
 
-def _ratio(a: int, b: int) -> float:
+def ratio(a: int, b: int) -> float:
+    """``a / b``; NaN when ``b`` is 0 (precision of a rule that judged nothing positive)."""
     return a / b if b else math.nan
 
 
@@ -123,10 +124,10 @@ def rule_metrics(verdicts: np.ndarray, needs_recalibration: Any) -> dict[str, An
         "n": n,
         "decided": decided,
         "uncertain": n - decided,
-        "decided_share": _ratio(decided, n),
-        "accuracy": _ratio(tp + tn, decided),
-        "precision": _ratio(tp, tp + fp),
-        "recall": _ratio(tp, tp + fn),
+        "decided_share": ratio(decided, n),
+        "accuracy": ratio(tp + tn, decided),
+        "precision": ratio(tp, tp + fp),
+        "recall": ratio(tp, tp + fn),
         "confusion_matrix": {
             "rows": ["truth recalibrate", "truth valid"],
             "columns": [RECALIBRATE, VALID],
