@@ -3,12 +3,13 @@
 Frames come from a folder with ``left/`` and ``right/`` (pairs by file name, in name order), a
 ROS bag (a ``.bag`` file or a ROS 2 bag folder, recognised without a kind), or a frame source
 of a kind (``kitti``, ``euroc``, ``folder``, ``synthetic``, ``rosbag``:
-:func:`calq_datagen.sources.open_source`). They are read one at a time as the stream goes on:
-listing is cheap (file names; a ROS bag's listing reads each image message once for its stamp,
-decoding no image), and a frame's images are read when its turn comes. Each pair is rectified
-with the rig's stored calibration and prepared like a training sample
-(:meth:`calq_train.check.Predictor.prepare`), predicted, and added to the running median
-(:class:`calq_train.aggregate.RunningVerdict`); the stream stops at the first decision, or as
+:func:`calq_datagen.sources.open_source_to_read`, which reads a rendered synthetic sequence as
+it is). They are read one at a time as the stream goes on: listing is cheap (file names; a ROS
+bag's listing reads each image message once for its stamp, decoding no image), and a frame's
+images are read when its turn comes. Each pair is rectified with the rig's stored calibration
+and prepared like a training sample (:meth:`calq_train.check.Predictor.prepare`), predicted,
+and added to the running median (:class:`calq_train.aggregate.RunningVerdict`); the stream
+stops at the first decision, or as
 :class:`calq_train.aggregate.StreamOptions` says, and no frame after it is read.
 """
 
@@ -73,17 +74,6 @@ class LiveFrame:
     calibration: StereoCalibration
 
 
-def _rendered_synthetic(root: Path, given: dict) -> tuple[str, dict]:
-    """A synthetic sequence already rendered under ``root`` is read as it is, as the KITTI
-    source over it (the ``synthetic`` kind would render it again unless it matches the
-    default recipe); a folder without one keeps the ``synthetic`` kind (rendered first)."""
-    from calq_datagen.synthetic.sequence import CAMERAS, DATE, DRIVE, MARKER
-
-    if (root / DATE / DRIVE / MARKER).is_file():
-        return "kitti", {"drives": [DRIVE], "cameras": CAMERAS}
-    return "synthetic", given
-
-
 def open_frames(
     p: Predictor, src: StreamSource, calib: StereoCalibration | None
 ) -> Iterator[LiveFrame]:
@@ -104,12 +94,10 @@ def open_frames(
         kind = "rosbag" if is_bag(root) else None
     if kind is None:
         return _folder_frames(folder_pairs(root), p.resolve_calibration(calib))
-    from calq_datagen.sources import open_source
+    from calq_datagen.sources import open_source_to_read
 
     given = {"calibration": calib} if calib is not None and kind in CALIBRATED_KINDS else {}
-    if kind == "synthetic":
-        kind, given = _rendered_synthetic(root, given)
-    frames = open_source(kind, root, **given).frames()
+    frames = open_source_to_read(kind, root, **given).frames()
     if not frames:
         raise SourceError(f"{root}: source {kind!r} has no frames")
     return _source_frames(p, frames, calib)

@@ -10,7 +10,7 @@ import click
 
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import CAMERAS, SIZE
-from calq_datagen.sources import SOURCE_KINDS, open_source, split_frames
+from calq_datagen.sources import SOURCE_KINDS, open_source_to_read, split_frames
 
 
 @cli.command(name="synth")
@@ -102,7 +102,7 @@ def frames_cmd(
         "calibration": calib,
     }
     options = {k: v for k, v in given.items() if v is not None}
-    source = open_source(kind, root, **options)
+    source = open_source_to_read(kind, root, **options)
     frames = source.frames()
     for line in source.report.lines():
         click.echo(line)

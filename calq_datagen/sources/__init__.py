@@ -39,6 +39,7 @@ __all__ = [
     "SequenceSource",
     "SourceReport",
     "open_source",
+    "open_source_to_read",
     "source_options",
     "split_by_sequence",
     "split_frames",
@@ -94,3 +95,17 @@ def open_source(kind: str, root: str | Path, **options: Any) -> SequenceSource:
             f"{', '.join(allowed)}"
         )
     return _factory(kind)(root, **options)
+
+
+def open_source_to_read(kind: str, root: str | Path, **options: Any) -> SequenceSource:
+    """:func:`open_source` for the verbs that only read a source (``frames``, ``check
+    --pairs``, ``monitor``): a synthetic sequence already rendered under ``root`` is read as it
+    is when no rendering option (frames, seed, size, calibration) is given; every other case
+    is :func:`open_source`."""
+    if kind == "synthetic" and not options:
+        from calq_datagen.sources.synthetic import rendered_synthetic_source
+
+        source = rendered_synthetic_source(root)
+        if source is not None:
+            return source
+    return open_source(kind, root, **options)

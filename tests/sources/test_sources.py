@@ -332,3 +332,25 @@ def test_cli_frames_lists_pairs_and_split(capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no KITTI drive matching '0099'" in err[0]
+
+
+def test_cli_frames_reads_a_rendered_synthetic_sequence_as_it_is(capsys, tmp_path, monkeypatch):
+    """`frames --kind synthetic` over a sequence rendered with 3 frames lists those 3 and
+    renders nothing (the synthetic kind's recipe, 100 frames, would have rewritten the folder);
+    an empty folder is still rendered first."""
+    from calq_datagen.cli import main
+    from calq_datagen.sources import open_source_to_read
+    from calq_datagen.synthetic import sequence
+
+    sequence.render_sequence(tmp_path / "syn", frames=3, seed=0, image_size=(64, 32))
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("the rendered sequence was rendered again")
+
+    monkeypatch.setattr(sequence, "render_sequence", no_render)
+    with pytest.raises(SystemExit) as exit_:
+        main(["frames", str(tmp_path / "syn"), "--kind", "synthetic"])
+    assert exit_.value.code == 0
+    assert ": 3 pairs" in capsys.readouterr().out
+    with pytest.raises(AssertionError, match="rendered again"):
+        open_source_to_read("synthetic", tmp_path / "empty")
