@@ -164,15 +164,38 @@ def _fit(state: dict[str, Any], key: str, shards: str, arch: str, config: str) -
     _save_state(state)
 
 
+def _lowest_drift_sigma(state: dict[str, Any], keys: list[str], need_all: bool) -> str | None:
+    """The row of ``keys`` with the lowest drift-split sigma; None before those rows are
+    evaluated (every one of them when ``need_all``, else any)."""
+    sigmas = {
+        k: state["rows"][k]["eval"]["drift"]["sigma"]
+        for k in keys
+        if "drift" in state["rows"].get(k, {}).get("eval", {})
+    }
+    if not sigmas or (need_all and len(sigmas) < len(keys)):
+        return None
+    return min(sigmas, key=sigmas.__getitem__)
+
+
 def _best_arch(state: dict[str, Any], scale: str) -> str | None:
     """The uniform arch with the lowest drift-split sigma at ``scale`` (None before eval)."""
-    sigmas = {}
-    for arch in ARCHS:
-        row = state["rows"].get(f"{scale}-uniform-{arch}", {})
-        sigma = (row.get("eval", {}).get("drift") or {}).get("sigma")
-        if sigma is not None:
-            sigmas[arch] = sigma
-    return min(sigmas, key=sigmas.__getitem__) if len(sigmas) == len(ARCHS) else None
+    keys = {f"{scale}-uniform-{arch}": arch for arch in ARCHS}
+    best = _lowest_drift_sigma(state, list(keys), need_all=True)
+    return keys[best] if best else None
+
+
+def _row_key(scale: str, arch: str, label: str, size: tuple[int, int] | None) -> str:
+    key = f"{scale}-uniform-{arch}" + ("" if label == "wode" else f"-{label}")
+    return key + (f"-{size[0]}x{size[1]}" if size else "")
+
+
+# The uniform rows beyond (a)'s, by stage: (scale, arch, label, input size or the config's).
+EXTRA_ROWS: dict[str, list[tuple[str, str, str, tuple[int, int] | None]]] = {
+    "visible": [("paper", arch, VISIBLE, None) for arch in ARCHS],  # rule (e)
+    "small": [("tolerance", "calqnet", VISIBLE, None)],  # rule (g)
+    "centred": [("paper", "correlation-centred", VISIBLE, None)],  # rule (h)
+    "size": [("tolerance", "correlation", "wode", (696, 256))],  # rule (d), not run
+}
 
 
 def run_fit(args: argparse.Namespace) -> None:
@@ -189,24 +212,13 @@ def run_fit(args: argparse.Namespace) -> None:
                 raise SystemExit(f"{scale}: evaluate the uniform rows first (... eval)")
             shards = _shards(scale, "balanced", state["commands"])
             _fit(state, f"{scale}-balanced-{best}", shards, best, config)
-    if "visible" in args.stages:
-        shards = _shards("paper", "uniform", state["commands"])
-        config_mis = _config(label=VISIBLE)
-        for arch in ARCHS:
-            _fit(state, f"paper-uniform-{arch}-{VISIBLE}", shards, arch, config_mis)
-    if "small" in args.stages:  # rule (g)
-        shards = _shards("tolerance", "uniform", state["commands"])
-        config_mis = _config(label=VISIBLE)
-        _fit(state, f"tolerance-uniform-calqnet-{VISIBLE}", shards, "calqnet", config_mis)
-    if "centred" in args.stages:  # rule (h)
-        shards = _shards("paper", "uniform", state["commands"])
-        config_mis = _config(label=VISIBLE)
-        key = f"paper-uniform-correlation-centred-{VISIBLE}"
-        _fit(state, key, shards, "correlation-centred", config_mis)
-    if "size" in args.stages:
-        shards = _shards("tolerance", "uniform", state["commands"])
-        big = _config((696, 256))
-        _fit(state, "tolerance-uniform-correlation-696x256", shards, "correlation", big)
+    for stage, rows in EXTRA_ROWS.items():
+        if stage not in args.stages:
+            continue
+        for scale, arch, label, size in rows:
+            shards = _shards(scale, "uniform", state["commands"])
+            row_config = _config(size, label=label)
+            _fit(state, _row_key(scale, arch, label, size), shards, arch, row_config)
 
 
 def _predictions(path: Path, label: str = "wode") -> tuple[np.ndarray, np.ndarray]:
@@ -328,13 +340,8 @@ def run_detect(args: argparse.Namespace) -> None:
 
 def _best_visible(state: dict[str, Any]) -> str | None:
     """The rule (e) row with the lowest drift-split sigma (None before eval)."""
-    keys = [f"paper-uniform-{arch}-{VISIBLE}" for arch in ARCHS]
-    sigmas = {
-        k: state["rows"][k]["eval"]["drift"]["sigma"]
-        for k in keys
-        if "drift" in state["rows"].get(k, {}).get("eval", {})
-    }
-    return min(sigmas, key=sigmas.__getitem__) if sigmas else None
+    keys = [_row_key(*row) for row in EXTRA_ROWS["visible"]]
+    return _lowest_drift_sigma(state, keys, need_all=False)
 
 
 def _frames(state: dict[str, Any]) -> None:
