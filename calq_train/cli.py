@@ -285,13 +285,13 @@ def _frames_text(rows: list, primary: str) -> list[str]:
 
 
 def _format_check(result, as_json: bool) -> str:
-    from calq_train.verdict import PREDICTION_NOTE, verdict_line
+    from calq_check.verdict import PREDICTION_NOTE, verdict_line
 
     if as_json:
         return json.dumps(result.to_dict(), indent=2)
     lines = []
     if result.steps:
-        from calq_train.monitor import step_line
+        from calq_check.monitor import step_line
 
         lines += [step_line(s, result.labels) for s in result.steps]
         first, last = result.steps[0].name, result.steps[-1].name
@@ -357,9 +357,9 @@ def check(
     """Verdict (valid / recalibrate / uncertain) on a raw pair, or on the running median over
     many pairs, stopping at the first decision (unless --all): recalibrate when prediction -
     2 sigma exceeds the tolerance, valid when prediction + 2 sigma is below it."""
-    from calq_train.aggregate import Rule, StreamOptions
-    from calq_train.check import check_pair
-    from calq_train.monitor import StreamSource, check_pairs
+    from calq_check.aggregate import Rule, StreamOptions
+    from calq_check.check import check_pair
+    from calq_check.monitor import StreamSource, check_pairs
 
     single = left is not None or right is not None
     if single == (pairs is not None) or (single and (left is None or right is None)):
@@ -420,9 +420,9 @@ def monitor(
     """Judge a stream of raw pairs frame by frame: one line per frame (its prediction, the
     running median +- 2 sigma, the verdict so far), stopping at the first decision unless
     --continuous, then a summary."""
-    from calq_train.aggregate import Rule, StreamOptions
-    from calq_train.check import Predictor
-    from calq_train.monitor import (
+    from calq_check.aggregate import Rule, StreamOptions
+    from calq_check.check import Predictor
+    from calq_check.monitor import (
         Stream,
         StreamLog,
         StreamSource,

@@ -8,7 +8,7 @@ the label's threshold) and, at the top level, the first label's, as before; ``me
 the same as rows (``bin`` ``all`` first); ``scatter.png`` one panel per label;
 ``predictions.csv`` every sample's truth and prediction (:mod:`calq_train.predictions`).
 
-Two rules. The tolerance rule (:mod:`calq_train.verdict`, positive = recalibrate) against the
+Two rules. The tolerance rule (:mod:`calq_check.verdict`, positive = recalibrate) against the
 truth "the true label exceeds the tolerance", per label and overall. The paper's rule (WODE
 only): "valid" when the predicted WODE is below ``2 sigma``; ground truth "still works" when
 the true WODE is at most ``works_below`` (1 by default); positive = valid there, as in the
@@ -21,7 +21,7 @@ otherwise.
 
 Over k frames (``frames``, a split with ``sequence_id``: the ``sequence`` split, frames sharing
 one true drift): ``metrics.json`` ``frames`` holds one row per k of
-:func:`calq_train.aggregate.frames_table` (windows, the sigma of the median's error, the
+:func:`calq_check.aggregate.frames_table` (windows, the sigma of the median's error, the
 tolerance rule on the median with that sigma). ``store_sigma`` on the sequence split of the
 training data keeps those sigmas in the checkpoint as ``sigma_frames`` ``{label: {k: sigma}}``
 (the running aggregation of ``check --pairs`` and ``monitor`` uses them); the decision sigma
@@ -42,11 +42,19 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from calq_check.aggregate import frames_table
+from calq_check.verdict import (
+    QUANTITIES,
+    RECALIBRATE,
+    VALID,
+    Quantity,
+    ratio,
+    tolerance_rule_metrics,
+)
 from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
 from calq_datagen.shards.reader import verify_splits
-from calq_train.aggregate import frames_table
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -60,14 +68,6 @@ from calq_train.data import LoaderSpec, ShardDataset, make_loader, split_index
 from calq_train.distributed import resolve_device
 from calq_train.loop import predict
 from calq_train.predictions import SplitColumns, read_split_columns, write_predictions
-from calq_train.verdict import (
-    QUANTITIES,
-    RECALIBRATE,
-    VALID,
-    Quantity,
-    ratio,
-    tolerance_rule_metrics,
-)
 
 DEFAULT_WORKS_BELOW = 1.0
 DEFAULT_BIN_WIDTH = 0.25  # of the label's threshold

@@ -4,7 +4,7 @@
 per sample in split order, columns ``index`` (the sample's position in the split, from 0),
 ``frame_id``, then ``true_<label>, pred_<label>`` for each label of the checkpoint (label
 units), and ``sequence_id, sequence_pos`` when the split has them (the ``sequence`` split:
-frames sharing one true drift, :mod:`calq_train.aggregate`).
+frames sharing one true drift, :mod:`calq_check.aggregate`).
 """
 
 from __future__ import annotations
@@ -17,18 +17,18 @@ from pathlib import Path
 
 import numpy as np
 
+from calq_check.aggregate import Sequences
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import ShardError
 from calq_datagen.shards import ShardReader
 from calq_datagen.shards.schema import SEQUENCE_DATASETS
-from calq_train.aggregate import Sequences
 from calq_train.data import SplitIndex
 
 
 @dataclass(frozen=True)
 class SplitColumns:
     """Per sample of a split, in split order: ``frame_id`` (n,) str and, for a split that
-    has them in every shard, its :class:`~calq_train.aggregate.Sequences` (else None)."""
+    has them in every shard, its :class:`~calq_check.aggregate.Sequences` (else None)."""
 
     frame_id: np.ndarray
     sequences: Sequences | None

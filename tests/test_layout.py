@@ -30,7 +30,7 @@ GEOMETRY_FORBIDDEN = [
     "calq_datagen.run",
 ]
 RUN_PACKAGE = "calq_datagen.run"
-LIMITED = ["calq_common", "calq_datagen", "calq_train", "bench"]
+LIMITED = ["calq_common", "calq_datagen", "calq_train", "calq_check", "bench"]
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
 MAX_PARAMETERS = 7

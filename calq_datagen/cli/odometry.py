@@ -30,7 +30,7 @@ from calq_datagen.run.config import load_config
 from calq_datagen.run.frames import open_frames
 
 if TYPE_CHECKING:
-    from calq_train.check import Predictor
+    from calq_check.check import Predictor
 
 
 def _d_thr(value: str) -> tuple[float, ...]:
@@ -48,7 +48,7 @@ def _d_thr(value: str) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class CheckpointPredictor:
-    """``calq_train``'s :class:`~calq_train.check.Predictor` as the odometry's
+    """``calq_train``'s :class:`~calq_check.check.Predictor` as the odometry's
     :class:`~calq_datagen.odometry.settings.WodePredictor`.
 
     It pickles as its checkpoint path: each trial's process loads the checkpoint again.
@@ -59,7 +59,7 @@ class CheckpointPredictor:
     @classmethod
     def load(cls, checkpoint: Path) -> CheckpointPredictor:
         """OdometryError for a missing file; CheckpointError for one ``check`` cannot use."""
-        from calq_train.check import Predictor  # torch is heavy: only with --checkpoint
+        from calq_check.check import Predictor  # torch is heavy: only with --checkpoint
 
         if not Path(checkpoint).is_file():
             raise OdometryError(f"{checkpoint}: checkpoint file not found")

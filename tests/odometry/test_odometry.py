@@ -484,6 +484,7 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
     from conftest import KITTI_CALIB, KITTI_EXTRACT
     from train_support import kitti_run
 
+    from calq_check.check import Predictor
     from calq_datagen.cli.odometry import CheckpointPredictor
     from calq_datagen.formats import load_calibration
     from calq_datagen.geometry.disturbance import apply_disturbance
@@ -491,7 +492,6 @@ def test_trial_labels_with_a_checkpoint(shared_data, tmp_path_factory):
     from calq_datagen.odometry.evaluate import checkpoint_sigma
     from calq_datagen.odometry.settings import FrameRef
     from calq_datagen.odometry.trial import prediction_scale, trial_labels
-    from calq_train.check import Predictor
 
     ckpt = kitti_run(tmp_path_factory) / "best.pt"
     calib = load_calibration(KITTI_CALIB)

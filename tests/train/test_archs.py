@@ -9,10 +9,10 @@ from test_cli_train import assert_one_line_error, run_cli
 from torch.nn import functional
 from train_support import shifted_pair, trained_run, write_shards
 
+from calq_check.check import check_pair
 from calq_common.errors import ConfigError
 from calq_common.images import write_image
 from calq_train.archs.correlation import correlation_volume
-from calq_train.check import check_pair
 from calq_train.checkpoint import atomic_torch_save, load_checkpoint, model_from_checkpoint
 from calq_train.config import load_config
 from calq_train.distributed import Runtime

@@ -1,4 +1,4 @@
-"""``calq-train`` end to end (fit, eval, check, export) and its one-line errors (exit 2)."""
+"""``calq-train`` end to end (fit, eval, export) and its one-line errors (exit 2)."""
 
 from __future__ import annotations
 
@@ -9,16 +9,11 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
-from train_support import kitti_run, trained_run, write_shards
+from train_support import kitti_run, write_shards
 
 from calq_datagen import shards
 from calq_train.checkpoint import load_checkpoint
 from calq_train.cli import main
-
-LEFT = KITTI_EXTRACT / "image_02" / "data" / "0000000005.png"
-RIGHT = KITTI_EXTRACT / "image_03" / "data" / "0000000005.png"
-EUROC_LEFT = EUROC_V101 / "mav0" / "cam0" / "data" / "1403715274312143104.png"
 
 
 def run_cli(capsys, *args: str) -> tuple[int, str, str]:
@@ -52,7 +47,7 @@ def test_fit_and_resume_on_the_command_line(capsys, tmp_path):
 
 
 @pytest.mark.usefixtures("shared_data")
-def test_eval_check_export_on_generated_kitti_shards(capsys, tmp_path_factory, tmp_path):
+def test_eval_export_on_generated_kitti_shards(capsys, tmp_path_factory, tmp_path):
     run = kitti_run(tmp_path_factory)
     ckpt = tmp_path / "best.pt"
     shutil.copy(run / "best.pt", ckpt)
@@ -69,27 +64,6 @@ def test_eval_check_export_on_generated_kitti_shards(capsys, tmp_path_factory, t
     assert load_checkpoint(ckpt)["sigma"] == {"wode": pytest.approx(metrics["sigma"])}
     assert (tmp_path / "eval" / "metrics.csv").read_text().startswith("label,bin_from,")
 
-    code, out, err = run_cli(
-        capsys, "check", "--checkpoint", ckpt, "--calib", KITTI_CALIB, "--left", LEFT,
-        "--right", RIGHT, "--json", "--rule", "paper",
-    )  # fmt: skip
-    assert code == 0, err
-    result = json.loads(out)
-    wode = result["labels"]["wode"]
-    assert wode["sigma"] == pytest.approx(metrics["sigma"]) and result["rule"] == "paper"
-    assert result["verdict"] == ("valid" if wode["median"] < 2 * wode["sigma"] else "recalibrate")
-    code, out, _ = run_cli(
-        capsys, "check", "--checkpoint", ckpt, "--left", LEFT, "--right", RIGHT, "--rule", "paper"
-    )
-    assert code == 0 and out.strip().endswith(result["verdict"]) and "2 sigma" in out
-    code, out, _ = run_cli(
-        capsys, "check", "--checkpoint", ckpt, "--left", LEFT, "--right", RIGHT, "--max-wode", 0.5
-    )
-    assert (
-        code == 0 and f"WODE {wode['median']:.3f} +- {wode['sigma']:.3f} (tolerance 0.500)" in out
-    )
-    assert "prediction +- its error sigma" in out and "overall: " in out
-
     for fmt, name in (("torchscript", "m.pt"), ("onnx", "m.onnx")):
         code, out, err = run_cli(
             capsys, "export", "--checkpoint", ckpt, "--format", fmt, "--out", tmp_path / name
@@ -104,7 +78,6 @@ def test_not_a_checkpoint_is_one_line(capsys, tmp_path):
     for verb in (
         ["eval", "--checkpoint", junk, "--shards", tmp_path, "--out", tmp_path / "e"],
         ["export", "--checkpoint", junk, "--format", "onnx", "--out", tmp_path / "x.onnx"],
-        ["check", "--checkpoint", junk, "--left", LEFT, "--right", RIGHT],
     ):
         code, _, err = run_cli(capsys, *verb)
         assert_one_line_error(code, err, "junk.pt", "not a CalQNet checkpoint")
@@ -127,20 +100,6 @@ def test_input_size_too_small_is_one_line(capsys, tmp_path):
     assert_one_line_error(code, err, "input_size 200x100 is too small")
     code, _, err = run_cli(capsys, "fit", "--shards", root, "--input-size", "wide")
     assert_one_line_error(code, err, "--input-size", "WxH")
-
-
-@pytest.mark.usefixtures("shared_data")
-def test_pair_of_the_wrong_size_is_one_line(capsys, tmp_path_factory):
-    ckpt = trained_run(tmp_path_factory) / "best.pt"  # a 128x128 pinhole rig
-    code, _, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--left", LEFT, "--right", RIGHT)
-    assert_one_line_error(code, err, "0000000005.png: image is 1392x512", "expects 128x128")
-    kitti = kitti_run(tmp_path_factory) / "best.pt"
-    code, _, err = run_cli(
-        capsys, "check", "--checkpoint", kitti, "--left", LEFT, "--right", EUROC_LEFT
-    )
-    assert_one_line_error(code, err, "1403715274312143104.png: image is 752x480")
-    code, _, err = run_cli(capsys, "check", "--checkpoint", kitti, "--left", LEFT)
-    assert_one_line_error(code, err, "--left and --right, or --pairs")
 
 
 def test_console_script_exit_code(tmp_path):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from train_support import trained_run
 
+from calq_check.verdict import paper_verdict
 from calq_common.errors import ConfigError
 from calq_train.checkpoint import load_checkpoint
 from calq_train.evaluate import (
@@ -18,7 +19,6 @@ from calq_train.evaluate import (
     evaluate,
     regression_metrics,
 )
-from calq_train.verdict import paper_verdict
 
 PRED = np.array([0.1, 0.4, 1.2, 2.0])
 TRUTH = np.array([0.0, 0.5, 1.0, 1.6])

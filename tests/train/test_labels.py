@@ -12,8 +12,15 @@ import pytest
 import torch
 from train_support import THRESHOLDS, harm_values, trained_run, write_shards
 
+from calq_check.check import Predictor, judge
+from calq_check.verdict import (
+    overall_verdict,
+    rule_metrics,
+    tolerance_rule_metrics,
+    tolerance_verdict,
+    verdict_line,
+)
 from calq_common.errors import ConfigError, ShardError
-from calq_train.check import Predictor, judge
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -30,13 +37,6 @@ from calq_train.evaluate import EvalOptions, evaluate
 from calq_train.fit import fit
 from calq_train.model import CalQNet, ModelSpec
 from calq_train.targets import Targets, label_thresholds
-from calq_train.verdict import (
-    overall_verdict,
-    rule_metrics,
-    tolerance_rule_metrics,
-    tolerance_verdict,
-    verdict_line,
-)
 
 LABELS = ["wode", "misalignment_px", "depth_error"]
 QUICK = {"batch_size": 4, "workers": 0, "eval_batch_size": 8, "labels": LABELS}
@@ -212,8 +212,8 @@ def test_check_output_per_label(harm_run):
     p = type(p)(
         **{**p.__dict__, "sigmas": {"wode": 0.1, "misalignment_px": 0.3, "depth_error": 0.002}}
     )
-    from calq_train.aggregate import Rule
-    from calq_train.check import CheckResult
+    from calq_check.aggregate import Rule
+    from calq_check.check import CheckResult
 
     values = np.array([[0.5, 1.4, 0.01], [0.6, 1.6, 0.012], [0.7, 1.5, 0.011]])
     judgements, overall = judge(p, values, Rule())

@@ -14,8 +14,8 @@ import pytest
 import torch
 from train_support import pinhole_calibration, trained_run, write_shards
 
+from calq_check.check import check_pair
 from calq_common.errors import CheckpointError, ConfigError, DamagedDataError, ShardError
-from calq_train.check import check_pair
 from calq_train.checkpoint import load_checkpoint
 from calq_train.cli import main
 from calq_train.config import load_config

@@ -8,8 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from calq_common.errors import ConfigError
-from calq_train.aggregate import (
+from calq_check.aggregate import (
     MEDIAN_EFFICIENCY,
     FrameSigmas,
     Rule,
@@ -22,6 +21,7 @@ from calq_train.aggregate import (
     run_stream,
     windows,
 )
+from calq_common.errors import ConfigError
 
 G, K = 2000, 25  # groups (drifts) of K frames
 

@@ -6,13 +6,13 @@ with the
 output size, alpha and method the training shards were made with (kept in the checkpoint),
 then brought to the network input exactly as training samples were
 (:func:`calq_train.data.to_network_input`). CalQNet predicts its labels (WODE, vertical
-misalignment in pixels, depth error) and :mod:`calq_train.verdict` judges each against the
+misalignment in pixels, depth error) and :mod:`calq_check.verdict` judges each against the
 user's tolerance ("tolerance" rule: recalibrate / valid / uncertain), or WODE alone by the
 paper's rule ("paper": valid within 2 sigma of zero).
 
-Over many pairs (``check --pairs``, ``monitor``: :mod:`calq_train.monitor`) the verdict is
+Over many pairs (``check --pairs``, ``monitor``: :mod:`calq_check.monitor`) the verdict is
 taken on the running median prediction per label, which one odd frame cannot swing, with the
-sigma of a median of n frames (:mod:`calq_train.aggregate`).
+sigma of a median of n frames (:mod:`calq_check.aggregate`).
 """
 
 from __future__ import annotations
@@ -26,10 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from calq_common.errors import CheckpointError, ImageError, SourceError
-from calq_common.images import read_image
-from calq_datagen.geometry.calibration import StereoCalibration
-from calq_train.aggregate import (
+from calq_check.aggregate import (
     DEFAULT_RULE,
     FrameSigmas,
     Judgement,
@@ -38,6 +35,9 @@ from calq_train.aggregate import (
     judge_medians,
     parse_sigma_frames,
 )
+from calq_common.errors import CheckpointError, ImageError, SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -103,7 +103,7 @@ class Predictor:
 
     @property
     def frame_sigmas(self) -> FrameSigmas:
-        """The sigma of a median of n frames (:class:`calq_train.aggregate.FrameSigmas`)."""
+        """The sigma of a median of n frames (:class:`calq_check.aggregate.FrameSigmas`)."""
         return FrameSigmas(self.sigmas, self.sigma_frames)
 
     @property
@@ -219,7 +219,7 @@ class Predictor:
 class CheckResult:
     """Per-frame predictions (name, (L,) label values), the judgement per label of the median,
     the overall verdict, and which rule gave them. Over many pairs also the running
-    aggregation's ``steps`` (one per frame used, :class:`calq_train.aggregate.Step`) and where
+    aggregation's ``steps`` (one per frame used, :class:`calq_check.aggregate.Step`) and where
     the sigma of the median came from (``sigma_basis``)."""
 
     frames: tuple[tuple[str, tuple[float, ...]], ...]

@@ -13,14 +13,14 @@ import shutil
 
 import numpy as np
 import pytest
-from test_cli_train import assert_one_line_error, run_cli
+from test_cli_check import assert_one_line_error, run_cli
 from train_support import shifted_pair, trained_run
 
+from calq_check.aggregate import Rule, StreamOptions
+from calq_check.check import Predictor
+from calq_check.monitor import StreamSource, check_pairs
 from calq_common.images import write_image
-from calq_train.aggregate import Rule, StreamOptions
-from calq_train.check import Predictor
 from calq_train.checkpoint import update_checkpoint
-from calq_train.monitor import StreamSource, check_pairs
 
 N_PAIRS = 8
 TOLERANCE = ["--max-wode", "100"]
@@ -192,8 +192,8 @@ def test_monitor_bad_source_is_one_line(capsys, ckpt, pairs, tmp_path):
 
 
 def test_a_long_continuous_summary_lists_the_last_decisions_and_counts_all():
-    from calq_train.aggregate import FrameSigmas, RunningVerdict, run_stream
-    from calq_train.monitor import KEPT_DECISIONS, StreamLog, summary_lines
+    from calq_check.aggregate import FrameSigmas, RunningVerdict, run_stream
+    from calq_check.monitor import KEPT_DECISIONS, StreamLog, summary_lines
 
     running = RunningVerdict(["wode"], FrameSigmas({"wode": 0.1}), {"wode": 1.0}, Rule())
     items = ((f"f{i}", np.array([0.1 if i % 2 else 3.0])) for i in range(25))

@@ -22,7 +22,7 @@ The running aggregation of ``check --pairs`` and ``monitor`` (:class:`RunningVer
 :func:`run_stream`) judges the median of the n frames seen so far with, per label, the stored
 sigma at the largest stored k <= n (:class:`FrameSigmas`), or, when none is stored,
 ``1.2533 sigma_1 / sqrt(n)`` from the decision sigma sigma_1 (n = 1: sigma_1): an estimate that
-assumes independent frames, and says so. The rule is :mod:`calq_train.verdict`'s. Numpy only.
+assumes independent frames, and says so. The rule is :mod:`calq_check.verdict`'s. Numpy only.
 """
 
 from __future__ import annotations
@@ -34,14 +34,14 @@ from typing import Any
 
 import numpy as np
 
-from calq_common.errors import CheckpointError, ConfigError
-from calq_train.verdict import (
+from calq_check.verdict import (
     UNCERTAIN,
     overall_verdict,
     paper_verdict,
     tolerance_rule_metrics,
     tolerance_verdict,
 )
+from calq_common.errors import CheckpointError, ConfigError
 
 MEDIAN_EFFICIENCY = math.sqrt(math.pi / 2.0)  # 1.2533: sigma of a median / sigma of a mean
 RULES = ("tolerance", "paper")
@@ -103,7 +103,7 @@ def frames_table(
     Per k: ``n`` windows, ``groups`` holding one, and per label the median's error
     (``sigma``, ``bias``, ``mae``), ``sigma_if_independent`` (what 1.2533 sigma_1 / sqrt(k)
     would claim, sigma_1 the per-frame sigma of this split) and the tolerance rule applied to
-    the median with this k's sigma (:func:`calq_train.verdict.rule_metrics`); at the top, the
+    the median with this k's sigma (:func:`calq_check.verdict.rule_metrics`); at the top, the
     primary label's sigma and the overall rule's decided share, accuracy, precision and
     recall. ConfigError when no group holds ``k`` frames.
     """

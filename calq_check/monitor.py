@@ -7,10 +7,10 @@ of a kind (``kitti``, ``euroc``, ``folder``, ``synthetic``, ``rosbag``:
 it is). They are read one at a time as the stream goes on: listing is cheap (file names; a ROS
 bag's listing reads each image message once for its stamp, decoding no image), and a frame's
 images are read when its turn comes. Each pair is rectified with the rig's stored calibration
-and prepared like a training sample (:meth:`calq_train.check.Predictor.prepare`), predicted,
-and added to the running median (:class:`calq_train.aggregate.RunningVerdict`); the stream
+and prepared like a training sample (:meth:`calq_check.check.Predictor.prepare`), predicted,
+and added to the running median (:class:`calq_check.aggregate.RunningVerdict`); the stream
 stops at the first decision, or as
-:class:`calq_train.aggregate.StreamOptions` says, and no frame after it is read.
+:class:`calq_check.aggregate.StreamOptions` says, and no frame after it is read.
 """
 
 from __future__ import annotations
@@ -23,10 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from calq_common.errors import SourceError
-from calq_common.images import read_image
-from calq_datagen.geometry.calibration import StereoCalibration
-from calq_train.aggregate import (
+from calq_check.aggregate import (
     DEFAULT_RULE,
     UNTIL_DECIDED,
     Estimate,
@@ -36,7 +33,7 @@ from calq_train.aggregate import (
     StreamOptions,
     run_stream,
 )
-from calq_train.check import (
+from calq_check.check import (
     CheckResult,
     Predictor,
     check_pair_size,
@@ -44,7 +41,10 @@ from calq_train.check import (
     check_warnings,
     folder_pairs,
 )
-from calq_train.verdict import QUANTITIES, UNCERTAIN, Quantity, verdict_line
+from calq_check.verdict import QUANTITIES, UNCERTAIN, Quantity, verdict_line
+from calq_common.errors import SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
 
 if TYPE_CHECKING:
     from calq_datagen.sources import Frame
@@ -124,7 +124,7 @@ def _source_frames(
 
 class Stream:
     """The running aggregation over the live frames of ``src``; iterate it for its
-    :class:`~calq_train.aggregate.Step` s. Opening lists the source (its errors are raised
+    :class:`~calq_check.aggregate.Step` s. Opening lists the source (its errors are raised
     here); ``used`` holds the calibrations the frames read so far were rectified with."""
 
     def __init__(
@@ -149,7 +149,7 @@ class Stream:
         return self.predictor.frame_sigmas.basis() if self.running.decisive else PAPER_BASIS
 
     def warnings(self) -> tuple[str, ...]:
-        """:func:`calq_train.check.check_warnings` for the calibrations used so far."""
+        """:func:`calq_check.check.check_warnings` for the calibrations used so far."""
         return check_warnings(self.predictor, self.used)
 
     def _predicted(self, frames: Iterable[LiveFrame]) -> Iterator[tuple[str, np.ndarray]]:

@@ -9,16 +9,16 @@ import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT
 from train_support import kitti_run
 
+from calq_check.aggregate import Rule, StreamOptions
+from calq_check.check import Predictor, check_pair, folder_pairs
+from calq_check.monitor import StreamSource, check_pairs
+from calq_check.verdict import paper_verdict, tolerance_verdict
 from calq_common.errors import CheckpointError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.formats import load_calibration
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.sample import make_sample
-from calq_train.aggregate import Rule, StreamOptions
-from calq_train.check import Predictor, check_pair, folder_pairs
 from calq_train.checkpoint import update_checkpoint
-from calq_train.monitor import StreamSource, check_pairs
-from calq_train.verdict import paper_verdict, tolerance_verdict
 
 FRAMES = [f"00000000{n:02d}.png" for n in range(5, 10)]
 
