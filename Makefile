@@ -23,10 +23,11 @@ CHECKED := calq_common calq_datagen calq_train calq_check tests bench
 install: $(STAMP)
 
 # Extras: dev (tests, lint, type check, pre-commit), dask, onnx, blosc (hdf5plugin), slam (ORB-SLAM3 wheel, Linux x86-64
-# only; the marker in pyproject skips it elsewhere). constraints.txt pins torch.
+# only; the marker in pyproject skips it elsewhere), ros (rosbags). constraints.txt pins every
+# package of the tested environment (torch, the runtime libraries, the development tools, pip).
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,dask,onnx,blosc,slam,ros]'
 	touch $@
 

@@ -235,8 +235,9 @@ def _inside(calib: StereoCalibration, uv: F64, margin: float) -> NDArray[np.bool
 def range_corners(d_thr: float | F64 | list[float], range_factor: float) -> F64:
     """(64, 6) the corners ``(+-f d_thr_i)`` of the sampled disturbance box."""
     half = float(range_factor) * d_thr_vector(d_thr)
-    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=6)))
-    return signs * half[None, :]
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=6)), dtype=np.float64)
+    corners: F64 = signs * half[None, :]
+    return corners
 
 
 def _left_validity(calib: StereoCalibration, R1: F64, P1: F64, xy: F64) -> NDArray[np.bool_]:

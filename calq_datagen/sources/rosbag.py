@@ -303,7 +303,7 @@ class RosbagSource(SequenceSource):
         steps = steps[steps > 0]
         if not steps.size:
             return 0, None
-        period = int(np.median(steps))
+        period = int(np.median(steps.astype(np.float64)))
         tol = period // TOLERANCE_FRACTION
         return tol, f"tolerance {tol / 1e6:.3g} ms (1/4 of the {period / 1e6:.3g} ms frame period)"
 
