@@ -169,7 +169,7 @@ def test_kitti_malformed_timestamps_name_the_file_and_line(tmp_path):
 
 
 def test_euroc_finds_the_six_v1_01_easy_pairs():
-    source = EurocSource(EUROC_ROOT)
+    source = EurocSource(EUROC_ROOT, sequences=["V1_01_easy"])
     frames = source.frames()
     assert [f.frame_id for f in frames] == [f"V1_01_easy/{t}" for t in V1_STAMPS]
     assert [f.timestamp for f in frames] == [t / 1e9 for t in V1_STAMPS]
@@ -304,7 +304,7 @@ def test_frame_load_checks_the_image_size_against_the_calibration(tmp_path):
 
 def test_open_source_builds_each_kind_and_rejects_unknown_kinds_and_options():
     assert len(open_source("kitti", KITTI_ROOT, drives=["*_sync"]).frames()) == 5
-    assert len(open_source("euroc", EUROC_ROOT, tolerance_ns=0).frames()) == 6
+    assert len(open_source("euroc", EUROC_V101, tolerance_ns=0).frames()) == 6
     assert "frames" in source_options("synthetic") and "prefer" in source_options("kitti")
     with pytest.raises(ConfigError, match=r"source kind 'tum'"):
         open_source("tum", KITTI_ROOT)
