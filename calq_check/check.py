@@ -35,7 +35,8 @@ from calq_check.aggregate import (
     judge_medians,
     parse_sigma_frames,
 )
-from calq_common.errors import CheckpointError, ImageError, SourceError
+from calq_check.frames import check_pair_size
+from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_train.checkpoint import (
@@ -49,8 +50,6 @@ from calq_train.checkpoint import (
 from calq_train.data import to_network_input
 from calq_train.distributed import resolve_device
 from calq_train.model import PixelModel
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
 
 def _positive_or_none(value: Any) -> float | None:
@@ -284,14 +283,6 @@ def judge(p: Predictor, values: np.ndarray, rule: Rule) -> tuple[tuple[Judgement
     return judge_medians(by_label, p.sigmas, rule.resolve(p.tolerances), rule)
 
 
-def check_pair_size(path_l: Path, path_r: Path, left, right, calib: StereoCalibration) -> None:
-    for p, img in ((path_l, left), (path_r, right)):
-        h, w = img.shape[:2]
-        if (w, h) != calib.image_size:
-            W, H = calib.image_size
-            raise ImageError(f"{p}: image is {w}x{h}, the calibration expects {W}x{H}")
-
-
 def _same_rig(a: StereoCalibration, b: StereoCalibration) -> bool:
     """Whether two calibrations describe the same rig (intrinsics, distortion, extrinsics,
     image size) to within float round trips."""
@@ -376,27 +367,3 @@ def check_rule(p: Predictor, rule: Rule) -> None:
         raise CheckpointError(
             f"{p.checkpoint}: the paper's rule judges wode, which this network does not predict"
         )
-
-
-def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
-    """``(name, left, right)`` of ``root/left/<name>`` and ``root/right/<name>`` images.
-
-    SourceError when a folder is missing, empty, or a left image has no right partner.
-    """
-    root = Path(root)
-    left_dir, right_dir = root / "left", root / "right"
-    for d in (left_dir, right_dir):
-        if not d.is_dir():
-            raise SourceError(
-                f"{root}: expected folders left/ and right/ with the pairs ({d.name}/ missing)"
-            )
-    lefts = sorted(f for f in left_dir.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
-    if not lefts:
-        raise SourceError(f"{left_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
-    pairs = []
-    for f in lefts:
-        partner = right_dir / f.name
-        if not partner.is_file():
-            raise SourceError(f"{f}: no right image {partner}")
-        pairs.append((f.stem, f, partner))
-    return pairs

@@ -1,9 +1,11 @@
-"""``calq-train``: fit, eval, check, monitor and export CalQNet. Each verb loads, calls one library
-function and reports; user errors are one line on stderr and exit code 2 (``run_cli``)."""
+"""``calq-train``: fit, eval and export CalQNet. Each verb loads, calls one library function and
+reports; user errors are one line on stderr and exit code 2 (``run_cli``).
+
+``check`` and ``monitor`` moved to ``calq-check`` (:mod:`calq_check.cli`); they stay here as
+aliases that say so on stderr and run the same command."""
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
@@ -11,6 +13,8 @@ from pathlib import Path
 
 import click
 
+from calq_check import cli as check_cli
+from calq_check.cli import tolerance_options, tolerances_of
 from calq_common.cli import run_cli
 from calq_common.errors import ConfigError
 from calq_common.progress import Progress, progress_bar
@@ -53,29 +57,6 @@ def _batch_bar(enabled: bool) -> Iterator[Progress]:
 
 _PATH = click.Path(path_type=Path)
 _DEVICE = click.Choice(["auto", "cpu", "cuda"])
-_KINDS = click.Choice(["kitti", "euroc", "folder", "synthetic", "rosbag"])
-_RULE = click.Choice(["tolerance", "paper"])
-_RULE_HELP = "tolerance: each label against your tolerance; paper: WODE within 2 sigma of 0."
-
-
-_TOLERANCES = {
-    "max_misalignment_px": ("misalignment_px", "vertical misalignment, px (default 1.0)"),
-    "max_depth_error": ("depth_error", "depth error, a fraction: 0.02 is 2 % (default 0.02)"),
-    "max_wode": ("wode", "WODE (default 1.0: every DoF at its d_thr)"),
-}
-
-
-def _tolerance_options(f):
-    """``--max-misalignment-px``, ``--max-depth-error``, ``--max-wode``: the user's tolerances
-    (default: the checkpoint's, from the training config)."""
-    for name, (_, what) in reversed(_TOLERANCES.items()):
-        flag = "--" + name.replace("_", "-")
-        f = click.option(flag, name, type=float, help=f"Tolerated {what}.")(f)
-    return f
-
-
-def _tolerances(values: dict) -> dict[str, float | None]:
-    return {_TOLERANCES[k][0]: v for k, v in values.items()}
 
 
 @click.group(name="calq-train", help=_pkg_doc)
@@ -177,7 +158,7 @@ def fit(
 @click.option("--batch-size", type=int, default=64, show_default=True)
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
-@_tolerance_options
+@tolerance_options
 @click.option(
     "--frames",
     "frames",
@@ -214,7 +195,7 @@ def eval_cmd(
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
     if any(k < 1 for k in frames):
         raise ConfigError(f"--frames: expected positive numbers of frames, got {min(frames)}")
-    tol = _tolerances(tolerances)
+    tol = tolerances_of(tolerances)
     options = EvalOptions(
         split,
         works_below,
@@ -284,177 +265,6 @@ def _frames_text(rows: list, primary: str) -> list[str]:
     return lines
 
 
-def _format_check(result, as_json: bool) -> str:
-    from calq_check.verdict import PREDICTION_NOTE, verdict_line
-
-    if as_json:
-        return json.dumps(result.to_dict(), indent=2)
-    lines = []
-    if result.steps:
-        from calq_check.monitor import step_line
-
-        lines += [step_line(s, result.labels) for s in result.steps]
-        first, last = result.steps[0].name, result.steps[-1].name
-        how = "decided" if result.steps[-1].decided else "not decided"
-        n = len(result.steps)
-        lines.append(f"median over {n} pair{'s' * (n > 1)} ({first} .. {last}), {how}:")
-    elif len(result.frames) > 1:
-        width = max(len(n) for n, _ in result.frames)
-        for n, values in result.frames:
-            cells = "  ".join(f"{k} {v:.4f}" for k, v in zip(result.labels, values, strict=True))
-            lines.append(f"{n:<{width}}  {cells}")
-        lines.append(f"median over {len(result.frames)} pairs:")
-    for j in result.judgements:
-        if j.tolerance is None:  # the paper's rule
-            lines.append(
-                f"WODE {j.median:.4f} +- {j.sigma:.4f} (paper's rule: valid below 2 sigma = "
-                f"{2 * j.sigma:.4f}): {j.verdict}"
-            )
-        else:
-            lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
-    if result.sigma_basis:
-        lines.append(f"({result.sigma_basis})")
-    if result.rule == "tolerance":
-        lines.append(f"({PREDICTION_NOTE})")
-        more = " (look at more frames)" if result.verdict == "uncertain" else ""
-        lines.append(f"overall: {result.verdict}{more}")
-    return "\n".join(lines)
-
-
-@cli.command()
-@click.option("--checkpoint", required=True, type=_PATH, help="A checkpoint with sigma.")
-@click.option(
-    "--calib",
-    type=_PATH,
-    help="The rig's stored calibration (any calq format; default: the trained rig's).",
-)
-@click.option("--left", type=_PATH, help="Raw left image.")
-@click.option("--right", type=_PATH, help="Raw right image.")
-@click.option("--pairs", type=_PATH, help="Folder with left/ and right/ (or a source root).")
-@click.option("--source", type=_KINDS, help="Read --pairs as a frame source of this kind.")
-@click.option("--limit", type=int, help="Use the first N pairs of --pairs only.")
-@click.option(
-    "--all", "all_pairs", is_flag=True, help="Judge every pair of --pairs, not up to a decision."
-)
-@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
-@click.option("--device", type=_DEVICE, default="cpu", show_default=True)
-@click.option("--rule", type=_RULE, default="tolerance", show_default=True, help=_RULE_HELP)
-@_tolerance_options
-def check(
-    checkpoint,
-    calib,
-    left,
-    right,
-    pairs,
-    source,
-    limit,
-    all_pairs,
-    as_json,
-    device,
-    rule,
-    **tolerances,
-) -> None:
-    """Verdict (valid / recalibrate / uncertain) on a raw pair, or on the running median over
-    many pairs, stopping at the first decision (unless --all): recalibrate when prediction -
-    2 sigma exceeds the tolerance, valid when prediction + 2 sigma is below it."""
-    from calq_check.aggregate import Rule, StreamOptions
-    from calq_check.check import check_pair
-    from calq_check.monitor import StreamSource, check_pairs
-
-    single = left is not None or right is not None
-    if single == (pairs is not None) or (single and (left is None or right is None)):
-        raise ConfigError("check: give either --left and --right, or --pairs")
-    if source is not None and pairs is None:
-        raise ConfigError("check: --source needs --pairs")
-    if limit is not None and limit < 1:
-        raise ConfigError(f"--limit: expected a positive integer, got {limit}")
-    if all_pairs and pairs is None:
-        raise ConfigError("check: --all needs --pairs")
-    cal = _calibration(calib)
-    how = Rule(rule, _tolerances(tolerances))
-    if single:
-        result = check_pair(checkpoint, left, right, cal, device, how)
-    else:
-        options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
-        result = check_pairs(checkpoint, StreamSource(pairs, source), cal, device, how, options)
-    for line in result.warnings:
-        click.echo(f"warning: {line}", err=True)
-    click.echo(_format_check(result, as_json))
-
-
-def _calibration(path: Path | None):
-    if path is None:
-        return None
-    from calq_datagen.formats import load_calibration
-
-    return load_calibration(path)
-
-
-@cli.command()
-@click.argument("source", type=_PATH)
-@click.option("--checkpoint", required=True, type=_PATH, help="A checkpoint with sigma.")
-@click.option(
-    "--kind",
-    type=_KINDS,
-    help="SOURCE is a frame source of this kind (default: a folder with left/ and right/, "
-    "or a ROS bag).",
-)
-@click.option(
-    "--calib",
-    type=_PATH,
-    help="The rig's stored calibration (any calq format; default: the source's, else the "
-    "trained rig's).",
-)
-@click.option("--max-frames", type=int, help="Read at most N frames.")
-@click.option(
-    "--continuous",
-    is_flag=True,
-    help="Go on after a decision, starting a new window (Ctrl-C ends with the summary).",
-)
-@click.option("--device", type=_DEVICE, default="cpu", show_default=True)
-@click.option("--rule", type=_RULE, default="tolerance", show_default=True, help=_RULE_HELP)
-@_tolerance_options
-def monitor(
-    source, checkpoint, kind, calib, max_frames, continuous, device, rule, **tolerances
-) -> None:
-    """Judge a stream of raw pairs frame by frame: one line per frame (its prediction, the
-    running median +- 2 sigma, the verdict so far), stopping at the first decision unless
-    --continuous, then a summary."""
-    from calq_check.aggregate import Rule, StreamOptions
-    from calq_check.check import Predictor
-    from calq_check.monitor import (
-        Stream,
-        StreamLog,
-        StreamSource,
-        decision_line,
-        step_line,
-        summary_lines,
-    )
-
-    if max_frames is not None and max_frames < 1:
-        raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
-    cal = _calibration(calib)
-    p = Predictor.load(checkpoint, device)
-    options = StreamOptions(continuous=continuous, max_frames=max_frames)
-    stream = Stream(
-        p, StreamSource(source, kind), cal, Rule(rule, _tolerances(tolerances)), options
-    )
-    log, interrupted = StreamLog(), False
-    try:
-        for step in stream:
-            if not log.frames:
-                for line in stream.warnings():
-                    click.echo(f"warning: {line}", err=True)
-            decision = log.add(step)
-            click.echo(step_line(step, p.labels))
-            if decision is not None and continuous:
-                click.echo(decision_line(decision))
-    except KeyboardInterrupt:
-        interrupted = True
-    for line in summary_lines(log, stream.sigma_basis, interrupted):
-        click.echo(line)
-
-
 @cli.command()
 @click.option("--checkpoint", required=True, type=_PATH)
 @click.option("--format", "fmt", required=True, type=click.Choice(["torchscript", "onnx"]))
@@ -465,6 +275,29 @@ def export(checkpoint, fmt, out) -> None:
 
     r = export_model(checkpoint, fmt, out)
     click.echo(f"{r.format} -> {r.path} (max |diff| vs PyTorch {r.max_abs_diff:.2e})")
+
+
+class _Moved(click.Command):
+    """A verb that moved to ``calq-check``: the same options and callback under the old name;
+    it says the new name on stderr first."""
+
+    def __init__(self, target: click.Command) -> None:
+        self.new_name = f"calq-check {target.name}"
+        super().__init__(
+            name=target.name,
+            params=target.params,
+            callback=target.callback,
+            help=f"Now {self.new_name} (this alias says so, then runs it).\n\n{target.help}",
+            short_help=f"Now {self.new_name}.",
+        )
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        click.echo(f"calq-train {self.name} is now {self.new_name}", err=True)
+        return super().parse_args(ctx, args)
+
+
+for _verb in (check_cli.check, check_cli.monitor):
+    cli.add_command(_Moved(_verb))
 
 
 def main(args: list[str] | None = None) -> None:

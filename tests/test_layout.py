@@ -1,5 +1,6 @@
 """The layout's rules, checked on the code itself: what the geometry package and calq_train may
-import, and the size limits of modules, functions and parameter lists."""
+import, no import cycle through calq_train or calq_check, and the size limits of modules,
+functions and parameter lists."""
 
 from __future__ import annotations
 
@@ -30,6 +31,13 @@ GEOMETRY_FORBIDDEN = [
     "calq_datagen.run",
 ]
 RUN_PACKAGE = "calq_datagen.run"
+# calq_train trains on shards: the frame sources, the calibration formats and the run package are
+# the generator's (and calq_check's, which reads live frames).
+TRAIN_FORBIDDEN = [RUN_PACKAGE, "calq_datagen.sources", "calq_datagen.formats"]
+# What calq_train may import of calq_check: the pure rule modules, and the CLI for the aliases
+# ``calq-train check`` and ``calq-train monitor``.
+TRAIN_MAY_USE_OF_CHECK = ["calq_check.verdict", "calq_check.aggregate", "calq_check.cli"]
+CYCLE_FREE = ["calq_train", "calq_check"]
 LIMITED = ["calq_common", "calq_datagen", "calq_train", "calq_check", "bench"]
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
@@ -44,14 +52,32 @@ def _module_name(path: Path, root: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _imported_names(path: Path, root: Path = REPO_ROOT) -> Iterator[tuple[int, str]]:
+def _module_level(body: list[ast.stmt]) -> Iterator[ast.stmt]:
+    """The statements run when a module is imported: those of ``body``, of its ``if`` (not
+    ``if TYPE_CHECKING``) and ``try`` blocks; not those in functions or classes."""
+    for node in body:
+        if isinstance(node, ast.If):
+            if "TYPE_CHECKING" not in ast.unparse(node.test):
+                yield from _module_level(node.body)
+                yield from _module_level(node.orelse)
+        elif isinstance(node, ast.Try):
+            yield from _module_level(node.body)
+        else:
+            yield node
+
+
+def _imported_names(
+    path: Path, root: Path = REPO_ROOT, module_level: bool = False
+) -> Iterator[tuple[int, str]]:
     """(line, module) of every import statement in ``path`` (a module under ``root``), also
-    those inside functions and under ``TYPE_CHECKING``; relative imports resolved; ``from a
-    import b`` gives ``a`` and ``a.b`` (``b`` may be a submodule)."""
+    those inside functions and under ``TYPE_CHECKING`` (unless ``module_level``: only those run
+    on import); relative imports resolved; ``from a import b`` gives ``a`` and ``a.b`` (``b``
+    may be a submodule)."""
     package = _module_name(path, root)
     if path.name != "__init__.py":
         package = package.rpartition(".")[0]
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    for node in _module_level(tree.body) if module_level else ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
                 yield node.lineno, alias.name
@@ -137,15 +163,89 @@ def test_geometry_scan_sees_its_imports() -> None:
     assert "numpy" in names and "calq_datagen.geometry.calibration" in names
 
 
-def test_train_imports_nothing_of_the_run_package() -> None:
-    offenders = _static_offenders(TRAIN, RUN_PACKAGE)
+@pytest.mark.parametrize("forbidden", TRAIN_FORBIDDEN)
+def test_train_imports_no(forbidden: str) -> None:
+    offenders = _static_offenders(TRAIN, forbidden)
     assert not offenders, "\n".join(offenders)
 
 
-def test_train_loads_nothing_of_the_run_package(train_modules: set[str]) -> None:
+@pytest.mark.parametrize("forbidden", TRAIN_FORBIDDEN)
+def test_train_loads_no(forbidden: str, train_modules: set[str]) -> None:
     assert "calq_train.fit" in train_modules  # every module was imported
-    loaded = sorted(m for m in train_modules if _is_within(m, RUN_PACKAGE))
+    loaded = sorted(m for m in train_modules if _is_within(m, forbidden))
     assert not loaded, f"importing calq_train.* loads {loaded}"
+
+
+def test_train_uses_only_the_pure_modules_of_check() -> None:
+    used = {
+        f"{path.relative_to(REPO_ROOT)}:{line}: {name}"
+        for path in sorted(TRAIN.rglob("*.py"))
+        for line, name in _imported_names(path)
+        if _is_within(name, "calq_check")
+        and name != "calq_check"  # ``from calq_check import cli``: the name that follows counts
+        and not any(_is_within(name, m) for m in TRAIN_MAY_USE_OF_CHECK)
+    }
+    assert not used, "\n".join(sorted(used))
+
+
+def import_cycles(root: Path, packages: list[str]) -> list[list[str]]:
+    """Every cycle of module-level imports (strongly connected components of more than one
+    module) among the modules of ``root/<package>``."""
+    paths = {_module_name(p, root): p for pkg in packages for p in (root / pkg).rglob("*.py")}
+    graph = {
+        m: {n for _, n in _imported_names(p, root, module_level=True) if n in paths} - {m}
+        for m, p in paths.items()
+    }
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles = []
+
+    def visit(v: str) -> None:  # Tarjan's algorithm
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_no_import_cycle_through_train_or_check() -> None:
+    packages = ["calq_common", "calq_datagen", *CYCLE_FREE]
+    cycles = [
+        c
+        for c in import_cycles(REPO_ROOT, packages)
+        if any(m.split(".")[0] in CYCLE_FREE for m in c)
+    ]
+    assert not cycles, cycles
+
+
+def test_cycle_check_finds_a_cycle(tmp_path: Path) -> None:
+    pkg = tmp_path / "calq_x"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from calq_x.b import f\n")
+    (pkg / "b.py").write_text("from typing import TYPE_CHECKING\nfrom calq_x import c\n")
+    (pkg / "c.py").write_text("import calq_x.a\nif TYPE_CHECKING:\n    import calq_x.b\n")
+    (pkg / "d.py").write_text("def f():\n    import calq_x.e\n")
+    (pkg / "e.py").write_text("import calq_x.d\n")
+    assert import_cycles(tmp_path, ["calq_x"]) == [["calq_x.a", "calq_x.b", "calq_x.c"]]
 
 
 def test_import_scan_resolves_relative_and_nested_imports(tmp_path: Path) -> None:
@@ -231,7 +331,7 @@ def test_limits() -> None:
 # What ``calq-datagen`` loads before it runs a verb: every verb module is imported to build the
 # command list, so a heavy library imported at module level there slows every command (scipy.stats
 # alone cost 0.6 s of each start-up before it was made lazy).
-CLI_START_FORBIDDEN = ["scipy.stats", "torch", "matplotlib", "sklearn", "calq_train"]
+CLI_START_FORBIDDEN = ["scipy.stats", "torch", "matplotlib", "sklearn", "calq_train", "calq_check"]
 
 
 @pytest.fixture(scope="module")

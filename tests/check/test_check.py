@@ -10,7 +10,8 @@ from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT, KITTI_ROOT
 from train_support import kitti_run
 
 from calq_check.aggregate import Rule, StreamOptions
-from calq_check.check import Predictor, check_pair, folder_pairs
+from calq_check.check import Predictor, check_pair
+from calq_check.frames import folder_pairs
 from calq_check.monitor import StreamSource, check_pairs
 from calq_check.verdict import paper_verdict, tolerance_verdict
 from calq_common.errors import CheckpointError, ImageError, SourceError

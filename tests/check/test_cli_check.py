@@ -1,20 +1,24 @@
-"""``calq-train check`` end to end on a KITTI-trained checkpoint, and its one-line errors."""
+"""``calq-check check`` end to end on a KITTI-trained checkpoint, its one-line errors, and the
+``calq-train check`` / ``monitor`` aliases."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
 from train_support import kitti_run, trained_run
 
 from calq_check.check import Predictor
-from calq_train.cli import main
+from calq_check.cli import main
 
 LEFT = KITTI_EXTRACT / "image_02" / "data" / "0000000005.png"
 RIGHT = KITTI_EXTRACT / "image_03" / "data" / "0000000005.png"
 EUROC_LEFT = EUROC_V101 / "mav0" / "cam0" / "data" / "1403715274312143104.png"
-PROG = "calq-train"
+PROG = "calq-check"
 
 
 def run_cli(capsys, *args: str) -> tuple[int, str, str]:
@@ -83,3 +87,35 @@ def test_pair_of_the_wrong_size_is_one_line(capsys, tmp_path_factory, kitti_ckpt
     assert_one_line_error(code, err, "1403715274312143104.png: image is 752x480")
     code, _, err = run_cli(capsys, "check", "--checkpoint", kitti_ckpt, "--left", LEFT)
     assert_one_line_error(code, err, "--left and --right, or --pairs")
+
+
+@pytest.mark.parametrize("verb", ["check", "monitor"])
+def test_calq_train_aliases_say_the_new_name_and_run_it(capsys, verb, kitti_ckpt, tmp_path):
+    from calq_train.cli import main as train_main
+
+    args = {
+        "check": ["check", "--checkpoint", kitti_ckpt, "--left", LEFT, "--right", RIGHT],
+        "monitor": ["monitor", KITTI_EXTRACT.parent, "--kind", "kitti", "--checkpoint", kitti_ckpt],
+    }[verb]
+    with pytest.raises(SystemExit) as info:
+        train_main([str(a) for a in [*args, "--max-wode", 0.5]])
+    out, err = capsys.readouterr()
+    assert info.value.code == 0, err
+    assert err.splitlines()[0] == f"calq-train {verb} is now calq-check {verb}"
+    code, new_out, _ = run_cli(capsys, *args, "--max-wode", 0.5)
+    assert code == 0 and new_out == out
+    with pytest.raises(SystemExit) as info:
+        train_main([verb, "--checkpoint", tmp_path / "nope.pt", "--left", LEFT])
+    _, err = capsys.readouterr()
+    assert info.value.code == 2 and err.splitlines()[0].endswith(f"now calq-check {verb}")
+
+
+def test_console_script_exit_code(tmp_path):
+    script = Path(sys.executable).with_name("calq-check")
+    proc = subprocess.run(
+        [str(script), "check", "--checkpoint", str(tmp_path / "nope.pt"), "--left", "l.png",
+         "--right", "r.png"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"calq-check: error: {tmp_path / 'nope.pt'}: checkpoint not found"

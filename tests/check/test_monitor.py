@@ -193,7 +193,7 @@ def test_monitor_bad_source_is_one_line(capsys, ckpt, pairs, tmp_path):
 
 def test_a_long_continuous_summary_lists_the_last_decisions_and_counts_all():
     from calq_check.aggregate import FrameSigmas, RunningVerdict, run_stream
-    from calq_check.monitor import KEPT_DECISIONS, StreamLog, summary_lines
+    from calq_check.text import KEPT_DECISIONS, StreamLog, summary_lines
 
     running = RunningVerdict(["wode"], FrameSigmas({"wode": 0.1}), {"wode": 1.0}, Rule())
     items = ((f"f{i}", np.array([0.1 if i % 2 else 3.0])) for i in range(25))

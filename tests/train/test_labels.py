@@ -13,6 +13,7 @@ import torch
 from train_support import THRESHOLDS, harm_values, trained_run, write_shards
 
 from calq_check.check import Predictor, judge
+from calq_check.text import format_check
 from calq_check.verdict import (
     overall_verdict,
     rule_metrics,
@@ -30,7 +31,6 @@ from calq_train.checkpoint import (
     tolerances_of,
     update_checkpoint,
 )
-from calq_train.cli import _format_check
 from calq_train.config import load_config
 from calq_train.data import ShardDataset
 from calq_train.evaluate import EvalOptions, evaluate
@@ -227,7 +227,7 @@ def test_check_output_per_label(harm_run):
         judgements=judgements,
         verdict=overall,
     )
-    text = _format_check(result, as_json=False).splitlines()
+    text = format_check(result, as_json=False).splitlines()
     assert "vertical misalignment 1.50 px +- 0.30 (tolerance 0.80 px): recalibrate" in text
     assert any("prediction +- its error sigma" in t for t in text)
     assert text[-1] == "overall: recalibrate"

@@ -15,6 +15,7 @@ import torch
 from train_support import pinhole_calibration, trained_run, write_shards
 
 from calq_check.check import check_pair
+from calq_check.cli import main as check_main
 from calq_common.errors import CheckpointError, ConfigError, DamagedDataError, ShardError
 from calq_train.checkpoint import load_checkpoint
 from calq_train.cli import main
@@ -36,7 +37,7 @@ def shards(tmp_path_factory):
     )
 
 
-def cli(capsys, *args) -> tuple[int, str, str]:
+def cli(capsys, *args, main=main) -> tuple[int, str, str]:
     with pytest.raises(SystemExit) as info:
         main([str(a) for a in args])
     out, err = capsys.readouterr()
@@ -278,7 +279,9 @@ def test_check_warns_on_another_calibration_and_on_synthetic_training(tmp_path, 
     other = type(other)(**{**other.__dict__, "T_right_left": np.array([-0.4, 0.0, 0.0])})
     r = check_pair(best, lp, rp, other)
     assert any("trained on another calibration" in w for w in r.warnings)
-    code, out, err = cli(capsys, "check", "--checkpoint", best, "--left", lp, "--right", rp)
+    code, out, err = cli(
+        capsys, "check", "--checkpoint", best, "--left", lp, "--right", rp, main=check_main
+    )
     assert code == 0 and "prediction +- its error sigma" in out  # a prediction with its sigma
     assert err.count("warning:") == 1
 
@@ -298,5 +301,7 @@ def test_a_flipped_bit_in_best_pt_is_caught_by_check(tmp_path_factory, tmp_path,
     lp, rp = _pair(tmp_path)
     with pytest.raises(CheckpointError, match=r"best\.pt: damaged checkpoint"):
         check_pair(best, lp, rp)
-    code, _, err = cli(capsys, "check", "--checkpoint", best, "--left", lp, "--right", rp)
+    code, _, err = cli(
+        capsys, "check", "--checkpoint", best, "--left", lp, "--right", rp, main=check_main
+    )
     assert code == 2 and len(err.strip().splitlines()) == 1 and "damaged checkpoint" in err

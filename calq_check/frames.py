@@ -1,0 +1,143 @@
+"""Where live pairs come from: a folder of pairs, a ROS bag, or a frame source of a kind.
+
+A folder with ``left/`` and ``right/`` pairs by file name, in name order; a ROS bag (a ``.bag``
+file or a ROS 2 bag folder) is recognised without a kind; any other source needs its kind
+(``kitti``, ``euroc``, ``folder``, ``synthetic``, ``rosbag``:
+:func:`calq_datagen.sources.open_source_to_read`, which reads a rendered synthetic sequence as
+it is). :func:`open_frames` lists the source (its errors are raised there) and yields each
+frame's images only when asked for: listing is cheap (file names; a ROS bag's listing reads
+each image message once for its stamp, decoding no image).
+
+This module is where calq_check meets calq_datagen's frame sources and calibration formats
+(calq_train imports neither).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from calq_common.errors import ImageError, SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
+
+if TYPE_CHECKING:
+    from calq_check.check import Predictor
+    from calq_datagen.sources import Frame
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
+CALIBRATED_KINDS = ("folder", "rosbag")  # sources whose own calibration --calib replaces
+
+
+def read_calibration(path: str | Path) -> StereoCalibration:
+    """The rig's stored calibration from ``path`` (any format calq reads)."""
+    from calq_datagen.formats import load_calibration
+
+    return load_calibration(path)
+
+
+@dataclass(frozen=True)
+class StreamSource:
+    """Where live pairs come from: ``root`` and its ``kind`` (None: a folder with ``left/``
+    and ``right/``, or a ROS bag)."""
+
+    root: Path
+    kind: str | None = None
+
+
+@dataclass(frozen=True)
+class LiveFrame:
+    """A raw pair to judge: its name, the images (H, W[, C]) uint8, and the stored
+    calibration they are rectified with."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    calibration: StereoCalibration
+
+
+def check_pair_size(
+    path_l: Path, path_r: Path, left: np.ndarray, right: np.ndarray, calib: StereoCalibration
+) -> None:
+    """ImageError naming the file when an image's size is not the calibration's."""
+    for p, img in ((path_l, left), (path_r, right)):
+        h, w = img.shape[:2]
+        if (w, h) != calib.image_size:
+            W, H = calib.image_size
+            raise ImageError(f"{p}: image is {w}x{h}, the calibration expects {W}x{H}")
+
+
+def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
+    """``(name, left, right)`` of ``root/left/<name>`` and ``root/right/<name>`` images.
+
+    SourceError when a folder is missing, empty, or a left image has no right partner.
+    """
+    root = Path(root)
+    left_dir, right_dir = root / "left", root / "right"
+    for d in (left_dir, right_dir):
+        if not d.is_dir():
+            raise SourceError(
+                f"{root}: expected folders left/ and right/ with the pairs ({d.name}/ missing)"
+            )
+    lefts = sorted(f for f in left_dir.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+    if not lefts:
+        raise SourceError(f"{left_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    pairs = []
+    for f in lefts:
+        partner = right_dir / f.name
+        if not partner.is_file():
+            raise SourceError(f"{f}: no right image {partner}")
+        pairs.append((f.stem, f, partner))
+    return pairs
+
+
+def open_frames(
+    p: Predictor, src: StreamSource, calib: StereoCalibration | None
+) -> Iterator[LiveFrame]:
+    """The frames of ``src`` as a lazy iterator; the source is listed (and its errors
+    raised) here, each frame's images are read when it is asked for. ``calib``: the rig's
+    stored calibration (default: each frame's own, or for a folder of pairs the trained
+    rig's)."""
+    root = Path(src.root)
+    kind = src.kind
+    if kind is None:
+        from calq_datagen.sources.bags import is_bag
+
+        if not root.exists():
+            raise SourceError(
+                f"{root}: no such folder or ROS bag, expected a folder with left/ and right/, "
+                "a ROS bag, or a frame source (give its kind)"
+            )
+        kind = "rosbag" if is_bag(root) else None
+    if kind is None:
+        return _folder_frames(folder_pairs(root), p.resolve_calibration(calib))
+    from calq_datagen.sources import open_source_to_read
+
+    given = {"calibration": calib} if calib is not None and kind in CALIBRATED_KINDS else {}
+    frames = open_source_to_read(kind, root, **given).frames()
+    if not frames:
+        raise SourceError(f"{root}: source {kind!r} has no frames")
+    return _source_frames(p, frames, calib)
+
+
+def _folder_frames(
+    pairs: list[tuple[str, Path, Path]], cal: StereoCalibration
+) -> Iterator[LiveFrame]:
+    for name, fl, fr in pairs:
+        img_l, img_r = read_image(fl), read_image(fr)
+        check_pair_size(fl, fr, img_l, img_r, cal)
+        yield LiveFrame(name, img_l, img_r, cal)
+
+
+def _source_frames(
+    p: Predictor, frames: Sequence[Frame], calib: StereoCalibration | None
+) -> Iterator[LiveFrame]:
+    for frame in frames:
+        cal = p.resolve_calibration(calib if calib is not None else frame.calibration)
+        img_l, img_r = frame.load()
+        check_pair_size(frame.left_path, frame.right_path, img_l, img_r, cal)
+        yield LiveFrame(frame.frame_id, img_l, img_r, cal)

@@ -1,0 +1,153 @@
+"""The text of ``calq-check``: a verdict, a stream frame by frame, and its summary.
+
+:func:`format_check` prints a :class:`~calq_check.check.CheckResult` (one pair, or the running
+median over many); :func:`step_line`, :class:`StreamLog`, :func:`decision_line` and
+:func:`summary_lines` are the lines of ``monitor``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from calq_check.aggregate import Estimate, Step
+from calq_check.check import CheckResult
+from calq_check.verdict import PREDICTION_NOTE, QUANTITIES, UNCERTAIN, Quantity, verdict_line
+
+KEPT_DECISIONS = 10  # decisions a summary lists (the last ones; the others are counted)
+
+
+def _value(label: str, v: float) -> str:
+    q = QUANTITIES.get(label, Quantity(label, ""))
+    unit = f" {q.unit}" if q.unit else ""
+    return f"{v * q.factor:.{q.digits}f}{unit}"
+
+
+def step_line(step: Step, labels: Sequence[str]) -> str:
+    """One frame: ``name  wode 0.412 | median of 8: wode 0.398 +- 0.142 (2 sigma): uncertain``."""
+    now = "  ".join(f"{k} {_value(k, v)}" for k, v in zip(labels, step.values, strict=True))
+    est = step.estimate
+    running = "  ".join(
+        f"{j.label} {_value(j.label, j.median)} +- {_value(j.label, 2 * j.sigma)}"
+        for j in est.judgements
+    )
+    return f"{step.name}  {now} | median of {est.n} (+- 2 sigma): {running}: {est.verdict}"
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A decided window: its verdict, first and last frame (index and name), the estimate."""
+
+    verdict: str
+    first: int
+    last: int
+    first_name: str
+    last_name: str
+    estimate: Estimate
+
+
+class StreamLog:
+    """What a stream has shown so far, for its summary, without keeping every frame: the
+    frames read, the decisions (the first decided step of each window: the last
+    :data:`KEPT_DECISIONS` of them, and a count per verdict), the first and the last step of the
+    current window."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.decisions: deque[Decision] = deque(maxlen=KEPT_DECISIONS)
+        self.counts: Counter[str] = Counter()
+        self.window_first: Step | None = None
+        self.last: Step | None = None
+
+    def add(self, step: Step) -> Decision | None:
+        """Record ``step``; the decision it makes, if it is its window's first."""
+        self.frames += 1
+        if self.window_first is None or step.window_start != self.window_first.window_start:
+            self.window_first = step
+        self.last = step
+        if not step.decided or (self.decisions and self.decisions[-1].first == step.window_start):
+            return None
+        first = self.window_first
+        d = Decision(
+            step.estimate.verdict, first.index, step.index, first.name, step.name, step.estimate
+        )
+        self.decisions.append(d)
+        self.counts[d.verdict] += 1
+        return d
+
+
+def _frames(n: int) -> str:
+    return f"{n} frame" if n == 1 else f"{n} frames"
+
+
+def decision_line(d: Decision) -> str:
+    """``decided valid after 5 frames (0 .. 4: a .. e)``."""
+    return (
+        f"decided {d.verdict} after {_frames(d.estimate.n)} ({d.first} .. {d.last}: "
+        f"{d.first_name} .. {d.last_name})"
+    )
+
+
+def summary_lines(log: StreamLog, basis: str, interrupted: bool = False) -> list[str]:
+    """The end of a stream: frames read, each decision with its frame range, the judgement
+    of the last window per label, and where the sigma came from."""
+    how = " (interrupted)" if interrupted else ""
+    last, first = log.last, log.window_first
+    if last is None or first is None:
+        return [f"no frame judged{how}"]
+    lines = [f"summary: {_frames(log.frames)} read{how}"]
+    total = sum(log.counts.values())
+    if total > len(log.decisions):
+        counts = ", ".join(f"{v} {n}" for v, n in sorted(log.counts.items()))
+        lines.append(f"  {total} decisions ({counts}); the last {len(log.decisions)}:")
+    lines += [f"  {decision_line(d)}" for d in log.decisions]
+    if not log.decisions or first.index > log.decisions[-1].first:
+        lines.append(
+            f"  not decided: {last.estimate.verdict} over {_frames(last.estimate.n)} "
+            f"({first.index} .. {last.index}: {first.name} .. {last.name})"
+        )
+    for j in last.estimate.judgements:
+        if j.tolerance is None:
+            lines.append(f"  WODE {j.median:.4f} +- {j.sigma:.4f} (paper's rule): {j.verdict}")
+        else:
+            lines.append("  " + verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
+    lines.append(f"  ({basis})")
+    more = " (look at more frames)" if last.estimate.verdict == UNCERTAIN else ""
+    lines.append(f"  overall: {last.estimate.verdict}{more}")
+    return lines
+
+
+def format_check(result: CheckResult, as_json: bool = False) -> str:
+    """The text (or JSON) of ``check``: the frames, the judgement per label, the overall."""
+    if as_json:
+        return json.dumps(result.to_dict(), indent=2)
+    lines = []
+    if result.steps:
+        lines += [step_line(s, result.labels) for s in result.steps]
+        first, last = result.steps[0].name, result.steps[-1].name
+        how = "decided" if result.steps[-1].decided else "not decided"
+        n = len(result.steps)
+        lines.append(f"median over {n} pair{'s' * (n > 1)} ({first} .. {last}), {how}:")
+    elif len(result.frames) > 1:
+        width = max(len(name) for name, _ in result.frames)
+        for name, values in result.frames:
+            cells = "  ".join(f"{k} {v:.4f}" for k, v in zip(result.labels, values, strict=True))
+            lines.append(f"{name:<{width}}  {cells}")
+        lines.append(f"median over {len(result.frames)} pairs:")
+    for j in result.judgements:
+        if j.tolerance is None:  # the paper's rule
+            lines.append(
+                f"WODE {j.median:.4f} +- {j.sigma:.4f} (paper's rule: valid below 2 sigma = "
+                f"{2 * j.sigma:.4f}): {j.verdict}"
+            )
+        else:
+            lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
+    if result.sigma_basis:
+        lines.append(f"({result.sigma_basis})")
+    if result.rule == "tolerance":
+        lines.append(f"({PREDICTION_NOTE})")
+        more = " (look at more frames)" if result.verdict == "uncertain" else ""
+        lines.append(f"overall: {result.verdict}{more}")
+    return "\n".join(lines)
