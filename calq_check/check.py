@@ -26,16 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from calq_check.aggregate import (
-    DEFAULT_RULE,
-    FrameSigmas,
-    Judgement,
-    Rule,
-    Step,
-    judge_medians,
-    parse_sigma_frames,
-)
+from calq_check.aggregate import DEFAULT_RULE, FrameSigmas, Rule, parse_sigma_frames
 from calq_check.frames import check_pair_size
+from calq_check.result import CheckResult, check_rule, judge
 from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -62,7 +55,7 @@ def _positive_or_none(value: Any) -> float | None:
 
 @dataclass(frozen=True)
 class Predictor:
-    """A loaded checkpoint ready for live pairs.
+    """A loaded checkpoint ready for live pairs (a :class:`calq_check.result.FramePredictor`).
 
     Attributes:
         model: the network in eval mode on ``device``.
@@ -104,6 +97,11 @@ class Predictor:
     def frame_sigmas(self) -> FrameSigmas:
         """The sigma of a median of n frames (:class:`calq_check.aggregate.FrameSigmas`)."""
         return FrameSigmas(self.sigmas, self.sigma_frames)
+
+    @property
+    def description(self) -> str:
+        """``CalQNet <checkpoint> (arch <arch>)``."""
+        return f"CalQNet {self.checkpoint} (arch {self.model.spec.arch})"
 
     @property
     def sigma(self) -> float:
@@ -207,80 +205,23 @@ class Predictor:
             return np.zeros((0, len(self.labels)))
         return np.concatenate(out) * np.asarray(self.thresholds)
 
+    def predict_frame(
+        self, left: np.ndarray, right: np.ndarray, calib: StereoCalibration
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A raw pair (H, W[, C]) uint8 rectified with ``calib`` -> (its labels (L,) in label
+        units, the prepared left image (h, w, C) uint8 the network saw)."""
+        x_l, x_r = self.prepare(left, right, calib)
+        return self.predict_labels([x_l], [x_r])[0], x_l
+
+    def warnings(self, used: Sequence[StereoCalibration]) -> tuple[str, ...]:
+        """:func:`check_warnings` for the calibrations ``used``."""
+        return check_warnings(self, used)
+
     def predict(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> np.ndarray:
         """WODE of prepared pairs (each (h, w, C) uint8), (n,) float64."""
         if "wode" not in self.labels:
             raise CheckpointError(f"{self.checkpoint}: the network does not predict wode")
         return self.predict_labels(lefts, rights)[:, self.labels.index("wode")]
-
-
-@dataclass(frozen=True)
-class CheckResult:
-    """Per-frame predictions (name, (L,) label values), the judgement per label of the median,
-    the overall verdict, and which rule gave them. Over many pairs also the running
-    aggregation's ``steps`` (one per frame used, :class:`calq_check.aggregate.Step`) and where
-    the sigma of the median came from (``sigma_basis``)."""
-
-    frames: tuple[tuple[str, tuple[float, ...]], ...]
-    labels: tuple[str, ...]
-    judgements: tuple[Judgement, ...]
-    verdict: str
-    rule: str = "tolerance"
-    calibration: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
-    warnings: tuple[str, ...] = ()
-    steps: tuple[Step, ...] = ()
-    sigma_basis: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        running = {}
-        if self.steps:
-            running = {
-                "frames_used": len(self.steps),
-                "decided": self.steps[-1].decided,
-                "sigma_basis": self.sigma_basis,
-                "running": [_step_dict(s) for s in self.steps],
-            }
-        return {
-            "frames": [
-                {"frame": n, **dict(zip(self.labels, v, strict=True))} for n, v in self.frames
-            ],
-            "labels": {
-                j.label: {
-                    "median": j.median,
-                    "sigma": j.sigma,
-                    "tolerance": j.tolerance,
-                    "verdict": j.verdict,
-                }
-                for j in self.judgements
-            },
-            "rule": self.rule,
-            "verdict": self.verdict,
-            "note": "median is a prediction of CalQNet; sigma its error on new scenes",
-            "calibration": self.calibration,
-            "warnings": list(self.warnings),
-            **running,
-            **self.extra,
-        }
-
-
-def _step_dict(s: Step) -> dict[str, Any]:
-    return {
-        "index": s.index,
-        "frame": s.name,
-        "n": s.estimate.n,
-        "labels": {j.label: {"median": j.median, "sigma": j.sigma} for j in s.estimate.judgements},
-        "verdict": s.estimate.verdict,
-        "sigma_assumes_independent_frames": s.estimate.independent,
-    }
-
-
-def judge(p: Predictor, values: np.ndarray, rule: Rule) -> tuple[tuple[Judgement, ...], str]:
-    """The judgement per label of the medians of ``values`` (n, L) with the one-frame sigma,
-    and the overall verdict."""
-    medians = np.median(np.asarray(values).reshape(len(values), -1), axis=0)
-    by_label = dict(zip(p.labels, (float(m) for m in medians), strict=True))
-    return judge_medians(by_label, p.sigmas, rule.resolve(p.tolerances), rule)
 
 
 def _same_rig(a: StereoCalibration, b: StereoCalibration) -> bool:
@@ -357,13 +298,5 @@ def check_pair(
     cal = p.resolve_calibration(calib)
     img_l, img_r = read_image(left), read_image(right)
     check_pair_size(Path(left), Path(right), img_l, img_r, cal)
-    x_l, x_r = p.prepare(img_l, img_r, cal)
-    return _result(p, [Path(left).name], p.predict_labels([x_l], [x_r]), [cal], rule)
-
-
-def check_rule(p: Predictor, rule: Rule) -> None:
-    """CheckpointError when ``rule`` judges a label the network does not predict."""
-    if rule.name == "paper" and "wode" not in p.labels:
-        raise CheckpointError(
-            f"{p.checkpoint}: the paper's rule judges wode, which this network does not predict"
-        )
+    values, _ = p.predict_frame(img_l, img_r, cal)
+    return _result(p, [Path(left).name], values[None, :], [cal], rule)

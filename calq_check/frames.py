@@ -26,7 +26,7 @@ from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
 
 if TYPE_CHECKING:
-    from calq_check.check import Predictor
+    from calq_check.result import FramePredictor
     from calq_datagen.sources import Frame
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -96,7 +96,7 @@ def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
 
 
 def open_frames(
-    p: Predictor, src: StreamSource, calib: StereoCalibration | None
+    p: FramePredictor, src: StreamSource, calib: StereoCalibration | None
 ) -> Iterator[LiveFrame]:
     """The frames of ``src`` as a lazy iterator; the source is listed (and its errors
     raised) here, each frame's images are read when it is asked for. ``calib``: the rig's
@@ -134,7 +134,7 @@ def _folder_frames(
 
 
 def _source_frames(
-    p: Predictor, frames: Sequence[Frame], calib: StereoCalibration | None
+    p: FramePredictor, frames: Sequence[Frame], calib: StereoCalibration | None
 ) -> Iterator[LiveFrame]:
     for frame in frames:
         cal = p.resolve_calibration(calib if calib is not None else frame.calibration)

@@ -24,8 +24,9 @@ from calq_check.aggregate import (
     StreamOptions,
     run_stream,
 )
-from calq_check.check import CheckResult, Predictor, check_rule, check_warnings
+from calq_check.check import Predictor
 from calq_check.frames import LiveFrame, StreamSource, open_frames
+from calq_check.result import CheckResult, FramePredictor, check_rule
 from calq_datagen.geometry.calibration import StereoCalibration
 
 __all__ = ["PAPER_BASIS", "Stream", "StreamSource", "check_pairs"]
@@ -34,13 +35,13 @@ PAPER_BASIS = "the paper's rule: the median against 2 sigma of one frame, over e
 
 
 class Stream:
-    """The running aggregation over the live frames of ``src``; iterate it for its
-    :class:`~calq_check.aggregate.Step` s. Opening lists the source (its errors are raised
-    here); ``used`` holds the calibrations the frames read so far were rectified with."""
+    """The running aggregation of ``p``'s predictions over the live frames of ``src``; iterate
+    it for its :class:`~calq_check.aggregate.Step` s. Opening lists the source (its errors are
+    raised here); ``used`` holds the calibrations the frames read so far were rectified with."""
 
     def __init__(
         self,
-        p: Predictor,
+        p: FramePredictor,
         src: StreamSource,
         calib: StereoCalibration | None = None,
         rule: Rule = DEFAULT_RULE,
@@ -60,22 +61,29 @@ class Stream:
         return self.predictor.frame_sigmas.basis() if self.running.decisive else PAPER_BASIS
 
     def warnings(self) -> tuple[str, ...]:
-        """:func:`calq_check.check.check_warnings` for the calibrations used so far."""
-        return check_warnings(self.predictor, self.used)
+        """The predictor's warnings for the calibrations used so far."""
+        return self.predictor.warnings(self.used)
 
     def _predicted(self, frames: Iterable[LiveFrame]) -> Iterator[tuple[str, np.ndarray]]:
         for f in frames:
             if not any(c is f.calibration for c in self.used):
                 self.used.append(f.calibration)
-            x_l, x_r = self.predictor.prepare(f.left, f.right, f.calibration)
-            yield f.name, self.predictor.predict_labels([x_l], [x_r])[0]
+            values, _ = self.predictor.predict_frame(f.left, f.right, f.calibration)
+            yield f.name, values
 
     def __iter__(self) -> Iterator[Step]:
         return run_stream(self._predicted(self._frames), self.running, self.options)
 
 
+def loaded(checkpoint: str | Path | FramePredictor, device: str = "cpu") -> FramePredictor:
+    """``checkpoint`` itself when it is a predictor, else the CalQNet checkpoint loaded."""
+    if isinstance(checkpoint, str | Path):
+        return Predictor.load(checkpoint, device)
+    return checkpoint
+
+
 def check_pairs(
-    checkpoint: str | Path,
+    checkpoint: str | Path | FramePredictor,
     src: StreamSource,
     calib: StereoCalibration | None = None,
     device: str = "cpu",
@@ -84,8 +92,9 @@ def check_pairs(
 ) -> CheckResult:
     """The verdict on the running median over the pairs of ``src``, in frame order, stopping
     at the first decision (valid or recalibrate) unless ``options`` says otherwise
-    (``max_frames``: the first frames only); the result holds every step and the frames used."""
-    p = Predictor.load(checkpoint, device)
+    (``max_frames``: the first frames only); the result holds every step and the frames used.
+    ``checkpoint``: a CalQNet checkpoint, or any :class:`~calq_check.result.FramePredictor`."""
+    p = loaded(checkpoint, device)
     stream = Stream(p, src, calib, rule, options)
     steps = tuple(stream)
     last = steps[-1].estimate

@@ -12,7 +12,8 @@ import pytest
 import torch
 from train_support import THRESHOLDS, harm_values, trained_run, write_shards
 
-from calq_check.check import Predictor, judge
+from calq_check.check import Predictor
+from calq_check.result import judge
 from calq_check.text import format_check
 from calq_check.verdict import (
     overall_verdict,
@@ -213,7 +214,7 @@ def test_check_output_per_label(harm_run):
         **{**p.__dict__, "sigmas": {"wode": 0.1, "misalignment_px": 0.3, "depth_error": 0.002}}
     )
     from calq_check.aggregate import Rule
-    from calq_check.check import CheckResult
+    from calq_check.result import CheckResult
 
     values = np.array([[0.5, 1.4, 0.01], [0.6, 1.6, 0.012], [0.7, 1.5, 0.011]])
     judgements, overall = judge(p, values, Rule())

@@ -1,0 +1,130 @@
+"""What ``check`` and ``monitor`` need of a predictor, and what they report.
+
+A predictor (:class:`FramePredictor`: CalQNet's :class:`calq_check.check.Predictor`, or any
+other method) turns one raw pair and its stored calibration into a prediction per label, and
+knows the sigma of a median of n of its predictions; :mod:`calq_check.aggregate` judges the
+running median with it. :class:`CheckResult` is the outcome of a check: the frames, the
+judgement per label, the overall verdict, and what it rests on (method, calibration, sigma).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from calq_check.aggregate import FrameSigmas, Judgement, Rule, Step, judge_medians
+from calq_common.errors import CheckpointError
+from calq_datagen.geometry.calibration import StereoCalibration
+
+
+class FramePredictor(Protocol):
+    """A method that predicts the labels of live pairs (what :class:`calq_check.monitor.Stream`
+    and :func:`judge` use)."""
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The predicted labels, in the order of :meth:`predict_frame`'s values."""
+
+    @property
+    def tolerances(self) -> Mapping[str, float]:
+        """The default tolerance per label, label units."""
+
+    @property
+    def frame_sigmas(self) -> FrameSigmas:
+        """The sigma of the median of n predictions per label."""
+
+    @property
+    def description(self) -> str:
+        """One line naming the method (for CalQNet: the checkpoint and the arch)."""
+
+    def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
+        """The calibration to rectify with: ``calib`` checked, or the method's default."""
+
+    def predict_frame(
+        self, left: np.ndarray, right: np.ndarray, calib: StereoCalibration
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A raw pair (H, W[, C]) uint8 -> (its prediction (L,) in label units, the rectified
+        left image the prediction saw, uint8)."""
+
+    def warnings(self, used: Sequence[StereoCalibration]) -> tuple[str, ...]:
+        """One line each about what the sigma does not cover for the calibrations ``used``."""
+
+
+def check_rule(p: FramePredictor, rule: Rule) -> None:
+    """CheckpointError when ``rule`` judges a label the method does not predict."""
+    if rule.name == "paper" and "wode" not in p.labels:
+        raise CheckpointError(
+            f"{p.description}: the paper's rule judges wode, which this method does not predict"
+        )
+
+
+def judge(p: FramePredictor, values: np.ndarray, rule: Rule) -> tuple[tuple[Judgement, ...], str]:
+    """The judgement per label of the medians of ``values`` (n, L) with the one-frame sigma,
+    and the overall verdict."""
+    medians = np.median(np.asarray(values).reshape(len(values), -1), axis=0)
+    by_label = dict(zip(p.labels, (float(m) for m in medians), strict=True))
+    return judge_medians(by_label, p.frame_sigmas.single, rule.resolve(p.tolerances), rule)
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """Per-frame predictions (name, (L,) label values), the judgement per label of the median,
+    the overall verdict, and which rule gave them. Over many pairs also the running
+    aggregation's ``steps`` (one per frame used, :class:`calq_check.aggregate.Step`) and where
+    the sigma of the median came from (``sigma_basis``)."""
+
+    frames: tuple[tuple[str, tuple[float, ...]], ...]
+    labels: tuple[str, ...]
+    judgements: tuple[Judgement, ...]
+    verdict: str
+    rule: str = "tolerance"
+    calibration: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    steps: tuple[Step, ...] = ()
+    sigma_basis: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        running = {}
+        if self.steps:
+            running = {
+                "frames_used": len(self.steps),
+                "decided": self.steps[-1].decided,
+                "sigma_basis": self.sigma_basis,
+                "running": [_step_dict(s) for s in self.steps],
+            }
+        return {
+            "frames": [
+                {"frame": n, **dict(zip(self.labels, v, strict=True))} for n, v in self.frames
+            ],
+            "labels": {
+                j.label: {
+                    "median": j.median,
+                    "sigma": j.sigma,
+                    "tolerance": j.tolerance,
+                    "verdict": j.verdict,
+                }
+                for j in self.judgements
+            },
+            "rule": self.rule,
+            "verdict": self.verdict,
+            "note": "median is a prediction of CalQNet; sigma its error on new scenes",
+            "calibration": self.calibration,
+            "warnings": list(self.warnings),
+            **running,
+            **self.extra,
+        }
+
+
+def _step_dict(s: Step) -> dict[str, Any]:
+    return {
+        "index": s.index,
+        "frame": s.name,
+        "n": s.estimate.n,
+        "labels": {j.label: {"median": j.median, "sigma": j.sigma} for j in s.estimate.judgements},
+        "verdict": s.estimate.verdict,
+        "sigma_assumes_independent_frames": s.estimate.independent,
+    }
