@@ -35,7 +35,7 @@ GROUP_HELP = (
 )
 
 # Modules whose import adds verbs to ``cli`` (each does ``@cli.command()``); main imports them.
-VERB_MODULES: tuple[str, ...] = ()
+VERB_MODULES: tuple[str, ...] = ("calq_check.cli_geometric",)
 
 PATH = click.Path(path_type=Path)
 DEVICE = click.Choice(["auto", "cpu", "cuda"])
@@ -99,7 +99,8 @@ def cli() -> None:
 @click.option(
     "--calib",
     type=PATH,
-    help="The rig's stored calibration (any calq format; default: the trained rig's).",
+    help="The rig's stored calibration (any calq format; default: with --pairs the folder's "
+    "calibration.json or the source's own, else the trained rig's).",
 )
 @click.option("--left", type=PATH, help="Raw left image.")
 @click.option("--right", type=PATH, help="Raw right image.")
@@ -167,8 +168,8 @@ def check(
 @click.option(
     "--calib",
     type=PATH,
-    help="The rig's stored calibration (any calq format; default: the source's, else the "
-    "trained rig's).",
+    help="The rig's stored calibration (any calq format; default: the source's own, for a "
+    "folder with left/ and right/ its calibration.json, else the trained rig's).",
 )
 @click.option("--max-frames", type=int, help="Read at most N frames.")
 @click.option(

@@ -1,7 +1,9 @@
 """Where live pairs come from: a folder of pairs, a ROS bag, or a frame source of a kind.
 
-A folder with ``left/`` and ``right/`` pairs by file name, in name order; a ROS bag (a ``.bag``
-file or a ROS 2 bag folder) is recognised without a kind; any other source needs its kind
+A folder with ``left/`` and ``right/`` pairs by file name, in name order (its rig's stored
+calibration: ``--calib``, else the folder's own ``calibration.json``, else the trained rig's); a
+ROS bag (a ``.bag`` file or a ROS 2 bag folder) is recognised without a kind; any other source
+needs its kind
 (``kitti``, ``euroc``, ``folder``, ``synthetic``, ``rosbag``:
 :func:`calq_datagen.sources.open_source_to_read`, which reads a rendered synthetic sequence as
 it is). :func:`open_frames` lists the source (its errors are raised there) and yields each
@@ -31,13 +33,21 @@ if TYPE_CHECKING:
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 CALIBRATED_KINDS = ("folder", "rosbag")  # sources whose own calibration --calib replaces
+FOLDER_CALIBRATION = "calibration.json"  # a folder of pairs' own calibration (as FolderSource's)
 
 
 def read_calibration(path: str | Path) -> StereoCalibration:
-    """The rig's stored calibration from ``path`` (any format calq reads)."""
+    """The rig's stored calibration from ``path`` (any format calq reads); its ``source``
+    names ``path`` (a calq JSON keeps the source it was written with: it follows the path)."""
+    import dataclasses
+
     from calq_datagen.formats import load_calibration
 
-    return load_calibration(path)
+    calib = load_calibration(path)
+    if str(path) in calib.source:
+        return calib
+    source = f"{path} ({calib.source})" if calib.source else str(path)
+    return dataclasses.replace(calib, source=source)
 
 
 @dataclass(frozen=True)
@@ -100,8 +110,8 @@ def open_frames(
 ) -> Iterator[LiveFrame]:
     """The frames of ``src`` as a lazy iterator; the source is listed (and its errors
     raised) here, each frame's images are read when it is asked for. ``calib``: the rig's
-    stored calibration (default: each frame's own, or for a folder of pairs the trained
-    rig's)."""
+    stored calibration (default: each frame's own; for a folder of pairs its
+    ``calibration.json``, else the trained rig's)."""
     root = Path(src.root)
     kind = src.kind
     if kind is None:
@@ -114,7 +124,10 @@ def open_frames(
             )
         kind = "rosbag" if is_bag(root) else None
     if kind is None:
-        return _folder_frames(folder_pairs(root), p.resolve_calibration(calib))
+        pairs = folder_pairs(root)
+        if calib is None and (root / FOLDER_CALIBRATION).is_file():
+            calib = read_calibration(root / FOLDER_CALIBRATION)
+        return _folder_frames(pairs, p.resolve_calibration(calib))
     from calq_datagen.sources import open_source_to_read
 
     given = {"calibration": calib} if calib is not None and kind in CALIBRATED_KINDS else {}

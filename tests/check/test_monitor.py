@@ -14,11 +14,12 @@ import shutil
 import numpy as np
 import pytest
 from test_cli_check import assert_one_line_error, run_cli
-from train_support import shifted_pair, trained_run
+from train_support import pinhole_calibration, shifted_pair, trained_run
 
 from calq_check.aggregate import Rule, StreamOptions
 from calq_check.check import Predictor
 from calq_check.monitor import StreamSource, check_pairs
+from calq_common.errors import CheckpointError
 from calq_common.images import write_image
 from calq_train.checkpoint import update_checkpoint
 
@@ -236,3 +237,30 @@ def test_monitor_reads_a_rendered_synthetic_sequence_as_it_is(capsys, ckpt, tmp_
     )
     assert code == 0, err
     assert len(_frame_lines(out)) == 3
+
+
+def test_a_folder_of_pairs_is_rectified_with_its_calibration_json(ckpt, pairs, tmp_path):
+    """Without --calib, a folder's own calibration.json is its rig's stored calibration (it was
+    ignored for the trained rig's, and a folder of another camera failed on its image size)."""
+    import dataclasses
+
+    from calq_datagen.formats import write_json
+
+    live = tmp_path / "live"
+    shutil.copytree(pairs, live)
+    trained = Predictor.load(ckpt).calibration
+    moved = dataclasses.replace(trained, T_right_left=np.array([-0.4, 0.0, 0.0]), source="x")
+    write_json(live / "calibration.json", moved)
+    result = check_pairs(ckpt, StreamSource(live), rule=rule_tolerance(100.0))
+    assert result.calibration.startswith(str(live / "calibration.json"))
+    assert any("trained on another calibration" in w for w in result.warnings)
+    other = tmp_path / "other_rig"  # another camera: 96x64 images and their calibration
+    rng = np.random.default_rng(3)
+    for i in range(2):
+        left, right = shifted_pair(rng, (96, 64), 1, 1)
+        for side, img in (("left", left), ("right", right)):
+            (other / side).mkdir(parents=True, exist_ok=True)
+            write_image(other / side / f"f{i}.png", img[:, :, 0])
+    write_json(other / "calibration.json", pinhole_calibration((96, 64)))
+    with pytest.raises(CheckpointError, match=r"trained for a rig with 128x128 images, .*96x64"):
+        check_pairs(ckpt, StreamSource(other))
