@@ -1,0 +1,168 @@
+"""``calq-check estimate`` and ``calq-check reference``: the geometric estimator's verbs.
+
+Each loads the calibration and the pairs, calls the estimator (:mod:`calq_check.estimate`,
+:mod:`calq_check.reference`) and prints or writes; user errors are one line, exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from calq_check.cli import PATH, cli
+from calq_common.errors import ConfigError
+
+_MATCHER = click.Choice(["lk", "sift"])
+
+
+def _calibration(path: Path, fmt: str, image_size: str | None):
+    from calq_datagen.formats import load_calibration
+
+    size = None
+    if image_size:
+        try:
+            w, h = (int(v) for v in image_size.lower().split("x"))
+        except ValueError as exc:
+            raise ConfigError(f"--image-size: expected WxH, got {image_size!r}") from exc
+        size = (w, h)
+    return load_calibration(path, format=fmt, image_size=size)
+
+
+def _pairs(lefts: tuple[Path, ...], rights: tuple[Path, ...], folder: Path | None):
+    """``(name, left, right)`` of the ``--left/--right`` pairs or of ``DIR/left``, ``DIR/right``
+    paired by file name."""
+    if folder is not None:
+        from calq_check.frames import IMAGE_SUFFIXES
+
+        names = {}
+        for side in ("left", "right"):
+            d = folder / side
+            if not d.is_dir():
+                raise ConfigError(f"{folder}: expected folders left/ and right/ of images")
+            names[side] = {p.name: p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
+        common = sorted(set(names["left"]) & set(names["right"]))
+        if not common:
+            raise ConfigError(f"{folder}: no image name is in both left/ and right/")
+        return [(n, names["left"][n], names["right"][n]) for n in common]
+    if not lefts or len(lefts) != len(rights):
+        raise ConfigError("give --left L --right R pairs (as many of each) or --pairs DIR")
+    return [(f"{a.name}", a, b) for a, b in zip(lefts, rights, strict=True)]
+
+
+def _reader(calib, rectified: bool, matcher: str):
+    from calq_check.matching import MatchSettings
+    from calq_check.reference import RowReader
+
+    return RowReader(calib, rectified=rectified, settings=MatchSettings(matcher=matcher))
+
+
+def _common(f):
+    for option in reversed(
+        [
+            click.option("--calib", required=True, type=PATH, help="The stored calibration."),
+            click.option(
+                "--format",
+                "fmt",
+                default="auto",
+                show_default=True,
+                help="Calibration format (auto, kitti, euroc, kalibr, opencv, json...).",
+            ),
+            click.option("--image-size", help="WxH, for a calibration file without it."),
+            click.option("--left", "lefts", multiple=True, type=PATH, help="Left image (repeat)."),
+            click.option(
+                "--right", "rights", multiple=True, type=PATH, help="Right image (repeat)."
+            ),
+            click.option(
+                "--pairs", type=PATH, help="Folder with left/ and right/, paired by name."
+            ),
+            click.option(
+                "--rectified",
+                is_flag=True,
+                help="The images are already rectified with the stored calibration.",
+            ),
+            click.option("--matcher", type=_MATCHER, default="lk", show_default=True),
+        ]
+    ):
+        f = option(f)
+    return f
+
+
+@cli.command()
+@_common
+@click.option("--out", required=True, type=PATH, help="The reference file to write (JSON).")
+def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, out) -> None:
+    """Record the rig's static row field over frames you declare good."""
+    from calq_check.geometric import RowData, RowField
+    from calq_check.reference import reference_document, write_reference
+
+    cal = _calibration(calib, fmt, image_size)
+    reader = _reader(cal, rectified, matcher)
+    frames = _pairs(lefts, rights, pairs)
+    rows = RowData.concat([reader.rows_of_files(a, b) for _, a, b in frames])
+    if len(rows) < 100:
+        raise ConfigError(
+            f"only {len(rows)} matches over {len(frames)} frames: a reference "
+            f"needs at least 100 (more, textured frames)"
+        )
+    field = RowField.fit(rows)
+    write_reference(out, reference_document(field, cal, [n for n, _, _ in frames], rectified))
+    click.echo(
+        f"reference {out}: {len(frames)} frames, {len(rows)} matches, residual "
+        f"{field.scale * reader.rig.f:.3f} px (calibration {cal.source})"
+    )
+
+
+@cli.command()
+@_common
+@click.option("--reference", "ref_path", type=PATH, help="A reference of `calq-check reference`.")
+@click.option("--max-misalignment-px", type=float, default=1.0, show_default=True)
+@click.option("--max-depth-error", type=float, default=0.02, show_default=True)
+@click.option("--out-calib", type=PATH, help="Write the corrected calibration (calq JSON).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def estimate(
+    calib,
+    fmt,
+    image_size,
+    lefts,
+    rights,
+    pairs,
+    rectified,
+    matcher,
+    ref_path,
+    max_misalignment_px,
+    max_depth_error,
+    out_calib,
+    as_json,
+) -> None:
+    """Estimate the drift from the rows of the pairs, and judge the rig."""
+    from calq_check.estimate import estimate as run_estimate
+    from calq_check.reference import corrected_calibration, read_reference, write_corrected
+
+    cal = _calibration(calib, fmt, image_size)
+    reader = _reader(cal, rectified, matcher)
+    field = None if ref_path is None else read_reference(ref_path, cal)
+    frames = _pairs(lefts, rights, pairs)
+    rows = [reader.rows_of_files(a, b) for _, a, b in frames]
+    tolerances = {"misalignment_px": max_misalignment_px, "depth_error": max_depth_error}
+    est = run_estimate(rows, cal, reader.rig, field, tolerances)
+    doc = {"calibration": cal.source, "method": f"geometric ({matcher})", **est.to_dict()}
+    if out_calib is not None:
+        write_corrected(out_calib, corrected_calibration(cal, est))
+        doc["out_calib"] = str(out_calib)
+    if as_json:
+        click.echo(json.dumps(doc))
+        return
+    click.echo(
+        f"calibration {cal.source}; method {doc['method']}; reference "
+        f"{ref_path if ref_path else 'none'}"
+    )
+    click.echo(f"{est.frames} frames, {est.matches} matches")
+    for name, value in est.drift.items():
+        sigma = est.sigma.get(name)
+        text = "needs a reference" if value is None else f"{value:+.6g} +- {sigma:.2g} (1 sigma)"
+        click.echo(f"  {name}: {text}")
+    click.echo(f"verdict: {est.verdict} ({'; '.join(est.reasons)})")
+    if out_calib is not None:
+        click.echo(f"corrected calibration written to {out_calib}")

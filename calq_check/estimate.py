@@ -1,0 +1,271 @@
+"""From row matches to a judgement: the drift, the harm labels with intervals, the verdict.
+
+:func:`estimate` takes the matches of one or more frames (pairs rectified with the stored
+calibration) and:
+
+- with a reference (:class:`~calq_check.geometric.RowField` of frames the user declared good):
+  subtracts it per match, fits the drift (method section 11) and derives ``misalignment_px``
+  and ``depth_error`` over section 10's grid from the estimated drift (the harm labels of
+  :mod:`calq_datagen.geometry.harm`, ``t_x = 0``: the rows do not see the baseline length);
+- without one: the measured row field is the rig's whole row error. ``misalignment_px`` is the
+  RMS over the grid of a smooth field fitted to this frame's rows; the yaw (``beta``) and the
+  depth error are "needs a reference" (a static lens pattern shapes the rows like a yaw).
+
+Intervals are 95 % (2.5 and 97.5 percentiles of the labels of ``DRAWS`` parameter draws from
+the fit's normal distribution); sigmas are 1 sigma. The tolerance rule: a label is *valid* when
+its interval lies at or below its tolerance, *recalibrate* when it lies above, else *uncertain*;
+the verdict is *recalibrate* if any label says so, *valid* if all say so, else *uncertain*. Too
+few matches is *uncertain* with the count as the reason. Pure computation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calq_check.geometric import (
+    PARAMETERS,
+    RobustFit,
+    RowData,
+    RowField,
+    RowRig,
+    drift_covariance,
+    drift_vector,
+    fit_rows,
+)
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.crop import Crop
+from calq_datagen.geometry.disturbance import apply_disturbance
+from calq_datagen.geometry.harm import (
+    DEFAULT_DISPARITIES_PX,
+    RectifiedRig,
+    grid_pixels,
+    harm_labels,
+)
+
+F64 = NDArray[np.float64]
+MIN_MATCHES = 40
+DRAWS = 200
+VALID, UNCERTAIN, RECALIBRATE = "valid", "uncertain", "recalibrate"
+DEFAULT_TOLERANCES = {"misalignment_px": 1.0, "depth_error": 0.02}
+NEEDS_REFERENCE = "needs a reference (a static lens pattern reads like a yaw; record one)"
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A label's estimate and its 95 % interval."""
+
+    value: float
+    low: float
+    high: float
+
+    def to_dict(self) -> dict[str, float]:
+        return {"value": self.value, "low": self.low, "high": self.high}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What the rows say about a rig.
+
+    Attributes:
+        frames, matches: how much was measured.
+        reference: whether a reference field was subtracted.
+        drift: ``alpha, beta, gamma`` (radians), ``t_y, t_z`` (metres): the value, or ``None``.
+        sigma: the 1-sigma of each estimated parameter (``None`` with it).
+        reasons_missing: why a parameter or label is ``None``.
+        labels: ``misalignment_px``, ``depth_error``: an :class:`Interval` or ``None``.
+        verdict: ``valid``, ``uncertain`` or ``recalibrate``; ``reasons``: one line each.
+        d: (6,) the estimated drift of section 3 (``t_x = 0``; without a reference also
+            ``beta = 0``), for a corrected calibration; ``None`` without enough matches.
+        residual_px: the robust scale of the row residuals, pixels.
+    """
+
+    frames: int
+    matches: int
+    reference: bool
+    drift: dict[str, float | None]
+    sigma: dict[str, float | None]
+    labels: dict[str, Interval | None]
+    verdict: str
+    reasons: list[str]
+    reasons_missing: dict[str, str] = field(default_factory=dict)
+    d: F64 | None = None
+    residual_px: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        drift: dict[str, Any] = {}
+        for name in PARAMETERS:
+            drift[name] = self.drift.get(name)
+            drift[f"{name}_sigma"] = self.sigma.get(name)
+            if name in self.reasons_missing:
+                drift[f"{name}_reason"] = self.reasons_missing[name]
+        drift["t_x"] = None
+        drift["t_x_reason"] = "not seen by the rows (the baseline length: a depth scale)"
+        out: dict[str, Any] = {
+            "frames": self.frames,
+            "matches": self.matches,
+            "reference": self.reference,
+            "drift": drift,
+            "sigma_convention": "1 sigma; label intervals are 95 %",
+            "residual_px": self.residual_px,
+        }
+        for name in DEFAULT_TOLERANCES:
+            label = self.labels.get(name)
+            out[name] = label.to_dict() if label is not None else None
+            if label is None:
+                out[f"{name}_reason"] = self.reasons_missing.get(name, "not estimated")
+        out["verdict"] = self.verdict
+        out["reasons"] = list(self.reasons)
+        return out
+
+
+def _full_crop(rig: RowRig) -> Crop:
+    w, h = rig.rect.image_size
+    return Crop(0, 0, int(w), int(h))
+
+
+def _drift_labels(
+    d: F64, calib: StereoCalibration, rig: RowRig, disparities: tuple[float, ...]
+) -> tuple[float, float]:
+    true = apply_disturbance(calib, d)
+    labels = harm_labels(RectifiedRig.of(rig.rect, true), _full_crop(rig), disparities)
+    return labels.misalignment_px, labels.depth_error
+
+
+def _interval(values: F64, value: float) -> Interval:
+    lo, hi = np.percentile(values, [2.5, 97.5])
+    return Interval(float(value), float(min(lo, value)), float(max(hi, value)))
+
+
+def _draws(fit: RobustFit, n: int = DRAWS) -> F64:
+    rng = np.random.default_rng(0)
+    cov = 0.5 * (fit.cov + fit.cov.T)
+    out: F64 = rng.multivariate_normal(fit.coef, cov, size=n, method="eigh")
+    return out
+
+
+def _grid_rows(rig: RowRig, disparities: tuple[float, ...]) -> tuple[F64, F64, F64]:
+    """``(u, v, delta)`` of section 10's grid points, one per disparity."""
+    xy = grid_pixels(_full_crop(rig))
+    disp = np.asarray(disparities, np.float64)
+    x = np.repeat(xy[:, 0], len(disp))
+    y = np.repeat(xy[:, 1], len(disp))
+    dd = np.tile(disp, len(xy))
+    return (x - dd - rig.cx) / rig.f, (y - rig.cy) / rig.f, dd / rig.f
+
+
+def _field_misalignment(data: RowData, rig: RowRig, disparities: tuple[float, ...]) -> Interval:
+    """RMS over the grid of a smooth field fitted to the measured rows (no reference)."""
+    fitted = RowField.fit(data)
+    u, v, delta = _grid_rows(rig, disparities)
+    D = fitted.design(u, v, delta)
+    rms = lambda c: float(np.sqrt(np.mean((D @ c) ** 2))) * rig.f  # noqa: E731
+    draws = _draws(RobustFit(fitted.coef, fitted.cov, fitted.scale, np.ones(0)))
+    return _interval(np.array([rms(c) for c in draws]), rms(fitted.coef))
+
+
+def judge(
+    labels: dict[str, Interval | None], tolerances: dict[str, float]
+) -> tuple[str, list[str]]:
+    """The tolerance rule over the labels that have an interval (module docstring)."""
+    states, reasons = [], []
+    for name, tol in tolerances.items():
+        label = labels.get(name)
+        if label is None:
+            continue
+        if label.low > tol:
+            state = RECALIBRATE
+        elif label.high <= tol:
+            state = VALID
+        else:
+            state = UNCERTAIN
+        states.append(state)
+        reasons.append(
+            f"{name} {label.value:.4g} (95 % {label.low:.4g} to {label.high:.4g}) against "
+            f"{tol:g}: {state}"
+        )
+    if not states:
+        return UNCERTAIN, ["no label could be estimated"]
+    if RECALIBRATE in states:
+        return RECALIBRATE, reasons
+    return (VALID if all(s == VALID for s in states) else UNCERTAIN), reasons
+
+
+def _too_few(frames: int, n: int, reference: bool) -> Estimate:
+    reason = f"only {n} matches (at least {MIN_MATCHES} needed: a blank, dark or textureless view)"
+    none = dict.fromkeys(PARAMETERS)
+    missing = dict.fromkeys([*PARAMETERS, *DEFAULT_TOLERANCES], reason)
+    return Estimate(
+        frames,
+        n,
+        reference,
+        none,
+        dict(none),
+        dict.fromkeys(DEFAULT_TOLERANCES),
+        UNCERTAIN,
+        [reason],
+        missing,
+    )
+
+
+def estimate(
+    data: Sequence[RowData],
+    calib: StereoCalibration,
+    rig: RowRig,
+    reference: RowField | None = None,
+    tolerances: dict[str, float] | None = None,
+    disparities: tuple[float, ...] = DEFAULT_DISPARITIES_PX,
+) -> Estimate:
+    """The drift, labels and verdict from the matches of ``len(data)`` frames.
+
+    Args:
+        data: per frame, its matches in the row model's terms (:class:`RowData`).
+        calib: the stored calibration (its extrinsics are the undrifted ones).
+        rig: the stored rectified rig the matches were taken in.
+        reference: the rig's static row field, or ``None``.
+        tolerances: ``misalignment_px`` (px) and ``depth_error`` (fraction) limits
+            (default :data:`DEFAULT_TOLERANCES`).
+        disparities: section 10's disparities (full-size rectified pixels).
+    """
+    tol = {**DEFAULT_TOLERANCES, **(tolerances or {})}
+    rows = RowData.concat(list(data))
+    n = len(rows)
+    if n < MIN_MATCHES:
+        return _too_few(len(data), n, reference is not None)
+    fit = fit_rows(rows, rig, reference)
+    d = drift_vector(fit.coef, rig)
+    cov = drift_covariance(fit.coef, fit.cov, rig)
+    values = dict(zip(PARAMETERS, [d[3], d[4], d[5], d[1], d[2]], strict=True))
+    sig = dict(zip(PARAMETERS, np.sqrt(np.diag(cov)).tolist(), strict=True))
+    drift: dict[str, float | None] = {k: float(v) for k, v in values.items()}
+    sigma: dict[str, float | None] = {k: float(v) for k, v in sig.items()}
+    missing: dict[str, str] = {}
+    labels: dict[str, Interval | None] = {}
+    if reference is None:
+        drift["beta"] = sigma["beta"] = None
+        missing["beta"] = missing["depth_error"] = NEEDS_REFERENCE
+        labels["misalignment_px"] = _field_misalignment(rows, rig, disparities)
+        labels["depth_error"] = None
+    else:
+        pairs = [_drift_labels(drift_vector(c, rig), calib, rig, disparities) for c in _draws(fit)]
+        mis, dep = _drift_labels(d, calib, rig, disparities)
+        labels["misalignment_px"] = _interval(np.array([p[0] for p in pairs]), mis)
+        labels["depth_error"] = _interval(np.array([p[1] for p in pairs]), dep)
+    verdict, reasons = judge(labels, tol)
+    return Estimate(
+        frames=len(data),
+        matches=n,
+        reference=reference is not None,
+        drift=drift,
+        sigma=sigma,
+        labels=labels,
+        verdict=verdict,
+        reasons=reasons,
+        reasons_missing=missing,
+        d=d if reference is not None else np.array([*d[:4], 0.0, d[5]]),
+        residual_px=fit.scale * rig.f,
+    )

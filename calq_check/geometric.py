@@ -1,0 +1,359 @@
+"""The row model of method section 11: a drift of the right camera read from row offsets.
+
+Matches ``(x_l, y_l) <-> (x_r, y_r)`` of a pair rectified with the stored calibration, with
+``f, c_x, c_y`` of ``P1`` and the baseline ``B``, give ``u = (x_r - c_x) / f``,
+``v = (y_l - c_y) / f``, ``delta = (x_l - x_r) / f`` and the row offset ``r = (y_r - y_l) / f``.
+For a small drift ``(omega, tau)`` of the right camera, in the rectified right frame
+(``omega~ = R2 omega``, ``tau~ = R2 tau``, ``tau = (I - dR) T + t``, method sections 3 and 9),
+
+    r = -alpha~ (1 + v^2) + beta~ u v + gamma~ u + (delta / B) (tau~_y - v tau~_z)
+
+Five parameters, linear, fitted by Huber IRLS over all matches of one or many frames
+(:func:`fit_rows`), with their covariance ``s^2 (A^T W A)^-1`` (``s`` the weighted residual
+scale). :func:`drift_of` turns them into the drift ``d = (x, y, z, alpha, beta, gamma)`` of
+section 3 (``omega = R2^T omega~``; ``t_x`` is not seen by the rows and is taken as 0).
+
+A rig's static row field (residual lens distortion differences, which shape the rows like a yaw)
+is recorded as a :class:`RowField`: a smooth fit (a degree-4 polynomial in ``u, v`` plus
+``delta``-weighted terms) over reference frames, subtracted from every new match before the
+five-parameter fit. Pure computation on arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import rotation_xyz
+from calq_datagen.geometry.epipolar import RowMatches
+from calq_datagen.geometry.transforms import Rectification
+
+F64 = NDArray[np.float64]
+PARAMETERS = ("alpha", "beta", "gamma", "t_y", "t_z")
+HUBER_K = 1.345
+FIELD_DEGREE = 4
+
+
+@dataclass(frozen=True, eq=False)
+class RowRig:
+    """The stored rectified rig the rows are read against.
+
+    Attributes:
+        rect: the stored calibration's rectification (``R1, R2, P1, P2``).
+        R, T: (3, 3), (3,) the stored extrinsics, left -> right.
+        f, cx, cy: focal length and principal point of ``P1`` (shared by ``P2``), pixels.
+        baseline_m: ``B = -P2[0, 3] / f``, metres (positive).
+    """
+
+    rect: Rectification
+    R: F64
+    T: F64
+    f: float
+    cx: float
+    cy: float
+    baseline_m: float
+
+    @classmethod
+    def of(cls, calib: StereoCalibration, rect: Rectification) -> RowRig:
+        f = float(rect.P1[0, 0])
+        return cls(
+            rect=rect,
+            R=np.asarray(calib.R_right_left, np.float64),
+            T=np.asarray(calib.T_right_left, np.float64).reshape(3),
+            f=f,
+            cx=float(rect.P1[0, 2]),
+            cy=float(rect.P1[1, 2]),
+            baseline_m=-float(rect.P2[0, 3]) / f,
+        )
+
+    def scaled(self, sx: float, sy: float) -> RowRig:
+        """The same rig for images resized by ``(sx, sy)`` (pixel centres kept): used when
+        the matches come from images smaller than the full rectified size."""
+        P1, P2 = self.rect.P1.copy(), self.rect.P2.copy()
+        for P in (P1, P2):
+            P[0] *= sx
+            P[1] *= sy
+            P[0, 2] += 0.5 * sx - 0.5
+            P[1, 2] += 0.5 * sy - 0.5
+        size = (round(self.rect.image_size[0] * sx), round(self.rect.image_size[1] * sy))
+        rect = Rectification(self.rect.R1, self.rect.R2, P1, P2, self.rect.Q, size, self.rect.alpha)
+        return RowRig(
+            rect, self.R, self.T, float(P1[0, 0]), float(P1[0, 2]), float(P1[1, 2]), self.baseline_m
+        )
+
+
+def identity_rectification(calib: StereoCalibration) -> Rectification:
+    """The rectification of a rig whose images are already rectified (KITTI odometry, a rectified
+    dataset): ``R1 = R2 = I``, ``P1 = [K_left | 0]``, ``P2 = [K_left | (f T_x, 0, 0)]``.
+
+    Raises:
+        ValueError: the calibration is not a rectified one (distortion, a rotation, a baseline
+            off the x axis).
+    """
+    T = np.asarray(calib.T_right_left, np.float64).reshape(3)
+    if (
+        np.any(np.asarray(calib.D_left) != 0)
+        or np.any(np.asarray(calib.D_right) != 0)
+        or not np.allclose(calib.R_right_left, np.eye(3), atol=1e-9)
+        or abs(T[1]) + abs(T[2]) > 1e-9 * abs(T[0])
+        or T[0] >= 0
+    ):
+        raise ValueError(
+            "--rectified: expected a rectified rig (no distortion, R = I, T = (-B, 0, 0))"
+        )
+    K = np.asarray(calib.K_left, np.float64)
+    P1 = np.hstack([K, np.zeros((3, 1))])
+    P2 = P1.copy()
+    P2[0, 3] = K[0, 0] * T[0]
+    Q = np.eye(4)
+    return Rectification(np.eye(3), np.eye(3), P1, P2, Q, calib.image_size, 0.0)
+
+
+# -- measurements -------------------------------------------------------------------------------
+
+
+CELLS = (16, 8)  # columns, rows of the cells whose matches count as one cluster
+
+
+@dataclass(frozen=True, eq=False)
+class RowData:
+    """Matches in the normalised terms of the row model (module docstring), each (n,).
+
+    ``cell`` numbers the image cell (``CELLS`` per frame, unique across concatenated frames) of
+    each match: matching errors of neighbouring matches are correlated (shared texture, a depth
+    edge under the window), so the covariance treats a cell, not a match, as independent.
+    """
+
+    u: F64
+    v: F64
+    delta: F64
+    r: F64
+    cell: NDArray[np.int64]
+
+    @classmethod
+    def of(cls, matches: RowMatches, rig: RowRig) -> RowData:
+        xl, yl = matches.left[:, 0], matches.left[:, 1]
+        xr, yr = matches.right[:, 0], matches.right[:, 1]
+        f = rig.f
+        w, h = rig.rect.image_size
+        cx = np.clip((xl * CELLS[0] // max(w, 1)).astype(np.int64), 0, CELLS[0] - 1)
+        cy = np.clip((yl * CELLS[1] // max(h, 1)).astype(np.int64), 0, CELLS[1] - 1)
+        cell = cy * CELLS[0] + cx
+        return cls((xr - rig.cx) / f, (yl - rig.cy) / f, (xl - xr) / f, (yr - yl) / f, cell)
+
+    @classmethod
+    def concat(cls, parts: Sequence[RowData]) -> RowData:
+        if not parts:
+            z = np.zeros(0)
+            return cls(z, z, z, z, np.zeros(0, np.int64))
+        u, v, delta, r = (
+            np.concatenate([getattr(p, k) for p in parts]) for k in ("u", "v", "delta", "r")
+        )
+        n = CELLS[0] * CELLS[1]
+        cells = np.concatenate([p.cell + i * n for i, p in enumerate(parts)])
+        return cls(u, v, delta, r, cells)
+
+    def __len__(self) -> int:
+        return len(self.r)
+
+    def minus(self, field: RowField | None) -> RowData:
+        """The row offsets left after the static field (none: unchanged)."""
+        if field is None:
+            return self
+        r = self.r - field.evaluate(self.u, self.v, self.delta)
+        return RowData(self.u, self.v, self.delta, r, self.cell)
+
+
+def row_design(d: RowData, baseline_m: float) -> F64:
+    """(n, 5) the model's columns for ``(alpha~, beta~, gamma~, tau~_y, tau~_z)``."""
+    s = d.delta / baseline_m
+    return np.column_stack([-(1.0 + d.v**2), d.u * d.v, d.u, s, -d.v * s])
+
+
+@dataclass(frozen=True, eq=False)
+class RobustFit:
+    """A Huber IRLS fit ``y ~ A c``.
+
+    Attributes:
+        coef: (p,) the coefficients.
+        cov: (p, p) their covariance ``s^2 (A^T W A)^-1``.
+        scale: the robust residual scale ``s`` (units of ``y``).
+        weights: (n,) the final Huber weights.
+    """
+
+    coef: F64
+    cov: F64
+    scale: float
+    weights: F64
+
+
+def huber_fit(
+    A: F64,
+    y: F64,
+    k: float = HUBER_K,
+    iterations: int = 30,
+    clusters: NDArray[np.int64] | None = None,
+) -> RobustFit:
+    """Huber M-estimate of ``y ~ A c`` by iteratively reweighted least squares.
+
+    The scale is the MAD of the residuals (times 1.4826), re-estimated each iteration; weights
+    are ``min(1, k s / |r|)``. Needs ``n > p`` rows. With ``clusters`` (n,) the covariance is
+    the cluster-robust sandwich ``N^-1 (sum_c g_c g_c^T) N^-1`` (``N = A^T W A``, ``g_c`` the
+    weighted score of cluster ``c``, scaled by ``C / (C - 1)``) when its trace exceeds that of
+    the plain ``s^2 N^-1``.
+    """
+    n, p = A.shape
+    if n <= p:
+        raise ValueError(f"huber_fit: expected more than {p} rows, got {n}")
+    w = np.ones(n)
+    coef = np.linalg.lstsq(A, y, rcond=None)[0]
+    s = 0.0
+    for _ in range(iterations):
+        res = y - A @ coef
+        s = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-12)
+        w = np.minimum(1.0, k * s / np.maximum(np.abs(res), 1e-300))
+        Aw = A * w[:, None]
+        new = np.linalg.lstsq(Aw.T @ A, Aw.T @ y, rcond=None)[0]
+        done = np.allclose(new, coef, rtol=1e-10, atol=1e-14)
+        coef = new
+        if done:
+            break
+    res = y - A @ coef
+    sigma2 = float(np.sum(w * res**2) / max(np.sum(w) - p, 1.0))
+    N_inv = np.linalg.pinv((A * w[:, None]).T @ A)
+    cov = sigma2 * N_inv
+    if clusters is not None:
+        ids, inverse = np.unique(clusters, return_inverse=True)
+        if len(ids) > p:
+            g = np.zeros((len(ids), p))
+            np.add.at(g, inverse, A * (w * res)[:, None])
+            sandwich = len(ids) / (len(ids) - 1) * (N_inv @ (g.T @ g) @ N_inv)
+            if np.trace(sandwich) > np.trace(cov):
+                cov = sandwich
+    return RobustFit(np.asarray(coef, np.float64), cov, float(np.sqrt(sigma2)), w)
+
+
+# -- the static row field -----------------------------------------------------------------------
+
+
+def _field_design(u: F64, v: F64, delta: F64) -> F64:
+    cols = [u**i * v**j for i in range(FIELD_DEGREE + 1) for j in range(FIELD_DEGREE + 1 - i)]
+    cols += [delta, delta * u, delta * v, delta * u * v]
+    return np.column_stack(cols)
+
+
+@dataclass(frozen=True, eq=False)
+class RowField:
+    """A smooth row field ``r(u, v, delta)`` (normalised units, module docstring).
+
+    Attributes:
+        coef: (19,) coefficients of the monomials ``u^i v^j`` (``i + j <= 4``) and of
+            ``delta (1, u, v, u v)``.
+        cov: (19, 19) their covariance.
+        matches: how many matches it was fitted on.
+        scale: the residual scale of that fit (normalised units).
+    """
+
+    coef: F64
+    cov: F64
+    matches: int
+    scale: float
+
+    @classmethod
+    def fit(cls, data: RowData) -> RowField:
+        A = _field_design(data.u, data.v, data.delta)
+        result = huber_fit(A, data.r, clusters=data.cell)
+        return cls(result.coef, result.cov, len(data), result.scale)
+
+    def evaluate(self, u: F64, v: F64, delta: F64) -> F64:
+        return _field_design(u, v, delta) @ self.coef
+
+    def design(self, u: F64, v: F64, delta: F64) -> F64:
+        return _field_design(u, v, delta)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "degree": FIELD_DEGREE,
+            "coef": self.coef.tolist(),
+            "cov": self.cov.tolist(),
+            "matches": self.matches,
+            "scale": self.scale,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RowField:
+        if int(d["degree"]) != FIELD_DEGREE:
+            raise ValueError(f"field degree: expected {FIELD_DEGREE}, got {d['degree']!r}")
+        coef = np.asarray(d["coef"], np.float64)
+        cov = np.asarray(d["cov"], np.float64)
+        n = _field_design(np.zeros(1), np.zeros(1), np.zeros(1)).shape[1]
+        if coef.shape != (n,) or cov.shape != (n, n) or not np.all(np.isfinite(coef)):
+            raise ValueError(f"field: expected {n} finite coefficients and an {n}x{n} covariance")
+        return cls(coef, cov, int(d["matches"]), float(d["scale"]))
+
+
+# -- the drift ----------------------------------------------------------------------------------
+
+
+def fit_rows(data: RowData, rig: RowRig, reference: RowField | None = None) -> RobustFit:
+    """The five parameters ``(alpha~, beta~, gamma~, tau~_y, tau~_z)`` of the row model, fitted
+    to the rows left after ``reference`` (if any). The reference's own uncertainty enters the
+    covariance: ``G cov_ref G^T`` with ``G = (A^T W A)^-1 A^T W F`` (``F`` its design at the
+    matches)."""
+    A = row_design(data, rig.baseline_m)
+    fit = huber_fit(A, data.minus(reference).r, clusters=data.cell)
+    if reference is None:
+        return fit
+    F = reference.design(data.u, data.v, data.delta)
+    Aw = A * fit.weights[:, None]
+    G = np.linalg.pinv(Aw.T @ A) @ (Aw.T @ F)
+    return RobustFit(fit.coef, fit.cov + G @ reference.cov @ G.T, fit.scale, fit.weights)
+
+
+def _euler_zyx(R: F64) -> F64:
+    """``(alpha, beta, gamma)`` of ``R = Rz(gamma) Ry(beta) Rx(alpha)``."""
+    beta = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), beta, np.arctan2(R[1, 0], R[0, 0])])
+
+
+def drift_vector(theta: F64, rig: RowRig) -> F64:
+    """The drift ``d = (0, t_y, t_z, alpha, beta, gamma)`` (metres, radians; section 3) of the
+    row model's parameters ``theta`` (5,), with ``t_x = 0`` (the rows do not see it)."""
+    R2 = rig.rect.R2
+    omega = R2.T @ np.asarray(theta[:3], np.float64)
+    dR = np.asarray(cv2.Rodrigues(omega.reshape(3, 1))[0], np.float64)
+    angles = _euler_zyx(dR)
+    # tau~ = R2 ((I - dR) T + t), t = (0, t_y, t_z): solve rows y, z for (t_y, t_z)
+    rhs = np.asarray(theta[3:5], np.float64) - (R2 @ ((np.eye(3) - dR) @ rig.T))[1:3]
+    t_yz = np.linalg.solve(R2[1:3, 1:3], rhs)
+    return np.array([0.0, t_yz[0], t_yz[1], *angles])
+
+
+def drift_covariance(theta: F64, cov: F64, rig: RowRig) -> F64:
+    """(5, 5) covariance of ``(alpha, beta, gamma, t_y, t_z)`` by the Jacobian of
+    :func:`drift_vector` (central differences)."""
+    order = [3, 4, 5, 1, 2]
+    J = np.zeros((5, 5))
+    for i in range(5):
+        h = 1e-7 * max(1.0, abs(float(theta[i])))
+        e = np.zeros(5)
+        e[i] = h
+        J[:, i] = (drift_vector(theta + e, rig)[order] - drift_vector(theta - e, rig)[order]) / (
+            2 * h
+        )
+    out: F64 = J @ cov @ J.T
+    return out
+
+
+def corrected_extrinsics(calib: StereoCalibration, d: F64) -> tuple[F64, F64]:
+    """``R' = dR R``, ``T' = T + t`` for the estimated drift ``d`` (section 3)."""
+    dR = rotation_xyz(float(d[3]), float(d[4]), float(d[5]))
+    R = dR @ np.asarray(calib.R_right_left, np.float64)
+    T = np.asarray(calib.T_right_left, np.float64).reshape(3) + np.asarray(d[:3], np.float64)
+    return R, T

@@ -1,0 +1,162 @@
+"""The geometric estimator's I/O: pairs in, rows out; references and corrected calibrations.
+
+- :class:`RowReader` rectifies each raw pair with the stored calibration at full size (no crop,
+  so that ``P1, P2`` hold) or takes pairs already rectified with it (``rectified=True``), and
+  turns it into :class:`~calq_check.geometric.RowData`.
+- A reference (``REF.json``) holds the rig's static row field fitted over frames the user
+  declares good, the calibration's hash, the frames and the match count;
+  :func:`read_reference` refuses one made for another calibration.
+- :func:`write_corrected` writes the stored calibration with the estimated drift applied, in
+  calq JSON (with a note saying what was changed and from how many frames).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from calq_check.estimate import Estimate
+from calq_check.geometric import (
+    RowData,
+    RowField,
+    RowRig,
+    corrected_extrinsics,
+    identity_rectification,
+)
+from calq_check.matching import MatchSettings, match_rows
+from calq_common.atomic import atomic_write_text
+from calq_common.errors import CalqError, ConfigError, ImageError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.maps import rectification_maps
+from calq_datagen.geometry.transforms import stereo_rectify
+
+REFERENCE_KIND = "calq row reference"
+REFERENCE_VERSION = 1
+
+
+def calibration_hash(calib: StereoCalibration) -> str:
+    """sha256 of the calibration's values (not its source path)."""
+    return hashlib.sha256(calib.to_json(include_source=False).encode()).hexdigest()
+
+
+@dataclass
+class RowReader:
+    """Pairs of one rig to :class:`RowData` (module docstring)."""
+
+    calib: StereoCalibration
+    rectified: bool = False
+    alpha: float = 0.0
+    settings: MatchSettings | None = None
+
+    def __post_init__(self) -> None:
+        if self.rectified:
+            try:
+                rect = identity_rectification(self.calib)
+            except ValueError as exc:
+                raise ConfigError(f"{self.calib.source}: {exc}") from exc
+            self._maps = None
+        else:
+            rect = stereo_rectify(self.calib, self.alpha)
+            self._maps = rectification_maps(self.calib, rect)
+        self.rig = RowRig.of(self.calib, rect)
+
+    def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pair as rectified with the stored calibration, full size."""
+        w, h = self.calib.image_size
+        for name, img in (("left", left), ("right", right)):
+            if img.shape[1] != w or img.shape[0] != h:
+                raise ImageError(
+                    f"{name} image is {img.shape[1]}x{img.shape[0]}, the calibration expects "
+                    f"{w}x{h}"
+                )
+        if self._maps is None:
+            return left, right
+        (lx, ly), (rx, ry) = self._maps
+        return (
+            cv2.remap(left, lx, ly, cv2.INTER_LINEAR),
+            cv2.remap(right, rx, ry, cv2.INTER_LINEAR),
+        )
+
+    def rows(self, left: np.ndarray, right: np.ndarray) -> RowData:
+        rl, rr = self.rectify(left, right)
+        return RowData.of(match_rows(rl, rr, self.settings), self.rig)
+
+    def rows_of_files(self, left: Path, right: Path) -> RowData:
+        return self.rows(read_image(left), read_image(right))
+
+
+# -- references ---------------------------------------------------------------------------------
+
+
+def reference_document(
+    field: RowField, calib: StereoCalibration, frames: Sequence[str], rectified: bool
+) -> dict[str, Any]:
+    return {
+        "kind": REFERENCE_KIND,
+        "version": REFERENCE_VERSION,
+        "calibration_sha256": calibration_hash(calib),
+        "calibration": calib.source,
+        "rectified": rectified,
+        "frames": list(frames),
+        "matches": field.matches,
+        "residual_scale": field.scale,
+        "field": field.to_dict(),
+    }
+
+
+def write_reference(path: Path, document: dict[str, Any]) -> Path:
+    return atomic_write_text(path, json.dumps(document, indent=1) + "\n")
+
+
+def read_reference(path: Path, calib: StereoCalibration) -> RowField:
+    """The static field of ``path``, checked against ``calib``.
+
+    Raises:
+        CalqError: unreadable or malformed, or recorded for another calibration.
+    """
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise CalqError(f"{path}: cannot read the reference ({exc})") from exc
+    if not isinstance(doc, dict) or doc.get("kind") != REFERENCE_KIND:
+        raise CalqError(f"{path}: not a calq row reference (expected 'kind': '{REFERENCE_KIND}')")
+    if doc.get("calibration_sha256") != calibration_hash(calib):
+        raise CalqError(
+            f"{path}: recorded for another calibration ({doc.get('calibration')}); record a "
+            f"reference with this one ({calib.source})"
+        )
+    try:
+        return RowField.from_dict(doc["field"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CalqError(f"{path}: malformed field ({exc})") from exc
+
+
+# -- corrected calibration ----------------------------------------------------------------------
+
+
+def corrected_calibration(calib: StereoCalibration, est: Estimate) -> StereoCalibration:
+    """``calib`` with the estimated drift applied (``R' = dR R``, ``T' = T + t``)."""
+    if est.d is None:
+        raise CalqError(f"no corrected calibration: {'; '.join(est.reasons)}")
+    R, T = corrected_extrinsics(calib, est.d)
+    what = "alpha, beta, gamma, t_y, t_z" if est.reference else "alpha, gamma, t_y, t_z"
+    note = (
+        f"{calib.source} corrected by calq-check estimate ({what} from {est.frames} frames, "
+        f"{est.matches} matches; t_x unchanged: not seen by the rows)"
+    )
+    return dataclasses.replace(calib.with_extrinsics(R, T), source=note)
+
+
+def write_corrected(path: Path, calib: StereoCalibration) -> Path:
+    """calq JSON of the corrected calibration; the note is its ``source``."""
+    text = json.dumps({**calib.to_dict(include_source=True)}, indent=2)
+    return atomic_write_text(path, text + "\n")
