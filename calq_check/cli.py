@@ -6,22 +6,23 @@ stderr and exit code 2 (:func:`calq_common.cli.run_cli`).
 
 More verbs register on the same group from their own modules: such a module imports
 :data:`cli` and decorates its commands with ``@cli.command()``, using the shared options below
-(:func:`tolerance_options`, :func:`rule_of`, :func:`read_calib`, :func:`echo_warnings`,
-:data:`PATH`, :data:`DEVICE`, :data:`KINDS`, :data:`RULE`), and is named in
-:data:`VERB_MODULES`, which :func:`main` imports before it runs the group.
+(:func:`tolerance_options`, :func:`rule_of`, :func:`read_calib`, :func:`kind_option`,
+:func:`echo_warnings`, :data:`PATH`, :data:`DEVICE`, :data:`KINDS`, :data:`RULE`), and is
+named in :data:`VERB_MODULES`, which :func:`main` imports before it runs the group.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import click
 
 from calq_common.cli import run_cli
-from calq_common.errors import ConfigError
+from calq_common.errors import ConfigError, SourceError
 
 if TYPE_CHECKING:
     from calq_check.aggregate import Rule
@@ -80,6 +81,18 @@ def read_calib(path: Path | None) -> StereoCalibration | None:
     from calq_check.frames import read_calibration
 
     return read_calibration(path)
+
+
+@contextmanager
+def kind_option(option: str) -> Iterator[None]:
+    """Within: a :class:`~calq_check.frames.KindNeededError` error names the kind option as
+    ``option`` (``check --pairs`` has ``--source``, ``monitor`` ``--kind``)."""
+    from calq_check.frames import KindNeededError
+
+    try:
+        yield
+    except KindNeededError as exc:
+        raise SourceError(exc.message(option)) from None
 
 
 def echo_warnings(lines: Iterable[str]) -> None:
@@ -151,7 +164,8 @@ def check(
         result = check_pair(checkpoint, left, right, cal, device, how)
     else:
         options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
-        result = check_pairs(checkpoint, StreamSource(pairs, source), cal, device, how, options)
+        with kind_option("--source"):
+            result = check_pairs(checkpoint, StreamSource(pairs, source), cal, device, how, options)
     echo_warnings(result.warnings)
     click.echo(format_check(result, as_json))
 
@@ -196,7 +210,8 @@ def monitor(
     cal = read_calib(calib)
     p = Predictor.load(checkpoint, device)
     options = StreamOptions(continuous=continuous, max_frames=max_frames)
-    stream = Stream(p, StreamSource(source, kind), cal, rule_of(rule, tolerances), options)
+    with kind_option("--kind"):
+        stream = Stream(p, StreamSource(source, kind), cal, rule_of(rule, tolerances), options)
     log, interrupted = StreamLog(), False
     try:
         for step in stream:

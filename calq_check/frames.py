@@ -16,6 +16,7 @@ This module is where calq_check meets calq_datagen's frame sources and calibrati
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,78 @@ if TYPE_CHECKING:
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 CALIBRATED_KINDS = ("folder", "rosbag")  # sources whose own calibration --calib replaces
 FOLDER_CALIBRATION = "calibration.json"  # a folder of pairs' own calibration (as FolderSource's)
+# KITTI raw's folder names and date calibration (calq_datagen.sources.kitti's layout).
+_KITTI_DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
+_KITTI_DRIVE = re.compile(r"^\d{4}_\d{2}_\d{2}_drive_\d{4}_(extract|sync)$")
+_KITTI_CALIB = "calib_cam_to_cam.txt"
+
+
+def _dirs(root: Path) -> list[Path]:
+    return sorted(p for p in root.iterdir() if p.is_dir())
+
+
+def _kitti_like(root: Path) -> bool:
+    """A drive folder, a date folder holding drives, or a folder of such date folders."""
+    if _KITTI_DRIVE.match(root.name):
+        return True
+    dates = [root] if _KITTI_DATE.match(root.name) or (root / _KITTI_CALIB).is_file() else []
+    dates += [d for d in _dirs(root) if _KITTI_DATE.match(d.name)]
+    return any(_KITTI_DRIVE.match(p.name) for d in dates for p in _dirs(d))
+
+
+def source_kinds(root: str | Path) -> tuple[str, ...]:
+    """The kinds of frame source whose layout ``root`` has, the likeliest first: ``synthetic``
+    (calq's rendered sequence, which is also a ``kitti`` layout), ``kitti`` (date folders with
+    drives, a date folder, a drive folder), ``euroc`` (``mav0/`` in ``root`` or in its
+    sequence folders), ``folder`` (``left/`` and ``right/``), ``rosbag`` (a bag, or a folder
+    holding bags or folders of ``.bag`` files). Empty when none fits (or ``root`` is missing)."""
+    from calq_datagen.sources.bags import is_bag
+    from calq_datagen.synthetic.sequence import DATE, DRIVE, MARKER
+
+    root = Path(root)
+    if not root.is_dir():
+        return ("rosbag",) if is_bag(root) else ()
+    children = _dirs(root)
+    kinds = []
+    if (root / DATE / DRIVE / MARKER).is_file():
+        kinds.append("synthetic")
+    if _kitti_like(root):
+        kinds.append("kitti")
+    if (root / "mav0").is_dir() or any((c / "mav0").is_dir() for c in children):
+        kinds.append("euroc")
+    if (root / "left").is_dir() and (root / "right").is_dir():
+        kinds.append("folder")
+    if (
+        is_bag(root)
+        or any(is_bag(p) for p in root.iterdir())
+        or any(next(c.glob("*.bag"), None) for c in children)
+    ):
+        kinds.append("rosbag")
+    return tuple(kinds)
+
+
+class KindNeededError(SourceError):
+    """A source root read without a kind that does not hold ``left/`` and ``right/``, whose
+    layout fits ``kinds`` (:func:`source_kinds`): the message says which to give."""
+
+    def __init__(self, why: str, kinds: Sequence[str]) -> None:
+        self.why, self.kinds = why, tuple(kinds)
+        super().__init__(self.message())
+
+    def message(self, option: str = "--kind") -> str:
+        """The one-line error, naming the kind option as ``option``."""
+        fits = " or ".join(self.kinds)
+        more = f" (or {', '.join(self.kinds[1:])})" if len(self.kinds) > 1 else ""
+        return f"{self.why}; it looks like a {fits} source: give {option} {self.kinds[0]}{more}"
+
+
+def _kind_hint(root: Path, kind: str, exc: SourceError) -> SourceError:
+    """``exc`` of reading ``root`` as ``kind``, with the kinds ``root`` looks like when
+    ``kind`` is not one of them."""
+    kinds = source_kinds(root)
+    if not kinds or kind in kinds:
+        return exc
+    return SourceError(f"{exc}; {root} looks like a {' or '.join(kinds)} source")
 
 
 def read_calibration(path: str | Path) -> StereoCalibration:
@@ -124,14 +197,23 @@ def open_frames(
             )
         kind = "rosbag" if is_bag(root) else None
     if kind is None:
-        pairs = folder_pairs(root)
+        try:
+            pairs = folder_pairs(root)
+        except SourceError as exc:
+            kinds = [k for k in source_kinds(root) if k != "folder"]
+            if not kinds:
+                raise
+            raise KindNeededError(str(exc), kinds) from None
         if calib is None and (root / FOLDER_CALIBRATION).is_file():
             calib = read_calibration(root / FOLDER_CALIBRATION)
         return _folder_frames(pairs, p.resolve_calibration(calib))
     from calq_datagen.sources import open_source_to_read
 
     given = {"calibration": calib} if calib is not None and kind in CALIBRATED_KINDS else {}
-    frames = open_source_to_read(kind, root, **given).frames()
+    try:
+        frames = open_source_to_read(kind, root, **given).frames()
+    except SourceError as exc:
+        raise _kind_hint(root, kind, exc) from None
     if not frames:
         raise SourceError(f"{root}: source {kind!r} has no frames")
     return _source_frames(p, frames, calib)

@@ -264,3 +264,47 @@ def test_a_folder_of_pairs_is_rectified_with_its_calibration_json(ckpt, pairs, t
     write_json(other / "calibration.json", pinhole_calibration((96, 64)))
     with pytest.raises(CheckpointError, match=r"trained for a rig with 128x128 images, .*96x64"):
         check_pairs(ckpt, StreamSource(other))
+
+
+def test_the_kinds_a_source_root_looks_like(shared_data, tmp_path):
+    from conftest import EUROC_ROOT, EUROC_V101, KITTI_DATE, KITTI_EXTRACT, KITTI_ROOT
+
+    from calq_check.frames import source_kinds
+    from calq_datagen.synthetic import sequence
+
+    for root in (KITTI_ROOT, KITTI_DATE, KITTI_EXTRACT):
+        assert source_kinds(root) == ("kitti",), root
+    for root in (EUROC_ROOT, EUROC_V101, shared_data / "euroc_stream"):
+        assert source_kinds(root) == ("euroc",), root
+    sequence.render_sequence(tmp_path / "syn", frames=2, seed=0, image_size=(128, 128))
+    assert source_kinds(tmp_path / "syn") == ("synthetic", "kitti")
+    (tmp_path / "pairs" / "left").mkdir(parents=True)
+    (tmp_path / "pairs" / "right").mkdir()
+    assert source_kinds(tmp_path / "pairs") == ("folder",)
+    (tmp_path / "bags").mkdir()
+    (tmp_path / "bags" / "a.bag").write_bytes(b"")
+    assert source_kinds(tmp_path / "bags") == ("rosbag",)
+    assert source_kinds(tmp_path / "bags" / "a.bag") == ("rosbag",)
+    assert source_kinds(tmp_path / "pairs" / "left") == ()
+
+
+def test_a_source_root_without_its_kind_gets_the_kinds_that_fit(
+    capsys, ckpt, shared_data, tmp_path
+):
+    from conftest import KITTI_ROOT
+
+    from calq_datagen.synthetic import sequence
+
+    code, _, err = run_cli(capsys, "monitor", KITTI_ROOT, "--checkpoint", ckpt)
+    assert_one_line_error(
+        code, err, "left/ missing", "looks like a kitti source: give --kind kitti"
+    )
+    sequence.render_sequence(tmp_path / "syn", frames=2, seed=0, image_size=(128, 128))
+    code, _, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", tmp_path / "syn")
+    assert_one_line_error(
+        code, err, "looks like a synthetic or kitti source: give --source synthetic (or kitti)"
+    )
+    code, _, err = run_cli(
+        capsys, "monitor", tmp_path / "syn", "--checkpoint", ckpt, "--kind", "euroc"
+    )
+    assert_one_line_error(code, err, "looks like a synthetic or kitti source")
