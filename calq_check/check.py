@@ -28,7 +28,7 @@ import torch
 
 from calq_check.aggregate import DEFAULT_RULE, FrameSigmas, Rule, parse_sigma_frames
 from calq_check.frames import check_pair_size
-from calq_check.result import CheckResult, check_rule, judge
+from calq_check.result import CheckResult, check_rule, ignored_tolerances, judge
 from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -280,7 +280,7 @@ def _result(
         verdict=overall,
         rule=rule.name,
         calibration=used[-1].source,
-        warnings=check_warnings(p, used),
+        warnings=check_warnings(p, used) + ignored_tolerances(p.labels, rule),
     )
 
 

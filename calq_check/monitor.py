@@ -26,7 +26,7 @@ from calq_check.aggregate import (
 )
 from calq_check.check import Predictor
 from calq_check.frames import LiveFrame, StreamSource, open_frames
-from calq_check.result import CheckResult, FramePredictor, check_rule
+from calq_check.result import CheckResult, FramePredictor, check_rule, ignored_tolerances
 from calq_datagen.geometry.calibration import StereoCalibration
 
 __all__ = ["PAPER_BASIS", "Stream", "StreamSource", "check_pairs"]
@@ -61,8 +61,10 @@ class Stream:
         return self.predictor.frame_sigmas.basis() if self.running.decisive else PAPER_BASIS
 
     def warnings(self) -> tuple[str, ...]:
-        """The predictor's warnings for the calibrations used so far."""
-        return self.predictor.warnings(self.used)
+        """The predictor's warnings for the calibrations used so far, and the tolerances given
+        that the rule does not use."""
+        ignored = ignored_tolerances(self.predictor.labels, self.rule)
+        return self.predictor.warnings(self.used) + ignored
 
     def _predicted(self, frames: Iterable[LiveFrame]) -> Iterator[tuple[str, np.ndarray]]:
         for f in frames:

@@ -53,6 +53,26 @@ class FramePredictor(Protocol):
         """One line each about what the sigma does not cover for the calibrations ``used``."""
 
 
+def flag_of(label: str) -> str:
+    """The tolerance option of a label: ``depth_error`` -> ``--max-depth-error``."""
+    return "--max-" + label.replace("_", "-")
+
+
+def ignored_tolerances(labels: Sequence[str], rule: Rule) -> tuple[str, ...]:
+    """One line when tolerances were given that ``rule`` does not use: for labels not in
+    ``labels``, or any under the paper's rule (it judges WODE against 2 sigma of 0)."""
+    given = [k for k, t in rule.tolerances.items() if t is not None]
+    if rule.name == "paper":
+        unused = given
+        why = "the paper's rule judges wode against 2 sigma of 0"
+    else:
+        unused = [k for k in given if k not in labels]
+        why = f"this model predicts {', '.join(labels)} only"
+    if not unused:
+        return ()
+    return (f"{', '.join(sorted(flag_of(k) for k in unused))} ignored: {why}",)
+
+
 def check_rule(p: FramePredictor, rule: Rule) -> None:
     """CheckpointError when ``rule`` judges a label the method does not predict."""
     if rule.name == "paper" and "wode" not in p.labels:

@@ -308,3 +308,29 @@ def test_a_source_root_without_its_kind_gets_the_kinds_that_fit(
         capsys, "monitor", tmp_path / "syn", "--checkpoint", ckpt, "--kind", "euroc"
     )
     assert_one_line_error(code, err, "looks like a synthetic or kitti source")
+
+
+def test_tolerances_the_model_does_not_use_are_said_to_be_ignored(capsys, ckpt, pairs):
+    code, _, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--max-depth-error", "0.01",
+        "--max-misalignment-px", "0.5", *TOLERANCE,
+    )  # fmt: skip
+    assert code == 0, err
+    assert (
+        "warning: --max-depth-error, --max-misalignment-px ignored: this model predicts wode only"
+        in err.splitlines()
+    )
+    code, _, err = run_cli(
+        capsys, "monitor", pairs, "--checkpoint", ckpt, "--rule", "paper", "--max-wode", "0.5",
+        "--max-frames", "1",
+    )  # fmt: skip
+    assert code == 0, err
+    assert "warning: --max-wode ignored: the paper's rule judges wode against 2 sigma of 0" in err
+    left, right = pairs / "left" / "f00.png", pairs / "right" / "f00.png"
+    code, _, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--left", left, "--right", right,
+        "--max-depth-error", "0.01",
+    )  # fmt: skip
+    assert code == 0 and "--max-depth-error ignored" in err
+    code, _, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
+    assert "ignored" not in err
