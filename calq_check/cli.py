@@ -198,7 +198,7 @@ def monitor(
     source, checkpoint, kind, calib, max_frames, continuous, device, rule, **tolerances
 ) -> None:
     """Judge a stream of raw pairs frame by frame: one line per frame (its prediction, the
-    running median +- 2 sigma, the verdict so far), stopping at the first decision unless
+    running median +- 1 sigma, the verdict so far), stopping at the first decision unless
     --continuous, then a summary."""
     from calq_check.aggregate import StreamOptions
     from calq_check.check import Predictor

@@ -26,14 +26,14 @@ def _value(label: str, v: float) -> str:
 
 
 def step_line(step: Step, labels: Sequence[str]) -> str:
-    """One frame: ``name  wode 0.412 | median of 8: wode 0.398 +- 0.142 (2 sigma): uncertain``."""
+    """One frame: ``name  wode 0.412 | median of 8: wode 0.398 +- 0.071 (1 sigma): uncertain``."""
     now = "  ".join(f"{k} {_value(k, v)}" for k, v in zip(labels, step.values, strict=True))
     est = step.estimate
     running = "  ".join(
-        f"{j.label} {_value(j.label, j.median)} +- {_value(j.label, 2 * j.sigma)}"
+        f"{j.label} {_value(j.label, j.median)} +- {_value(j.label, j.sigma)} (1 sigma)"
         for j in est.judgements
     )
-    return f"{step.name}  {now} | median of {est.n} (+- 2 sigma): {running}: {est.verdict}"
+    return f"{step.name}  {now} | median of {est.n}: {running}: {est.verdict}"
 
 
 @dataclass(frozen=True)
@@ -110,7 +110,9 @@ def summary_lines(log: StreamLog, basis: str, interrupted: bool = False) -> list
         )
     for j in last.estimate.judgements:
         if j.tolerance is None:
-            lines.append(f"  WODE {j.median:.4f} +- {j.sigma:.4f} (paper's rule): {j.verdict}")
+            lines.append(
+                f"  WODE {j.median:.3f} +- {j.sigma:.3f} (1 sigma; paper's rule): {j.verdict}"
+            )
         else:
             lines.append("  " + verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
     lines.append(f"  ({basis})")
@@ -139,8 +141,8 @@ def format_check(result: CheckResult, as_json: bool = False) -> str:
     for j in result.judgements:
         if j.tolerance is None:  # the paper's rule
             lines.append(
-                f"WODE {j.median:.4f} +- {j.sigma:.4f} (paper's rule: valid below 2 sigma = "
-                f"{2 * j.sigma:.4f}): {j.verdict}"
+                f"WODE {j.median:.3f} +- {j.sigma:.3f} (1 sigma; paper's rule: valid below "
+                f"2 sigma = {2 * j.sigma:.3f}): {j.verdict}"
             )
         else:
             lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))

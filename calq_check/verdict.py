@@ -85,21 +85,22 @@ def overall_verdicts(per_label: np.ndarray) -> np.ndarray:
 
 
 def verdict_line(label: str, pred: float, sigma: float, tolerance: float, verdict: str) -> str:
-    """``vertical misalignment 1.40 px +- 0.30 (tolerance 1.00 px): recalibrate``."""
+    """``vertical misalignment 1.40 px +- 0.30 (1 sigma), tolerance 1.00 px: recalibrate``;
+    every ``+-`` calq prints is one sigma."""
     q = QUANTITIES.get(label, Quantity(label, ""))
     unit = f" {q.unit}" if q.unit else ""
     d = q.digits
     tail = " (look at more frames)" if verdict == UNCERTAIN else ""
     return (
-        f"{q.name} {pred * q.factor:.{d}f}{unit} +- {sigma * q.factor:.{d}f} "
-        f"(tolerance {tolerance * q.factor:.{d}f}{unit}): {verdict}{tail}"
+        f"{q.name} {pred * q.factor:.{d}f}{unit} +- {sigma * q.factor:.{d}f} (1 sigma), "
+        f"tolerance {tolerance * q.factor:.{d}f}{unit}: {verdict}{tail}"
     )
 
 
 PREDICTION_NOTE = (
-    "each number is CalQNet's prediction +- its error sigma on new scenes (test split); "
-    "recalibrate when prediction - 2 sigma > tolerance, valid when prediction + 2 sigma < "
-    "tolerance, else uncertain"
+    "each number is CalQNet's prediction +- its error sigma on new scenes (1 sigma, test "
+    "split); recalibrate when prediction - 2 sigma > tolerance, valid when prediction + 2 "
+    "sigma < tolerance, else uncertain"
 )
 
 

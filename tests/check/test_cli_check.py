@@ -64,7 +64,8 @@ def test_check_one_pair_on_the_command_line(capsys, kitti_ckpt):
         "--max-wode", 0.5,
     )  # fmt: skip
     assert (
-        code == 0 and f"WODE {wode['median']:.3f} +- {wode['sigma']:.3f} (tolerance 0.500)" in out
+        code == 0
+        and f"WODE {wode['median']:.3f} +- {wode['sigma']:.3f} (1 sigma), tolerance 0.500" in out
     )
     assert "prediction +- its error sigma" in out and "overall: " in out
 

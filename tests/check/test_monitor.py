@@ -108,7 +108,7 @@ def test_monitor_a_folder_stops_at_the_decision(capsys, ckpt, pairs):
     lines = _frame_lines(out)
     assert [line.split()[0] for line in lines] == ["f00", "f01", "f02"]
     assert lines[0].endswith(": uncertain") and lines[2].endswith(": valid")
-    assert "median of 3 (+- 2 sigma): wode " in lines[2]
+    assert "median of 3: wode " in lines[2]
     assert "summary: 3 frames read" in out
     assert "decided valid after 3 frames (0 .. 2: f00 .. f02)" in out
     assert out.strip().endswith("overall: valid")
@@ -205,7 +205,7 @@ def test_a_long_continuous_summary_lists_the_last_decisions_and_counts_all():
     assert log.frames == 25 and sum(log.counts.values()) == 25
     assert f"  25 decisions (recalibrate 13, valid 12); the last {KEPT_DECISIONS}:" in lines
     assert lines[-3:] == [
-        "  WODE 3.000 +- 0.100 (tolerance 1.000): recalibrate",
+        "  WODE 3.000 +- 0.100 (1 sigma), tolerance 1.000: recalibrate",
         "  (basis)",
         "  overall: recalibrate",
     ]
@@ -334,3 +334,19 @@ def test_tolerances_the_model_does_not_use_are_said_to_be_ignored(capsys, ckpt, 
     assert code == 0 and "--max-depth-error ignored" in err
     code, _, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
     assert "ignored" not in err
+
+
+def test_every_plus_minus_is_one_sigma_and_says_so(capsys, ckpt, pairs):
+    """The frame lines printed 2 sigma after +-, the judgement lines 1 sigma."""
+    code, out, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
+    assert code == 0, err
+    sigma = 1e-6  # DECIDES_AT_3: the sigma of the median of 3 frames
+    last = _frame_lines(out)[-1]
+    assert last.endswith(f"+- {sigma:.3f} (1 sigma): valid"), last
+    judged = next(line for line in out.splitlines() if line.startswith("WODE "))
+    assert f"+- {sigma:.3f} (1 sigma), tolerance 100.000: valid" in judged, judged
+    code, out, _ = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, "--rule", "paper")
+    one = Predictor.load(ckpt).sigma  # the paper's rule: the sigma of one frame, every frame
+    first = _frame_lines(out)[0]
+    assert f"+- {one:.3f} (1 sigma)" in first, first
+    assert f"+- {one:.3f} (1 sigma; paper's rule): " in out

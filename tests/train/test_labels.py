@@ -201,10 +201,10 @@ def test_overall_verdict():
 
 def test_verdict_line_names_the_quantity_and_unit():
     line = verdict_line("misalignment_px", 1.4, 0.3, 1.0, "recalibrate")
-    assert line == "vertical misalignment 1.40 px +- 0.30 (tolerance 1.00 px): recalibrate"
+    assert line == "vertical misalignment 1.40 px +- 0.30 (1 sigma), tolerance 1.00 px: recalibrate"
     depth = verdict_line("depth_error", 0.031, 0.004, 0.02, "uncertain")
     assert depth == (
-        "depth error 3.10 % +- 0.40 (tolerance 2.00 %): uncertain (look at more frames)"
+        "depth error 3.10 % +- 0.40 (1 sigma), tolerance 2.00 %: uncertain (look at more frames)"
     )
 
 
@@ -229,7 +229,7 @@ def test_check_output_per_label(harm_run):
         verdict=overall,
     )
     text = format_check(result, as_json=False).splitlines()
-    assert "vertical misalignment 1.50 px +- 0.30 (tolerance 0.80 px): recalibrate" in text
+    assert "vertical misalignment 1.50 px +- 0.30 (1 sigma), tolerance 0.80 px: recalibrate" in text
     assert any("prediction +- its error sigma" in t for t in text)
     assert text[-1] == "overall: recalibrate"
 
