@@ -207,6 +207,22 @@ class FrameSigmas:
             "--split sequence --frames K --store-sigma)"
         )
 
+    def frames_to_decide(self, label: str, margin: float) -> int | None:
+        """The fewest frames whose sigma (:meth:`at`) lets a median ``margin`` away from the
+        tolerance decide (``2 sigma < margin``, label units); None when no number of frames
+        does (a stored sigma that levels off above ``margin / 2``, or a zero margin)."""
+        if not margin > 0:
+            return None
+        stored = self.stored.get(label, {})
+        if stored:
+            hits = [n for n in range(1, max(stored) + 1) if 2.0 * self.at(label, n)[0] < margin]
+            return hits[0] if hits else None
+        sigma_1 = float(self.single[label])
+        if 2.0 * sigma_1 < margin:
+            return 1
+        n = math.floor((2.0 * MEDIAN_EFFICIENCY * sigma_1 / margin) ** 2) + 1
+        return max(n, 2)
+
 
 # -- judging ------------------------------------------------------------------------------------
 
@@ -262,6 +278,36 @@ def judge_medians(
         t, s = float(tolerances[k]), float(sigmas[k])
         out.append(Judgement(k, float(m), s, t, tolerance_verdict(float(m), s, t)))
     return tuple(out), overall_verdict([j.verdict for j in out])
+
+
+@dataclass(frozen=True)
+class ToDecide:
+    """What would decide an uncertain label (label units): a median below ``valid_below``
+    (tolerance - 2 sigma, at this sigma) or above ``recalibrate_above`` (tolerance + 2 sigma);
+    or, at this median, ``frames`` independent frames in all (None: no number of frames does,
+    :meth:`FrameSigmas.frames_to_decide`), ``measured``: from a stored sigma of k frames, not
+    from the independence formula."""
+
+    label: str
+    tolerance: float
+    sigma: float
+    valid_below: float
+    recalibrate_above: float
+    frames: int | None
+    measured: bool = False
+
+
+def to_decide(judgements: Sequence[Judgement], sigmas: FrameSigmas) -> tuple[ToDecide, ...]:
+    """:class:`ToDecide` of each uncertain judgement under the tolerance rule."""
+    out = []
+    for j in judgements:
+        if j.tolerance is None or j.verdict != UNCERTAIN:
+            continue
+        t, s = float(j.tolerance), float(j.sigma)
+        frames = sigmas.frames_to_decide(j.label, abs(t - j.median))
+        measured = bool(sigmas.stored.get(j.label))
+        out.append(ToDecide(j.label, t, s, t - 2.0 * s, t + 2.0 * s, frames, measured))
+    return tuple(out)
 
 
 @dataclass(frozen=True)

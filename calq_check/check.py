@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from calq_check.aggregate import DEFAULT_RULE, FrameSigmas, Rule, parse_sigma_frames
+from calq_check.aggregate import DEFAULT_RULE, FrameSigmas, Rule, parse_sigma_frames, to_decide
 from calq_check.frames import check_pair_size
-from calq_check.result import CheckResult, check_rule, ignored_tolerances, judge
+from calq_check.result import CheckResult, FramePredictor, check_rule, ignored_tolerances, judge
 from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -263,40 +263,39 @@ def check_warnings(p: Predictor, used: Sequence[StereoCalibration]) -> tuple[str
     return tuple(out)
 
 
-def _result(
-    p: Predictor,
-    names: list[str],
-    values: np.ndarray,
-    used: Sequence[StereoCalibration],
-    rule: Rule,
-) -> CheckResult:
-    judgements, overall = judge(p, values, rule)
-    return CheckResult(
-        frames=tuple(
-            (n, tuple(float(x) for x in row)) for n, row in zip(names, values, strict=True)
-        ),
-        labels=p.labels,
-        judgements=judgements,
-        verdict=overall,
-        rule=rule.name,
-        calibration=used[-1].source,
-        warnings=check_warnings(p, used) + ignored_tolerances(p.labels, rule),
-    )
+def loaded(checkpoint: str | Path | FramePredictor, device: str = "cpu") -> FramePredictor:
+    """``checkpoint`` itself when it is a predictor, else the CalQNet checkpoint loaded."""
+    if isinstance(checkpoint, str | Path):
+        return Predictor.load(checkpoint, device)
+    return checkpoint
 
 
 def check_pair(
-    checkpoint: str | Path,
+    checkpoint: str | Path | FramePredictor,
     left: str | Path,
     right: str | Path,
     calib: StereoCalibration | None = None,
     device: str = "cpu",
     rule: Rule = DEFAULT_RULE,
 ) -> CheckResult:
-    """Verdict on one raw pair (files) rectified with ``calib`` (default: the trained rig's)."""
-    p = Predictor.load(checkpoint, device)
+    """Verdict on one raw pair (files) rectified with ``calib`` (default: the trained rig's).
+    ``checkpoint``: a CalQNet checkpoint, or any :class:`~calq_check.result.FramePredictor`."""
+    p = loaded(checkpoint, device)
     check_rule(p, rule)
     cal = p.resolve_calibration(calib)
     img_l, img_r = read_image(left), read_image(right)
     check_pair_size(Path(left), Path(right), img_l, img_r, cal)
     values, _ = p.predict_frame(img_l, img_r, cal)
-    return _result(p, [Path(left).name], values[None, :], [cal], rule)
+    judgements, overall = judge(p, values[None, :], rule)
+    return CheckResult(
+        frames=((Path(left).name, tuple(float(x) for x in values)),),
+        labels=p.labels,
+        judgements=judgements,
+        verdict=overall,
+        rule=rule.name,
+        calibration=cal.source,
+        warnings=p.warnings([cal]) + ignored_tolerances(p.labels, rule),
+        method=p.description,
+        calibration_from="given" if calib is not None else "trained",
+        to_decide=to_decide(judgements, p.frame_sigmas),
+    )

@@ -203,7 +203,7 @@ def monitor(
     from calq_check.aggregate import StreamOptions
     from calq_check.check import Predictor
     from calq_check.monitor import Stream, StreamSource
-    from calq_check.text import StreamLog, decision_line, step_line, summary_lines
+    from calq_check.text import StreamLog, decision_line, header_lines, step_line, summary_lines
 
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
@@ -216,6 +216,10 @@ def monitor(
     try:
         for step in stream:
             if not log.frames:
+                for line in header_lines(
+                    p.description, stream.calibration, stream.calibration_from
+                ):
+                    click.echo(line)
                 echo_warnings(stream.warnings())
             decision = log.add(step)
             click.echo(step_line(step, p.labels))
@@ -223,7 +227,8 @@ def monitor(
                 click.echo(decision_line(decision))
     except KeyboardInterrupt:
         interrupted = True
-    for line in summary_lines(log, stream.sigma_basis, interrupted):
+    decide = stream.to_decide(log.last.estimate) if log.last is not None else ()
+    for line in summary_lines(log, stream.sigma_basis, interrupted, decide):
         click.echo(line)
 
 

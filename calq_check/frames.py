@@ -20,7 +20,7 @@ import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -178,9 +178,17 @@ def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
     return pairs
 
 
+class OpenedFrames(NamedTuple):
+    """The lazy frames of a source, and where their calibration comes from (a key of
+    :data:`calq_check.result.CALIBRATION_FROM`)."""
+
+    frames: Iterator[LiveFrame]
+    calibration_from: str
+
+
 def open_frames(
     p: FramePredictor, src: StreamSource, calib: StereoCalibration | None
-) -> Iterator[LiveFrame]:
+) -> OpenedFrames:
     """The frames of ``src`` as a lazy iterator; the source is listed (and its errors
     raised) here, each frame's images are read when it is asked for. ``calib``: the rig's
     stored calibration (default: each frame's own; for a folder of pairs its
@@ -197,16 +205,7 @@ def open_frames(
             )
         kind = "rosbag" if is_bag(root) else None
     if kind is None:
-        try:
-            pairs = folder_pairs(root)
-        except SourceError as exc:
-            kinds = [k for k in source_kinds(root) if k != "folder"]
-            if not kinds:
-                raise
-            raise KindNeededError(str(exc), kinds) from None
-        if calib is None and (root / FOLDER_CALIBRATION).is_file():
-            calib = read_calibration(root / FOLDER_CALIBRATION)
-        return _folder_frames(pairs, p.resolve_calibration(calib))
+        return _open_folder(p, root, calib)
     from calq_datagen.sources import open_source_to_read
 
     given = {"calibration": calib} if calib is not None and kind in CALIBRATED_KINDS else {}
@@ -216,7 +215,23 @@ def open_frames(
         raise _kind_hint(root, kind, exc) from None
     if not frames:
         raise SourceError(f"{root}: source {kind!r} has no frames")
-    return _source_frames(p, frames, calib)
+    return OpenedFrames(_source_frames(p, frames, calib), "given" if calib else "source")
+
+
+def _open_folder(p: FramePredictor, root: Path, calib: StereoCalibration | None) -> OpenedFrames:
+    """A folder with ``left/`` and ``right/`` (:func:`folder_pairs`); without them, the kinds
+    of source ``root`` looks like (:class:`KindNeededError`)."""
+    try:
+        pairs = folder_pairs(root)
+    except SourceError as exc:
+        kinds = [k for k in source_kinds(root) if k != "folder"]
+        if not kinds:
+            raise
+        raise KindNeededError(str(exc), kinds) from None
+    origin = "given" if calib is not None else "trained"
+    if calib is None and (root / FOLDER_CALIBRATION).is_file():
+        calib, origin = read_calibration(root / FOLDER_CALIBRATION), "folder"
+    return OpenedFrames(_folder_frames(pairs, p.resolve_calibration(calib)), origin)
 
 
 def _folder_frames(

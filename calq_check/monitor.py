@@ -18,13 +18,16 @@ import numpy as np
 from calq_check.aggregate import (
     DEFAULT_RULE,
     UNTIL_DECIDED,
+    Estimate,
     Rule,
     RunningVerdict,
     Step,
     StreamOptions,
+    ToDecide,
     run_stream,
+    to_decide,
 )
-from calq_check.check import Predictor
+from calq_check.check import loaded
 from calq_check.frames import LiveFrame, StreamSource, open_frames
 from calq_check.result import CheckResult, FramePredictor, check_rule, ignored_tolerances
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -53,7 +56,7 @@ class Stream:
         self.options = options
         self.running = RunningVerdict(p.labels, p.frame_sigmas, rule.resolve(p.tolerances), rule)
         self.used: list[StereoCalibration] = []
-        self._frames = open_frames(p, src, calib)
+        self._frames, self.calibration_from = open_frames(p, src, calib)
 
     @property
     def sigma_basis(self) -> str:
@@ -76,12 +79,14 @@ class Stream:
     def __iter__(self) -> Iterator[Step]:
         return run_stream(self._predicted(self._frames), self.running, self.options)
 
+    @property
+    def calibration(self) -> str:
+        """The source of the calibration of the last frame read ("" before the first)."""
+        return self.used[-1].source if self.used else ""
 
-def loaded(checkpoint: str | Path | FramePredictor, device: str = "cpu") -> FramePredictor:
-    """``checkpoint`` itself when it is a predictor, else the CalQNet checkpoint loaded."""
-    if isinstance(checkpoint, str | Path):
-        return Predictor.load(checkpoint, device)
-    return checkpoint
+    def to_decide(self, estimate: Estimate) -> tuple[ToDecide, ...]:
+        """What would decide each uncertain label of ``estimate`` (a step's)."""
+        return to_decide(estimate.judgements, self.predictor.frame_sigmas)
 
 
 def check_pairs(
@@ -106,8 +111,11 @@ def check_pairs(
         judgements=last.judgements,
         verdict=last.verdict,
         rule=rule.name,
-        calibration=stream.used[-1].source,
+        calibration=stream.calibration,
         warnings=stream.warnings(),
         steps=steps,
         sigma_basis=stream.sigma_basis,
+        method=p.description,
+        calibration_from=stream.calibration_from,
+        to_decide=stream.to_decide(last),
     )

@@ -15,9 +15,17 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from calq_check.aggregate import FrameSigmas, Judgement, Rule, Step, judge_medians
+from calq_check.aggregate import FrameSigmas, Judgement, Rule, Step, ToDecide, judge_medians
 from calq_common.errors import CheckpointError
 from calq_datagen.geometry.calibration import StereoCalibration
+
+# Where the calibration a result was rectified with came from (CheckResult.calibration_from).
+CALIBRATION_FROM = {
+    "given": "given",
+    "folder": "the folder's calibration.json",
+    "source": "the source's own",
+    "trained": "the trained rig's, stored in the checkpoint",
+}
 
 
 class FramePredictor(Protocol):
@@ -94,7 +102,9 @@ class CheckResult:
     """Per-frame predictions (name, (L,) label values), the judgement per label of the median,
     the overall verdict, and which rule gave them. Over many pairs also the running
     aggregation's ``steps`` (one per frame used, :class:`calq_check.aggregate.Step`) and where
-    the sigma of the median came from (``sigma_basis``)."""
+    the sigma of the median came from (``sigma_basis``). ``method``: the predictor's
+    description; ``calibration``: the source of the calibration used, ``calibration_from`` a
+    key of :data:`CALIBRATION_FROM`; ``to_decide``: what would decide each uncertain label."""
 
     frames: tuple[tuple[str, tuple[float, ...]], ...]
     labels: tuple[str, ...]
@@ -106,6 +116,9 @@ class CheckResult:
     warnings: tuple[str, ...] = ()
     steps: tuple[Step, ...] = ()
     sigma_basis: str = ""
+    method: str = ""
+    calibration_from: str = ""
+    to_decide: tuple[ToDecide, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         running = {}
@@ -132,7 +145,17 @@ class CheckResult:
             "rule": self.rule,
             "verdict": self.verdict,
             "note": "median is a prediction of CalQNet; sigma its error on new scenes",
+            "method": self.method,
             "calibration": self.calibration,
+            "calibration_from": CALIBRATION_FROM.get(self.calibration_from, ""),
+            "to_decide": {
+                d.label: {
+                    "valid_below": d.valid_below,
+                    "recalibrate_above": d.recalibrate_above,
+                    "independent_frames": d.frames,
+                }
+                for d in self.to_decide
+            },
             "warnings": list(self.warnings),
             **running,
             **self.extra,

@@ -12,8 +12,8 @@ from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from calq_check.aggregate import Estimate, Step
-from calq_check.check import CheckResult
+from calq_check.aggregate import Estimate, Step, ToDecide
+from calq_check.result import CALIBRATION_FROM, CheckResult
 from calq_check.verdict import PREDICTION_NOTE, QUANTITIES, UNCERTAIN, Quantity, verdict_line
 
 KEPT_DECISIONS = 10  # decisions a summary lists (the last ones; the others are counted)
@@ -23,6 +23,37 @@ def _value(label: str, v: float) -> str:
     q = QUANTITIES.get(label, Quantity(label, ""))
     unit = f" {q.unit}" if q.unit else ""
     return f"{v * q.factor:.{q.digits}f}{unit}"
+
+
+def header_lines(method: str, calibration: str, calibration_from: str = "") -> list[str]:
+    """What a verdict rests on: ``method: CalQNet runs/x/best.pt (arch calqnet)`` and
+    ``calibration (the folder's calibration.json): live/calibration.json``."""
+    where = CALIBRATION_FROM.get(calibration_from, "")
+    lines = [f"method: {method}"] if method else []
+    if calibration:
+        lines.append(
+            f"calibration ({where}): {calibration}" if where else f"calibration: {calibration}"
+        )
+    return lines
+
+
+def decide_line(d: ToDecide) -> str:
+    """What would decide an uncertain label: the median it would need at this sigma, and the
+    independent frames that would shrink the sigma enough at this median."""
+    name = QUANTITIES.get(d.label, Quantity(d.label, "")).name
+    below = f"valid needs a median below {_value(d.label, d.valid_below)}"
+    if not d.valid_below > 0:
+        below += (
+            f": none at this sigma (2 sigma = {_value(d.label, 2 * d.sigma)} is above the "
+            f"tolerance {_value(d.label, d.tolerance)})"
+        )
+    above = f"recalibrate one above {_value(d.label, d.recalibrate_above)}"
+    if d.frames is None:
+        frames = "no number of frames decides at this median"
+    else:
+        about = "" if d.measured else "about "
+        frames = f"{about}{d.frames} independent frames in all would decide at this median"
+    return f"to decide {name}: {below}, {above}; {frames}"
 
 
 def step_line(step: Step, labels: Sequence[str]) -> str:
@@ -90,9 +121,12 @@ def decision_line(d: Decision) -> str:
     )
 
 
-def summary_lines(log: StreamLog, basis: str, interrupted: bool = False) -> list[str]:
+def summary_lines(
+    log: StreamLog, basis: str, interrupted: bool = False, decide: Sequence[ToDecide] = ()
+) -> list[str]:
     """The end of a stream: frames read, each decision with its frame range, the judgement
-    of the last window per label, and where the sigma came from."""
+    of the last window per label, where the sigma came from, and what would decide the
+    uncertain labels (``decide``)."""
     how = " (interrupted)" if interrupted else ""
     last, first = log.last, log.window_first
     if last is None or first is None:
@@ -116,6 +150,7 @@ def summary_lines(log: StreamLog, basis: str, interrupted: bool = False) -> list
         else:
             lines.append("  " + verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
     lines.append(f"  ({basis})")
+    lines += [f"  {decide_line(d)}" for d in decide]
     more = " (look at more frames)" if last.estimate.verdict == UNCERTAIN else ""
     lines.append(f"  overall: {last.estimate.verdict}{more}")
     return lines
@@ -125,7 +160,7 @@ def format_check(result: CheckResult, as_json: bool = False) -> str:
     """The text (or JSON) of ``check``: the frames, the judgement per label, the overall."""
     if as_json:
         return json.dumps(result.to_dict(), indent=2)
-    lines = []
+    lines = header_lines(result.method, result.calibration, result.calibration_from)
     if result.steps:
         lines += [step_line(s, result.labels) for s in result.steps]
         first, last = result.steps[0].name, result.steps[-1].name
@@ -148,6 +183,7 @@ def format_check(result: CheckResult, as_json: bool = False) -> str:
             lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
     if result.sigma_basis:
         lines.append(f"({result.sigma_basis})")
+    lines += [decide_line(d) for d in result.to_decide]
     if result.rule == "tolerance":
         lines.append(f"({PREDICTION_NOTE})")
         more = " (look at more frames)" if result.verdict == "uncertain" else ""

@@ -9,6 +9,7 @@ or two frames (uncertain against a tolerance of 100), 1e-6 from three frames on 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -350,3 +351,46 @@ def test_every_plus_minus_is_one_sigma_and_says_so(capsys, ckpt, pairs):
     first = _frame_lines(out)[0]
     assert f"+- {one:.3f} (1 sigma)" in first, first
     assert f"+- {one:.3f} (1 sigma; paper's rule): " in out
+
+
+def test_the_text_names_the_method_the_calibration_and_what_would_decide(
+    capsys, ckpt, pairs, tmp_path
+):
+    code, out, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--limit", "2", *TOLERANCE
+    )
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[0] == f"method: CalQNet {ckpt} (arch calqnet)"
+    assert lines[1] == "calibration (the trained rig's, stored in the checkpoint): test pinhole rig"
+    decide = next(line for line in lines if line.startswith("to decide WODE: "))
+    # sigma 1000 at 1 or 2 frames: nothing is valid at this sigma; 3 frames have sigma 1e-6
+    assert "valid needs a median below -1900.000: none at this sigma" in decide, decide
+    assert "3 independent frames in all would decide at this median" in decide, decide
+    assert out.strip().endswith("overall: uncertain (look at more frames)")
+    code, out, _ = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
+    assert "to decide" not in out  # decided
+    doc = json.loads(
+        run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--limit", "2")[
+            1
+        ]
+    )
+    assert doc["method"] == f"CalQNet {ckpt} (arch calqnet)"
+    assert doc["calibration_from"] == "the trained rig's, stored in the checkpoint"
+    assert doc["to_decide"]["wode"]["independent_frames"] == 3
+    wide = tmp_path / "wide.pt"  # one pair, sigma 100 at a tolerance of 100: never valid
+    shutil.copy(ckpt, wide)
+    update_checkpoint(wide, sigma={"wode": 100.0}, sigma_frames=None)
+    left, right = pairs / "left" / "f00.png", pairs / "right" / "f00.png"
+    code, out, err = run_cli(
+        capsys, "check", "--checkpoint", wide, "--left", left, "--right", right, *TOLERANCE
+    )
+    assert code == 0, err
+    decide = next(line for line in out.splitlines() if line.startswith("to decide WODE: "))
+    assert "2 sigma = 200.000 is above the tolerance" in decide, decide
+    assert re.search(r"about \d+ independent frames in all would decide", decide), decide
+    code, out, _ = run_cli(
+        capsys, "monitor", pairs, "--checkpoint", ckpt, "--max-frames", 2, *TOLERANCE
+    )
+    assert out.splitlines()[:2] == lines[:2]
+    assert "  to decide WODE: " in out
