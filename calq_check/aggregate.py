@@ -19,10 +19,13 @@ judges each median by the tolerance rule with that sigma. ``eval --store-sigma``
 measured values in the checkpoint as ``sigma_frames`` ``{label: {k: sigma}}``.
 
 The running aggregation of ``check --pairs`` and ``monitor`` (:class:`RunningVerdict`,
-:func:`run_stream`) judges the median of the n frames seen so far with, per label, the stored
+:func:`run_stream`) judges the median of the frames seen so far with, per label, the stored
 sigma at the largest stored k <= n (:class:`FrameSigmas`), or, when none is stored,
 ``1.2533 sigma_1 / sqrt(n)`` from the decision sigma sigma_1 (n = 1: sigma_1): an estimate that
-assumes independent frames, and says so. The rule is :mod:`calq_check.verdict`'s. Numpy only.
+assumes independent frames, and says so. Here n counts independent frames: a frame that
+repeats the view before it (a parked rig's still scene, :mod:`calq_check.still`) enters the
+median but not n, its error being its predecessor's. The rule is :mod:`calq_check.verdict`'s.
+Numpy only.
 """
 
 from __future__ import annotations
@@ -312,13 +315,25 @@ def to_decide(judgements: Sequence[Judgement], sigmas: FrameSigmas) -> tuple[ToD
 
 @dataclass(frozen=True)
 class Estimate:
-    """The judgement of the median of the ``n`` frames of a window; ``independent``: some
-    label's sigma assumed independent frames (:meth:`FrameSigmas.at`)."""
+    """The judgement of the median of the ``n`` frames of a window, ``n_independent`` of them
+    independent (the n of the sigma: the others repeated the view before them; 0: all ``n``);
+    ``independent``: some label's sigma assumed independent frames (:meth:`FrameSigmas.at`)."""
 
     n: int
     judgements: tuple[Judgement, ...]
     verdict: str
     independent: bool
+    n_independent: int = 0
+
+    @property
+    def independent_frames(self) -> int:
+        """The independent frames of the window (the n of the sigma)."""
+        return self.n_independent or self.n
+
+    @property
+    def still(self) -> bool:
+        """Whether some frames repeated the view before them (a still scene)."""
+        return self.independent_frames < self.n
 
 
 class RunningVerdict:
@@ -340,6 +355,7 @@ class RunningVerdict:
         self.tolerances = dict(tolerances)
         self.rule = rule
         self._rows: list[np.ndarray] = []
+        self._views = 0
 
     @property
     def decisive(self) -> bool:
@@ -348,23 +364,27 @@ class RunningVerdict:
 
     def reset(self) -> None:
         self._rows.clear()
+        self._views = 0
 
-    def add(self, values: np.ndarray) -> Estimate:
-        """Add one frame's prediction (L,) label units; the estimate over the window."""
+    def add(self, values: np.ndarray, new_view: bool = True) -> Estimate:
+        """Add one frame's prediction (L,) label units; the estimate over the window.
+        ``new_view`` False: the frame repeats the view of the one before (a still scene), so
+        it enters the median but not the n of the sigma (a window's first frame always does)."""
         row = np.asarray(values, dtype=np.float64).reshape(-1)
         if row.size != len(self.labels):
             raise ValueError(f"expected {len(self.labels)} label values, got {row.size}")
         self._rows.append(row)
-        n = len(self._rows)
+        self._views += 1 if new_view or not self._views else 0
+        n, views = len(self._rows), self._views  # views: the independent frames
         medians = dict(zip(self.labels, np.median(np.stack(self._rows), axis=0), strict=True))
         if self.decisive:
-            at = {k: self.sigmas.at(k, n) for k in self.labels}
+            at = {k: self.sigmas.at(k, views) for k in self.labels}
         else:
             at = {k: (float(self.sigmas.single[k]), False) for k in self.labels}
         sig = {k: s for k, (s, _) in at.items()}
         judgements, verdict = judge_medians(medians, sig, self.tolerances, self.rule)
         assumed = any(at[j.label][1] for j in judgements)
-        return Estimate(n, judgements, verdict, assumed)
+        return Estimate(n, judgements, verdict, assumed, views)
 
 
 # -- the stream ---------------------------------------------------------------------------------
@@ -392,8 +412,9 @@ UNTIL_DECIDED = StreamOptions()
 class Step:
     """One frame of a stream: its position from 0 (``index``), name, prediction per label
     (label units), the first frame of the window it was judged in (``window_start``), the
-    estimate over that window, and whether that estimate decided (valid or recalibrate under
-    the tolerance rule)."""
+    estimate over that window, whether that estimate decided (valid or recalibrate under
+    the tolerance rule), and whether the frame was a new view (False: it repeated the one
+    before, :meth:`RunningVerdict.add`)."""
 
     index: int
     name: str
@@ -401,20 +422,27 @@ class Step:
     window_start: int
     estimate: Estimate
     decided: bool
+    new_view: bool = True
+
+
+StreamItem = tuple[str, np.ndarray] | tuple[str, np.ndarray, bool]
 
 
 def run_stream(
-    items: Iterable[tuple[str, np.ndarray]], running: RunningVerdict, options: StreamOptions
+    items: Iterable[StreamItem], running: RunningVerdict, options: StreamOptions
 ) -> Iterator[Step]:
-    """Judge frames ``(name, prediction (L,))`` as they come; stop as ``options`` says. The
-    next item is only asked for when the stream goes on, so a lazy ``items`` reads no frame
-    past the decision."""
+    """Judge frames ``(name, prediction (L,)[, new_view])`` as they come (``new_view``, default
+    True: :meth:`RunningVerdict.add`); stop as ``options`` says. The next item is only asked
+    for when the stream goes on, so a lazy ``items`` reads no frame past the decision."""
     running.reset()
     start = 0
-    for i, (name, values) in enumerate(items):
-        estimate = running.add(values)
+    for i, item in enumerate(items):
+        name, values = item[0], item[1]
+        new_view = bool(item[2]) if len(item) > 2 else True
+        estimate = running.add(values, new_view)
         decided = running.decisive and estimate.verdict != UNCERTAIN
-        yield Step(i, name, tuple(float(v) for v in values), start, estimate, decided)
+        floats = tuple(float(v) for v in values)
+        yield Step(i, name, floats, start, estimate, decided, new_view)
         if decided and options.continuous:
             running.reset()
             start = i + 1

@@ -3,9 +3,12 @@
 The frames of a :class:`~calq_check.frames.StreamSource` (:func:`calq_check.frames.open_frames`)
 are read one at a time as the stream goes on. Each pair is rectified with the rig's stored
 calibration and prepared like a training sample (:meth:`calq_check.check.Predictor.prepare`),
-predicted, and added to the running median (:class:`calq_check.aggregate.RunningVerdict`); the
-stream stops at the first decision, or as :class:`calq_check.aggregate.StreamOptions` says, and
-no frame after it is read. Its text is :mod:`calq_check.text`'s.
+predicted, and added to the running median (:class:`calq_check.aggregate.RunningVerdict`) --
+as a repeat of the view before it when its rectified left image is nearly the same
+(:class:`calq_check.still.StillScene`: a still scene's frames count as one independent frame
+for the sigma); the stream stops at the first decision, or as
+:class:`calq_check.aggregate.StreamOptions` says, and no frame after it is read. Its text is
+:mod:`calq_check.text`'s.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from calq_check.aggregate import (
 from calq_check.check import loaded
 from calq_check.frames import LiveFrame, StreamSource, open_frames
 from calq_check.result import CheckResult, FramePredictor, check_rule, ignored_tolerances
+from calq_check.still import StillScene
 from calq_datagen.geometry.calibration import StereoCalibration
 
 __all__ = ["PAPER_BASIS", "Stream", "StreamSource", "check_pairs"]
@@ -56,6 +60,7 @@ class Stream:
         self.options = options
         self.running = RunningVerdict(p.labels, p.frame_sigmas, rule.resolve(p.tolerances), rule)
         self.used: list[StereoCalibration] = []
+        self.still = StillScene()
         self._frames, self.calibration_from = open_frames(p, src, calib)
 
     @property
@@ -69,12 +74,12 @@ class Stream:
         ignored = ignored_tolerances(self.predictor.labels, self.rule)
         return self.predictor.warnings(self.used) + ignored
 
-    def _predicted(self, frames: Iterable[LiveFrame]) -> Iterator[tuple[str, np.ndarray]]:
+    def _predicted(self, frames: Iterable[LiveFrame]) -> Iterator[tuple[str, np.ndarray, bool]]:
         for f in frames:
             if not any(c is f.calibration for c in self.used):
                 self.used.append(f.calibration)
-            values, _ = self.predictor.predict_frame(f.left, f.right, f.calibration)
-            yield f.name, values
+            values, seen = self.predictor.predict_frame(f.left, f.right, f.calibration)
+            yield f.name, values, self.still.is_new_view(seen)
 
     def __iter__(self) -> Iterator[Step]:
         return run_stream(self._predicted(self._frames), self.running, self.options)

@@ -123,8 +123,11 @@ class CheckResult:
     def to_dict(self) -> dict[str, Any]:
         running = {}
         if self.steps:
+            last = self.steps[-1].estimate
             running = {
                 "frames_used": len(self.steps),
+                "independent_frames": last.independent_frames,
+                "still_scene": last.still,
                 "decided": self.steps[-1].decided,
                 "sigma_basis": self.sigma_basis,
                 "running": [_step_dict(s) for s in self.steps],
@@ -167,6 +170,8 @@ def _step_dict(s: Step) -> dict[str, Any]:
         "index": s.index,
         "frame": s.name,
         "n": s.estimate.n,
+        "independent_frames": s.estimate.independent_frames,
+        "new_view": s.new_view,
         "labels": {j.label: {"median": j.median, "sigma": j.sigma} for j in s.estimate.judgements},
         "verdict": s.estimate.verdict,
         "sigma_assumes_independent_frames": s.estimate.independent,

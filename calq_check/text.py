@@ -37,9 +37,10 @@ def header_lines(method: str, calibration: str, calibration_from: str = "") -> l
     return lines
 
 
-def decide_line(d: ToDecide) -> str:
+def decide_line(d: ToDecide, still: bool = False) -> str:
     """What would decide an uncertain label: the median it would need at this sigma, and the
-    independent frames that would shrink the sigma enough at this median."""
+    independent frames that would shrink the sigma enough at this median (``still``: the frames
+    so far showed a still scene, whose repeats do not count)."""
     name = QUANTITIES.get(d.label, Quantity(d.label, "")).name
     below = f"valid needs a median below {_value(d.label, d.valid_below)}"
     if not d.valid_below > 0:
@@ -53,6 +54,8 @@ def decide_line(d: ToDecide) -> str:
     else:
         about = "" if d.measured else "about "
         frames = f"{about}{d.frames} independent frames in all would decide at this median"
+    if still:
+        frames += " (a still scene counts once: more frames need the view to change)"
     return f"to decide {name}: {below}, {above}; {frames}"
 
 
@@ -64,7 +67,8 @@ def step_line(step: Step, labels: Sequence[str]) -> str:
         f"{j.label} {_value(j.label, j.median)} +- {_value(j.label, j.sigma)} (1 sigma)"
         for j in est.judgements
     )
-    return f"{step.name}  {now} | median of {est.n}: {running}: {est.verdict}"
+    of = f"{est.n} ({est.independent_frames} independent)" if est.still else f"{est.n}"
+    return f"{step.name}  {now} | median of {of}: {running}: {est.verdict}"
 
 
 @dataclass(frozen=True)
@@ -113,10 +117,18 @@ def _frames(n: int) -> str:
     return f"{n} frame" if n == 1 else f"{n} frames"
 
 
+def frames_of(est: Estimate) -> str:
+    """``40 frames, 1 independent (still scene)``, or ``40 frames`` when every frame was a new
+    view."""
+    if not est.still:
+        return _frames(est.n)
+    return f"{_frames(est.n)}, {est.independent_frames} independent (still scene)"
+
+
 def decision_line(d: Decision) -> str:
     """``decided valid after 5 frames (0 .. 4: a .. e)``."""
     return (
-        f"decided {d.verdict} after {_frames(d.estimate.n)} ({d.first} .. {d.last}: "
+        f"decided {d.verdict} after {frames_of(d.estimate)} ({d.first} .. {d.last}: "
         f"{d.first_name} .. {d.last_name})"
     )
 
@@ -139,7 +151,7 @@ def summary_lines(
     lines += [f"  {decision_line(d)}" for d in log.decisions]
     if not log.decisions or first.index > log.decisions[-1].first:
         lines.append(
-            f"  not decided: {last.estimate.verdict} over {_frames(last.estimate.n)} "
+            f"  not decided: {last.estimate.verdict} over {frames_of(last.estimate)} "
             f"({first.index} .. {last.index}: {first.name} .. {last.name})"
         )
     for j in last.estimate.judgements:
@@ -150,7 +162,7 @@ def summary_lines(
         else:
             lines.append("  " + verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
     lines.append(f"  ({basis})")
-    lines += [f"  {decide_line(d)}" for d in decide]
+    lines += [f"  {decide_line(d, last.estimate.still)}" for d in decide]
     more = " (look at more frames)" if last.estimate.verdict == UNCERTAIN else ""
     lines.append(f"  overall: {last.estimate.verdict}{more}")
     return lines
@@ -165,8 +177,9 @@ def format_check(result: CheckResult, as_json: bool = False) -> str:
         lines += [step_line(s, result.labels) for s in result.steps]
         first, last = result.steps[0].name, result.steps[-1].name
         how = "decided" if result.steps[-1].decided else "not decided"
-        n = len(result.steps)
-        lines.append(f"median over {n} pair{'s' * (n > 1)} ({first} .. {last}), {how}:")
+        n, est = len(result.steps), result.steps[-1].estimate
+        repeats = f" -- {frames_of(est)}" if est.still else ""
+        lines.append(f"median over {n} pair{'s' * (n > 1)} ({first} .. {last}), {how}{repeats}:")
     elif len(result.frames) > 1:
         width = max(len(name) for name, _ in result.frames)
         for name, values in result.frames:
@@ -183,7 +196,8 @@ def format_check(result: CheckResult, as_json: bool = False) -> str:
             lines.append(verdict_line(j.label, j.median, j.sigma, j.tolerance, j.verdict))
     if result.sigma_basis:
         lines.append(f"({result.sigma_basis})")
-    lines += [decide_line(d) for d in result.to_decide]
+    still = bool(result.steps) and result.steps[-1].estimate.still
+    lines += [decide_line(d, still) for d in result.to_decide]
     if result.rule == "tolerance":
         lines.append(f"({PREDICTION_NOTE})")
         more = " (look at more frames)" if result.verdict == "uncertain" else ""
