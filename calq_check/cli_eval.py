@@ -102,3 +102,9 @@ def eval_cmd(
         metrics = evaluate_shards(shards, out, options, progress)
     for line in summary_lines(metrics, str(out)):
         click.echo(line)
+
+
+if __name__ == "__main__":  # ``python -m calq_check.cli_eval eval ...``, as ``calq-check eval``
+    from calq_check.cli import main
+
+    main()
