@@ -33,13 +33,12 @@ from calq_check.geometric import (
     RowData,
     RowField,
     RowRig,
-    drift_covariance,
-    drift_vector,
-    fit_rows,
+    as_drift,
+    fit_drift,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.crop import Crop
-from calq_datagen.geometry.disturbance import apply_disturbance
+from calq_datagen.geometry.disturbance import rotation_xyz
 from calq_datagen.geometry.harm import (
     DEFAULT_DISPARITIES_PX,
     RectifiedRig,
@@ -50,6 +49,13 @@ from calq_datagen.geometry.harm import (
 F64 = NDArray[np.float64]
 MIN_MATCHES = 40
 DRAWS = 200
+# The fit's covariance treats image cells as independent; the errors are correlated further
+# (frame-wide: interpolation phase, scene), so the 1-sigma it gives is too small. Measured on a
+# calibration set (the synthetic street of seed 1, 50 drifts within 1.5 d_thr, a reference of
+# 10 of its frames, 696x256): the median |error| / sigma over the five parameters, divided by
+# the normal's 0.6745; ``python -m bench.estimator --sigma-scale``. Applied to every sigma and
+# interval; checked on seed 0 (tests/check) and on the real KITTI frames (BENCHMARKS 7).
+SIGMA_SCALE = 1.2  # measured 1.184 (BENCHMARKS 7)
 VALID, UNCERTAIN, RECALIBRATE = "valid", "uncertain", "recalibrate"
 DEFAULT_TOLERANCES = {"misalignment_px": 1.0, "depth_error": 0.02}
 NEEDS_REFERENCE = "needs a reference (a static lens pattern reads like a yaw; record one)"
@@ -131,8 +137,16 @@ def _full_crop(rig: RowRig) -> Crop:
 def _drift_labels(
     d: F64, calib: StereoCalibration, rig: RowRig, disparities: tuple[float, ...]
 ) -> tuple[float, float]:
-    true = apply_disturbance(calib, d)
-    labels = harm_labels(RectifiedRig.of(rig.rect, true), _full_crop(rig), disparities)
+    """The harm labels of the stored rig drifted by ``d`` (true extrinsics ``dR R``, ``T + t``)."""
+    true = RectifiedRig(
+        R1=rig.rect.R1,
+        R2=rig.rect.R2,
+        P1=rig.rect.P1,
+        P2=rig.rect.P2,
+        R_true=rotation_xyz(float(d[3]), float(d[4]), float(d[5])) @ rig.R,
+        T_true=rig.T + np.asarray(d[:3], np.float64),
+    )
+    labels = harm_labels(true, _full_crop(rig), disparities)
     return labels.misalignment_px, labels.depth_error
 
 
@@ -236,13 +250,13 @@ def estimate(
     n = len(rows)
     if n < MIN_MATCHES:
         return _too_few(len(data), n, reference is not None)
-    fit = fit_rows(rows, rig, reference)
-    d = drift_vector(fit.coef, rig)
-    cov = drift_covariance(fit.coef, fit.cov, rig)
-    values = dict(zip(PARAMETERS, [d[3], d[4], d[5], d[1], d[2]], strict=True))
-    sig = dict(zip(PARAMETERS, np.sqrt(np.diag(cov)).tolist(), strict=True))
-    drift: dict[str, float | None] = {k: float(v) for k, v in values.items()}
-    sigma: dict[str, float | None] = {k: float(v) for k, v in sig.items()}
+    raw = fit_drift(rows, rig, reference)
+    fit = RobustFit(raw.coef, raw.cov * SIGMA_SCALE**2, raw.scale, raw.weights)
+    d = as_drift(fit.coef)
+    drift: dict[str, float | None] = dict(zip(PARAMETERS, fit.coef.tolist(), strict=True))
+    sigma: dict[str, float | None] = dict(
+        zip(PARAMETERS, np.sqrt(np.diag(fit.cov)).tolist(), strict=True)
+    )
     missing: dict[str, str] = {}
     labels: dict[str, Interval | None] = {}
     if reference is None:
@@ -251,7 +265,7 @@ def estimate(
         labels["misalignment_px"] = _field_misalignment(rows, rig, disparities)
         labels["depth_error"] = None
     else:
-        pairs = [_drift_labels(drift_vector(c, rig), calib, rig, disparities) for c in _draws(fit)]
+        pairs = [_drift_labels(as_drift(c), calib, rig, disparities) for c in _draws(fit)]
         mis, dep = _drift_labels(d, calib, rig, disparities)
         labels["misalignment_px"] = _interval(np.array([p[0] for p in pairs]), mis)
         labels["depth_error"] = _interval(np.array([p[1] for p in pairs]), dep)

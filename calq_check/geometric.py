@@ -301,19 +301,77 @@ class RowField:
 # -- the drift ----------------------------------------------------------------------------------
 
 
-def fit_rows(data: RowData, rig: RowRig, reference: RowField | None = None) -> RobustFit:
-    """The five parameters ``(alpha~, beta~, gamma~, tau~_y, tau~_z)`` of the row model, fitted
-    to the rows left after ``reference`` (if any). The reference's own uncertainty enters the
-    covariance: ``G cov_ref G^T`` with ``G = (A^T W A)^-1 A^T W F`` (``F`` its design at the
-    matches)."""
-    A = row_design(data, rig.baseline_m)
-    fit = huber_fit(A, data.minus(reference).r, clusters=data.cell)
+def _with_reference(fit: RobustFit, A: F64, data: RowData, reference: RowField | None) -> RobustFit:
+    """``fit`` (design ``A``) with the reference's own uncertainty added to its covariance:
+    ``G cov_ref G^T``, ``G = (A^T W A)^-1 A^T W F`` (``F`` the reference's design)."""
     if reference is None:
         return fit
     F = reference.design(data.u, data.v, data.delta)
     Aw = A * fit.weights[:, None]
     G = np.linalg.pinv(Aw.T @ A) @ (Aw.T @ F)
     return RobustFit(fit.coef, fit.cov + G @ reference.cov @ G.T, fit.scale, fit.weights)
+
+
+def fit_rows(data: RowData, rig: RowRig, reference: RowField | None = None) -> RobustFit:
+    """The five parameters ``(alpha~, beta~, gamma~, tau~_y, tau~_z)`` of the first-order row
+    model, fitted to the rows left after ``reference`` (if any)."""
+    A = row_design(data, rig.baseline_m)
+    fit = huber_fit(A, data.minus(reference).r, clusters=data.cell)
+    return _with_reference(fit, A, data, reference)
+
+
+def predicted_rows(data: RowData, rig: RowRig, p: F64) -> F64:
+    """(n,) the normalised row offsets ``(y_r - y_l) / f`` that the stored rig drifted by
+    ``p = (alpha, beta, gamma, t_y, t_z)`` (section 3, ``t_x = 0``) shows at the matches, exactly:
+    each match's inverse depth is the one that puts it at its measured ``x_r``, and the point is
+    carried through section 10's chain (``X = Z P1'^-1 h``, left, the true extrinsics, ``P2' R2``).
+    """
+    f = rig.f
+    x_r = data.u * f + rig.cx
+    y_l = data.v * f + rig.cy
+    x_l = x_r + data.delta * f
+    rect = rig.rect
+    R_true = rotation_xyz(float(p[0]), float(p[1]), float(p[2])) @ rig.R
+    T_true = rig.T + np.array([0.0, float(p[3]), float(p[4])])
+    A = rect.P2[:, :3] @ rect.R2 @ R_true @ rect.R1.T @ np.linalg.inv(rect.P1[:, :3])
+    b = rect.P2[:, :3] @ (rect.R2 @ T_true)
+    ah = np.column_stack([x_l, y_l, np.ones_like(x_l)]) @ A.T  # p = ah / w + b, w = 1 / Z
+    w = (x_r * ah[:, 2] - ah[:, 0]) / (b[0] - x_r * b[2])
+    y_r = (ah[:, 1] + w * b[1]) / (ah[:, 2] + w * b[2])
+    out: F64 = (y_r - y_l) / f
+    return out
+
+
+_STEPS = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])  # central-difference steps: rad, rad, rad, m, m
+
+
+def fit_drift(
+    data: RowData, rig: RowRig, reference: RowField | None = None, iterations: int = 4
+) -> RobustFit:
+    """The drift ``(alpha, beta, gamma, t_y, t_z)`` (section 3's convention, radians and metres)
+    of the rows left after ``reference``: the first-order fit (:func:`fit_rows`) converted by
+    :func:`drift_vector`, then Gauss-Newton steps on the exact model (:func:`predicted_rows`),
+    each a Huber fit of the linearised problem. The covariance is that of the last step (with
+    the reference's uncertainty). The exact steps remove the first order's couplings (1.5
+    ``d_thr`` of ``t_z`` read as about one ``d_thr`` of yaw)."""
+    y = data.minus(reference).r
+    p = drift_vector(fit_rows(data, rig).coef, rig)[[3, 4, 5, 1, 2]]
+    fit = None
+    for _ in range(iterations):
+        base = predicted_rows(data, rig, p)
+        J = np.column_stack(
+            [
+                (predicted_rows(data, rig, p + e) - predicted_rows(data, rig, p - e)) / (2 * h)
+                for e, h in zip(np.diag(_STEPS), _STEPS, strict=True)
+            ]
+        )
+        fit = huber_fit(J, y - base + J @ p, clusters=data.cell)
+        done = np.all(np.abs(fit.coef - p) < 1e-3 * _STEPS)
+        p = fit.coef
+        if done:
+            break
+    assert fit is not None
+    return _with_reference(fit, J, data, reference)
 
 
 def _euler_zyx(R: F64) -> F64:
@@ -335,20 +393,10 @@ def drift_vector(theta: F64, rig: RowRig) -> F64:
     return np.array([0.0, t_yz[0], t_yz[1], *angles])
 
 
-def drift_covariance(theta: F64, cov: F64, rig: RowRig) -> F64:
-    """(5, 5) covariance of ``(alpha, beta, gamma, t_y, t_z)`` by the Jacobian of
-    :func:`drift_vector` (central differences)."""
-    order = [3, 4, 5, 1, 2]
-    J = np.zeros((5, 5))
-    for i in range(5):
-        h = 1e-7 * max(1.0, abs(float(theta[i])))
-        e = np.zeros(5)
-        e[i] = h
-        J[:, i] = (drift_vector(theta + e, rig)[order] - drift_vector(theta - e, rig)[order]) / (
-            2 * h
-        )
-    out: F64 = J @ cov @ J.T
-    return out
+def as_drift(p: F64) -> F64:
+    """The drift ``d = (0, t_y, t_z, alpha, beta, gamma)`` of section 3 of :func:`fit_drift`'s
+    ``(alpha, beta, gamma, t_y, t_z)``."""
+    return np.array([0.0, p[3], p[4], p[0], p[1], p[2]], np.float64)
 
 
 def corrected_extrinsics(calib: StereoCalibration, d: F64) -> tuple[F64, F64]:

@@ -13,6 +13,9 @@ point and have a disparity ``x_l - x_r`` that is not negative.
   at the SIFT position (a SIFT keypoint is localised to about 0.1-0.3 px, too coarse for rows).
 
 Which is more accurate per millisecond is measured in BENCHMARKS (``python -m bench.estimator``).
+The LK window (11 px) was chosen on KITTI odometry sequence 1's undrifted frames against a
+reference of its frames 0-9 (yaw p90 0.033 deg at 11 px, 0.039 at 15, 0.050 at 21, 0.069 at 31);
+sequence 2 was not looked at for the choice.
 Pure computation on arrays; no file I/O.
 """
 
@@ -46,6 +49,8 @@ class MatchSettings:
         ratio: Lowe's ratio (sift).
         window_px: LK window side, pixels (odd).
         levels: LK pyramid levels above the full image.
+        quality: Shi-Tomasi quality level of a corner (lk), relative to the strongest.
+        min_distance_px: least distance between two corners (lk), pixels.
     """
 
     matcher: str = DEFAULT_MATCHER
@@ -53,8 +58,10 @@ class MatchSettings:
     max_features: int = 3000
     fb_px: float = 0.3
     ratio: float = 0.8
-    window_px: int = 21
+    window_px: int = 11
     levels: int = 4
+    quality: float = 0.005
+    min_distance_px: int = 5
 
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:
@@ -113,7 +120,11 @@ def _refined(gl: U8, gr: U8, left: F32, right: F32, s: MatchSettings) -> RowMatc
 
 def _corners(gray: U8, s: MatchSettings) -> F32:
     pts = cv2.goodFeaturesToTrack(
-        gray, maxCorners=s.max_features, qualityLevel=0.005, minDistance=5, blockSize=7
+        gray,
+        maxCorners=s.max_features,
+        qualityLevel=s.quality,
+        minDistance=s.min_distance_px,
+        blockSize=7,
     )
     if pts is None:
         return np.zeros((0, 2), np.float32)

@@ -11,7 +11,16 @@ import numpy as np
 import pytest
 
 from calq_check.estimate import MIN_MATCHES, RECALIBRATE, UNCERTAIN, VALID, estimate
-from calq_check.geometric import RowData, RowField, RowRig, drift_vector, fit_rows
+from calq_check.geometric import (
+    PARAMETERS,
+    RowData,
+    RowField,
+    RowRig,
+    as_drift,
+    drift_vector,
+    fit_drift,
+    fit_rows,
+)
 from calq_check.reference import RowReader, corrected_calibration
 from calq_common.images import write_image
 from calq_datagen.formats import write_json
@@ -34,29 +43,44 @@ def _project(rig: RectifiedRig, xy: np.ndarray, Z: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:]
 
 
-@pytest.mark.parametrize("dof", range(1, 6))
-def test_the_row_model_reads_each_drift_of_exact_projections(dof: int) -> None:
+def _exact_pairs(d: np.ndarray, seed: int) -> tuple:
     calib = default_calibration()
     rect = stereo_rectify(calib, 0.0)
     rig = RowRig.of(calib, rect)
-    rng = np.random.default_rng(dof)
-    d = np.zeros(6)
-    d[dof] = 1.5 * D_THR[dof]
+    rng = np.random.default_rng(seed)
     xy = np.column_stack([rng.uniform(0, 1392, 2000), rng.uniform(0, 512, 2000)])
     Z = rig.f * rig.baseline_m / rng.uniform(5, 100, 2000)
     right = _project(RectifiedRig.of(rect, apply_disturbance(calib, d)), xy, Z)
-    est = drift_vector(fit_rows(RowData.of(RowMatches(xy, right), rig), rig).coef, rig)
-    # first order: exact up to the squares of the drift ...
-    assert est[dof] == pytest.approx(d[dof], rel=0.02)
-    others = est[1:] / D_THR[1:]
-    others[dof - 1] = 0.0
-    if dof == 2:
-        # ... but for one coupling: 1.5 d_thr of t_z (4.5 cm) reads as about one d_thr of yaw
-        # (second order, t_z / B times the disparity term's u v part), a known limit of the
-        # first-order model measured here and noted in BENCHMARKS
-        assert abs(others[3]) < 1.2
-        others[3] = 0.0
-    assert np.all(np.abs(others) < 0.02)
+    return RowData.of(RowMatches(xy, right), rig), rig
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 4, 5, "all"])
+def test_the_exact_fit_reads_each_drift_of_exact_projections(dof) -> None:
+    d = np.zeros(6)
+    if dof == "all":
+        d[1:] = 1.5 * D_THR[1:] * np.array([1, -1, 1, -1, 1])
+    else:
+        d[dof] = 1.5 * D_THR[dof]
+    data, rig = _exact_pairs(d, seed=7)
+    est = as_drift(fit_drift(data, rig).coef)
+    assert np.all(np.abs(est[1:] - d[1:]) < 1e-4 * D_THR[1:])
+
+
+def test_the_first_order_model_has_the_conventions_of_section_3() -> None:
+    """Each single drift read by the linear model of method section 11 (the start of the exact
+    fit) to first order, with the signs of section 3; its one strong coupling is t_z into yaw."""
+    for dof in range(1, 6):
+        d = np.zeros(6)
+        d[dof] = 1.5 * D_THR[dof]
+        data, rig = _exact_pairs(d, seed=dof)
+        est = drift_vector(fit_rows(data, rig).coef, rig)
+        assert est[dof] == pytest.approx(d[dof], rel=0.02)
+        others = est[1:] / D_THR[1:]
+        others[dof - 1] = 0.0
+        if dof == 2:  # second order: t_z / B times the disparity term's u v part
+            assert 0.5 < abs(others[3]) < 1.2
+            others[3] = 0.0
+        assert np.all(np.abs(others) < 0.02)
 
 
 @pytest.fixture(scope="module")
@@ -230,3 +254,40 @@ def test_an_unreadable_image_or_reference_is_one_line_exit_2(tmp_path: Path, cap
     (tmp_path / "ref.json").write_text('{"kind": "something else"}')
     code, _, err = _run(capsys, *args, "--reference", str(tmp_path / "ref.json"))
     assert code == 2 and "ref.json" in err and len(err.strip().splitlines()) == 1
+
+
+# -- the reported sigmas, over many draws -------------------------------------------------------
+
+
+def _z_scores(street: tuple, drifts: list[np.ndarray], first_frame: int) -> np.ndarray:
+    """|estimate - truth| / sigma of (alpha, beta, gamma, t_y, t_z), one row per drift."""
+    calib, renderer, reader, field = street
+    z = []
+    for j, d in enumerate(drifts):
+        i = first_frame + 2 * j
+        rows = reader.rows(renderer.render(i), renderer.drifted(d).render(i, "right"))
+        e = estimate([rows], calib, reader.rig, reference=field)
+        truth = d[[3, 4, 5, 1, 2]]
+        z.append([abs(e.drift[k] - t) / e.sigma[k] for k, t in zip(PARAMETERS, truth, strict=True)])
+    return np.array(z)
+
+
+def test_the_sigmas_cover_the_error_of_rendered_drifts(street: tuple) -> None:
+    """50 drifts of all five parameters at once, uniform within 1.5 d_thr (seed 11; the sigma
+    scale was measured on the street of seed 1, this is seed 0), against the module's reference
+    of 3 frames: within 2 sigma 0.98 / 1.0 / 1.0 / 1.0 / 1.0 of the draws for alpha, beta,
+    gamma, t_y, t_z when written. Against a reference of 10 frames (a smaller reference
+    uncertainty) the same draws gave 0.88 / 0.96 / 0.94 / 0.94 / 0.90 (BENCHMARKS 7)."""
+    rng = np.random.default_rng(11)
+    drifts = []
+    for _ in range(50):
+        d = rng.uniform(-1.5, 1.5, 6) * D_THR
+        d[0] = 0.0
+        drifts.append(d)
+    z = _z_scores(street, drifts, first_frame=40)
+    assert np.all(np.mean(z <= 2.0, axis=0) >= 0.9)
+
+
+def test_zero_drift_is_within_two_sigma_of_zero(street: tuple) -> None:
+    z = _z_scores(street, [np.zeros(6)] * 10, first_frame=141)
+    assert np.mean(z <= 2.0) >= 0.9
