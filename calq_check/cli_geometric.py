@@ -120,6 +120,7 @@ def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, 
 @click.option("--max-misalignment-px", type=float, default=1.0, show_default=True)
 @click.option("--max-depth-error", type=float, default=0.02, show_default=True)
 @click.option("--out-calib", type=PATH, help="Write the corrected calibration (calq JSON).")
+@click.option("--plot", "plot_path", type=PATH, help="Write the matches and fields as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def estimate(
     calib,
@@ -134,6 +135,7 @@ def estimate(
     max_misalignment_px,
     max_depth_error,
     out_calib,
+    plot_path,
     as_json,
 ) -> None:
     """Estimate the drift from the rows of the pairs, and judge the rig."""
@@ -149,8 +151,16 @@ def estimate(
     est = run_estimate(rows, cal, reader.rig, field, tolerances)
     doc = {"calibration": cal.source, "method": f"geometric ({matcher})", **est.to_dict()}
     if out_calib is not None:
-        write_corrected(out_calib, corrected_calibration(cal, est))
-        doc["out_calib"] = str(out_calib)
+        from calq_datagen.formats import detect_format
+
+        fixed = corrected_calibration(cal, est)
+        written = write_corrected(out_calib, fixed, detect_format(calib) if fmt == "auto" else fmt)
+        doc["out_calib"] = [str(p) for p in written]
+    if plot_path is not None:
+        from calq_check.fieldplot import plot_rows
+        from calq_check.geometric import RowData
+
+        doc["plot"] = str(plot_rows(plot_path, RowData.concat(rows), reader.rig, est, field))
     if as_json:
         click.echo(json.dumps(doc))
         return
@@ -165,4 +175,4 @@ def estimate(
         click.echo(f"  {name}: {text}")
     click.echo(f"verdict: {est.verdict} ({'; '.join(est.reasons)})")
     if out_calib is not None:
-        click.echo(f"corrected calibration written to {out_calib}")
+        click.echo(f"corrected calibration written to {', '.join(doc['out_calib'])}")

@@ -113,8 +113,15 @@ def reference_document(
     }
 
 
+def _writing(path: Path, what: str) -> CalqError:
+    return CalqError(f"{path}: cannot write {what} (is the folder there and writable?)")
+
+
 def write_reference(path: Path, document: dict[str, Any]) -> Path:
-    return atomic_write_text(path, json.dumps(document, indent=1) + "\n")
+    try:
+        return atomic_write_text(path, json.dumps(document, indent=1) + "\n")
+    except OSError as exc:
+        raise _writing(path, "the reference") from exc
 
 
 def read_reference(path: Path, calib: StereoCalibration) -> RowField:
@@ -156,7 +163,17 @@ def corrected_calibration(calib: StereoCalibration, est: Estimate) -> StereoCali
     return dataclasses.replace(calib.with_extrinsics(R, T), source=note)
 
 
-def write_corrected(path: Path, calib: StereoCalibration) -> Path:
-    """calq JSON of the corrected calibration; the note is its ``source``."""
+def write_corrected(path: Path, calib: StereoCalibration, input_format: str) -> list[Path]:
+    """The corrected calibration in calq JSON at ``path`` (the note is its ``source``) and, for
+    an OpenCV FileStorage input, also beside it in that format (``<stem>.yml``, the note as
+    ``calq_note``); the other formats calq reads (KITTI, EuRoC, Kalibr) get the JSON only."""
+    from calq_datagen.formats.opencv import write_opencv
+
     text = json.dumps({**calib.to_dict(include_source=True)}, indent=2)
-    return atomic_write_text(path, text + "\n")
+    try:
+        written = [atomic_write_text(path, text + "\n")]
+        if input_format == "opencv":
+            written.append(write_opencv(Path(path).with_suffix(".yml"), calib, calib.source))
+    except OSError as exc:
+        raise _writing(path, "the corrected calibration") from exc
+    return written

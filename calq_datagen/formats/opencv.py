@@ -341,3 +341,34 @@ def _file_image_size(find: _Finder) -> tuple[Path, tuple[int, int], str] | None:
     if isinstance(value, _OpenCVMatrix):
         value = _matrix(value, p, key).reshape(-1).tolist()
     return p, image_size_from(value, p, key), key
+
+
+def write_opencv(path: str | Path, calib: StereoCalibration, note: str = "") -> Path:
+    """Write ``calib`` as an OpenCV FileStorage stereo file (``image_width``, ``image_height``,
+    ``M1 D1 M2 D2 R T``, the layout this module reads), with ``note`` as a ``calq_note`` key;
+    atomic (a temporary sibling, then a rename)."""
+    from calq_common.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fs = cv2.FileStorage(str(tmp) + ".yml", cv2.FILE_STORAGE_WRITE)
+        if not fs.isOpened():
+            raise CalibrationError("cannot write an OpenCV FileStorage file here", path)
+        try:
+            fs.write("image_width", int(calib.width))
+            fs.write("image_height", int(calib.height))
+            for key, value in (
+                ("M1", calib.K_left),
+                ("D1", np.asarray(calib.D_left).reshape(1, -1)),
+                ("M2", calib.K_right),
+                ("D2", np.asarray(calib.D_right).reshape(1, -1)),
+                ("R", calib.R_right_left),
+                ("T", np.asarray(calib.T_right_left).reshape(3, 1)),
+            ):
+                fs.write(key, np.asarray(value, np.float64))
+            if note:
+                fs.write("calq_note", note)
+        finally:
+            fs.release()
+        Path(str(tmp) + ".yml").replace(tmp)
+    return path

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 
 from calq_check.estimate import MIN_MATCHES, RECALIBRATE, UNCERTAIN, VALID, estimate
 from calq_check.geometric import (
@@ -291,3 +292,75 @@ def test_the_sigmas_cover_the_error_of_rendered_drifts(street: tuple) -> None:
 def test_zero_drift_is_within_two_sigma_of_zero(street: tuple) -> None:
     z = _z_scores(street, [np.zeros(6)] * 10, first_frame=141)
     assert np.mean(z <= 2.0) >= 0.9
+
+
+# -- a real rectified rig from an OpenCV FileStorage file ----------------------------------------
+
+KITTI_ODOMETRY_1 = SHARED_DATA / "kitti_odometry" / "KITTI_sequence_1"
+
+
+def _opencv_rig(path: Path) -> Path:
+    """An OpenCV FileStorage stereo file of KITTI odometry sequence 1's rectified rig."""
+    import cv2
+
+    P = np.loadtxt(KITTI_ODOMETRY_1 / "calib.txt").reshape(2, 3, 4)
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 1226)
+    fs.write("image_height", 370)
+    for key, value in (
+        ("M1", P[0][:, :3]),
+        ("D1", np.zeros((1, 5))),
+        ("M2", P[1][:, :3]),
+        ("D2", np.zeros((1, 5))),
+        ("R", np.eye(3)),
+        ("T", np.array([[P[1][0, 3] / P[0][0, 0]], [0.0], [0.0]])),
+    ):
+        fs.write(key, value)
+    fs.release()
+    return path
+
+
+@pytest.mark.usefixtures("shared_data")
+def test_an_opencv_rectified_rig_is_read_judged_corrected_and_plotted(tmp_path: Path, capsys):
+    calib = _opencv_rig(tmp_path / "stereo.yml")
+    pair = [
+        "--left",
+        str(KITTI_ODOMETRY_1 / "image_l/000020.png"),
+        "--right",
+        str(KITTI_ODOMETRY_1 / "image_r/000020.png"),
+    ]
+    code, out, err = _run(
+        capsys,
+        "estimate",
+        "--calib",
+        str(calib),
+        "--rectified",
+        *pair,
+        "--json",
+        "--out-calib",
+        str(tmp_path / "fixed.json"),
+        "--plot",
+        str(tmp_path / "rows.png"),
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    # KITTI's own rectification leaves about half a pixel of rows (method section 11)
+    assert 0.3 < doc["misalignment_px"]["value"] < 0.8
+    assert doc["drift"]["beta"] is None and "reference" in doc["drift"]["beta_reason"]
+    assert doc["verdict"] == VALID
+    assert [Path(p).name for p in doc["out_calib"]] == ["fixed.json", "fixed.yml"]
+    from calq_datagen.formats import load_calibration
+
+    fixed = load_calibration(tmp_path / "fixed.yml")
+    assert fixed.image_size == (1226, 370) and (tmp_path / "rows.png").stat().st_size > 10_000
+    code, _, err = _run(
+        capsys,
+        "estimate",
+        "--calib",
+        str(calib),
+        "--rectified",
+        *pair,
+        "--out-calib",
+        str(tmp_path / "no" / "such" / "fixed.json"),
+    )
+    assert code == 2 and "fixed.json: cannot write" in err and len(err.strip().splitlines()) == 1
