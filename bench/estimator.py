@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -78,78 +79,118 @@ def _drift(angles: np.ndarray, calib: StereoCalibration) -> np.ndarray:
 REFERENCES = {"first": list(range(10)), "spread": list(range(0, 50, 5))}
 
 
-def run_sequence(root: Path, matcher: str, reference: str, rng: np.random.Generator) -> dict:
-    names = sorted(p.name for p in (root / "image_l").glob("*.png"))
-    first = read_image(root / "image_l" / names[0])
-    calib = kitti_odometry_calibration(root, (first.shape[1], first.shape[0]))
-    reader = RowReader(calib, rectified=True, settings=MatchSettings(matcher=matcher))
-    pairs = [(read_image(root / "image_l" / n), read_image(root / "image_r" / n)) for n in names]
-    ref = REFERENCES[reference]
-    field = RowField.fit(RowData.concat([reader.rows(*pairs[i]) for i in ref]))
-    evaluated = [i for i in range(len(pairs)) if i not in ref]
-    K = calib.K_left
-    w = calib.width
-    tol = np.array([1.0 / K[0, 0], BETA_TOL, 2.0 / w])
-    rows_of: dict[tuple[int, int], RowData] = {}
-    drifts, seconds, matches = [], [], []
-    for j in range(3):
-        angles = rng.uniform(-1.5, 1.5, (len(pairs), 3)) * tol
-        drifts.append(angles)
-        for i in evaluated:
-            H = K @ rotation_xyz(*angles[i]) @ np.linalg.inv(K)
-            left, right = pairs[i]
-            warped = cv2.warpPerspective(right, H, (w, calib.height), flags=cv2.INTER_LINEAR)
-            t0 = time.perf_counter()
-            rows_of[(j, i)] = reader.rows(left, warped)
-            seconds.append(time.perf_counter() - t0)
-            matches.append(len(rows_of[(j, i)]))
-    out: dict = {
-        "frames": len(pairs),
-        "matches_median": float(np.median(matches)),
-        "ms_per_frame_matching": 1000 * float(np.median(seconds)),
+@dataclass
+class _Sequence:
+    """One excerpt read for the run: its rig, pairs, reference and evaluated frames."""
+
+    calib: StereoCalibration
+    reader: RowReader
+    pairs: list[tuple[np.ndarray, np.ndarray]]
+    field: RowField
+    evaluated: list[int]
+
+    @classmethod
+    def load(cls, root: Path, matcher: str, reference: str) -> _Sequence:
+        names = sorted(p.name for p in (root / "image_l").glob("*.png"))
+        pairs = [
+            (read_image(root / "image_l" / n), read_image(root / "image_r" / n)) for n in names
+        ]
+        calib = kitti_odometry_calibration(root, (pairs[0][0].shape[1], pairs[0][0].shape[0]))
+        reader = RowReader(calib, rectified=True, settings=MatchSettings(matcher=matcher))
+        ref = REFERENCES[reference]
+        field = RowField.fit(RowData.concat([reader.rows(*pairs[i]) for i in ref]))
+        evaluated = [i for i in range(len(pairs)) if i not in ref]
+        return cls(calib, reader, pairs, field, evaluated)
+
+    def drifted_rows(self, i: int, angles: np.ndarray) -> RowData:
+        """Frame ``i``'s rows with the right image rotated by ``angles`` (exact homography)."""
+        K = self.calib.K_left
+        H = K @ rotation_xyz(*angles) @ np.linalg.inv(K)
+        left, right = self.pairs[i]
+        size = (self.calib.width, self.calib.height)
+        return self.reader.rows(left, cv2.warpPerspective(right, H, size, flags=cv2.INTER_LINEAR))
+
+
+def _undrifted(seq: _Sequence) -> dict:
+    """The evaluated frames as they are: the rig's own misalignment without a reference, and
+    with it the share of frames whose every angle lies within 2 sigma of zero."""
+    own, within = [], []
+    for i in seq.evaluated:
+        rows = seq.reader.rows(*seq.pairs[i])
+        plain = estimate([rows], seq.calib, seq.reader.rig)
+        if plain.labels["misalignment_px"] is not None:
+            own.append(plain.labels["misalignment_px"].value)
+        e = estimate([rows], seq.calib, seq.reader.rig, reference=seq.field)
+        within.append([abs(e.drift[n] or 0.0) <= 2 * (e.sigma[n] or 0.0) for n in ANGLES])
+    w = np.array(within)
+    return {
+        "own_misalignment_px_median": float(np.median(own)),
+        "within_2_sigma_of_zero": dict(zip(ANGLES, w.mean(axis=0).tolist(), strict=True)),
+        "all_angles_within_2_sigma": float(np.mean(w.all(axis=1))),
     }
+
+
+def _window_stats(seq: _Sequence, drifts: list[np.ndarray], k: int) -> dict:
+    """Errors over windows of ``k`` evaluated frames, one drift each (its first frame's)."""
+    errs, mis_err, right, fit_ms, z = [], [], [], [], []
+    for angles_of in drifts:
+        for c in range(0, len(seq.evaluated) - k + 1, k):
+            window = seq.evaluated[c : c + k]
+            angles = angles_of[window[0]]
+            data = [seq.drifted_rows(i, angles) for i in window]
+            t0 = time.perf_counter()
+            est = estimate(data, seq.calib, seq.reader.rig, reference=seq.field)
+            fit_ms.append(1000 * (time.perf_counter() - t0))
+            got = np.array([np.nan if est.drift[n] is None else est.drift[n] for n in ANGLES])
+            errs.append(np.degrees(np.abs(got - angles)))
+            z.append(np.abs(got - angles) / np.array([est.sigma[n] or np.nan for n in ANGLES]))
+            true_mis = _true_misalignment(seq.calib, seq.reader, _drift(angles, seq.calib))
+            label = est.labels["misalignment_px"]
+            mis_err.append(abs(label.value - true_mis) if label else np.nan)
+            if abs(true_mis - 1.0) > 0.1:
+                right.append((label is not None and label.value > 1.0) == (true_mis > 1.0))
+    e = np.array(errs)
+    return {
+        "windows": len(e),
+        **{
+            f"{n}_deg_{q}": float(np.nanpercentile(e[:, c], p))
+            for c, n in enumerate(ANGLES)
+            for q, p in (("median", 50), ("p90", 90))
+        },
+        "misalignment_err_p90_px": float(np.nanpercentile(mis_err, 90)),
+        "misalignment_err_median_px": float(np.nanmedian(mis_err)),
+        "within_2_sigma": dict(
+            zip(ANGLES, np.mean(np.array(z) <= 2.0, axis=0).tolist(), strict=True)
+        ),
+        "verdict_accuracy": float(np.mean(right)),
+        "verdict_windows": len(right),
+        "ms_fit_and_labels": float(np.median(fit_ms)),
+    }
+
+
+def _timing(seq: _Sequence, frames: int = 20) -> dict:
+    """Median wall time of one whole estimate of one frame (matching, fit and labels) in this
+    process, with OpenCV on one thread."""
+    ms = []
+    for i in seq.evaluated[:frames]:
+        t0 = time.perf_counter()
+        estimate([seq.reader.rows(*seq.pairs[i])], seq.calib, seq.reader.rig, reference=seq.field)
+        ms.append(1000 * (time.perf_counter() - t0))
+    return {"ms_per_frame_total": float(np.median(ms))}
+
+
+def run_sequence(root: Path, matcher: str, reference: str, rng: np.random.Generator) -> dict:
+    seq = _Sequence.load(root, matcher, reference)
+    tol = np.array([1.0 / seq.calib.K_left[0, 0], BETA_TOL, 2.0 / seq.calib.width])
+    drifts = [rng.uniform(-1.5, 1.5, (len(seq.pairs), 3)) * tol for _ in range(3)]
+    out: dict = {"frames": len(seq.pairs), "reference_frames": REFERENCES[reference]}
+    out.update(_timing(seq))
+    out["matches_median"] = float(
+        np.median([len(seq.reader.rows(*seq.pairs[i])) for i in seq.evaluated])
+    )
+    out["undrifted"] = _undrifted(seq)
     for k in (1, WINDOW):
-        errs, mis_err, right_verdicts, fit_ms = [], [], [], []
-        for j in range(3):
-            for c in range(0, len(evaluated) - k + 1, k):
-                window = evaluated[c : c + k]
-                start = window[0]
-                # one drift per window: that of its first frame, re-applied to the others
-                angles = drifts[j][start]
-                if k > 1:
-                    H = K @ rotation_xyz(*angles) @ np.linalg.inv(K)
-                    data = []
-                    for i in window:
-                        left, right = pairs[i]
-                        warped = cv2.warpPerspective(right, H, (w, calib.height))
-                        data.append(reader.rows(left, warped))
-                else:
-                    data = [rows_of[(j, start)]]
-                t0 = time.perf_counter()
-                est = estimate(data, calib, reader.rig, reference=field)
-                fit_ms.append(1000 * (time.perf_counter() - t0))
-                got = np.array([np.nan if est.drift[n] is None else est.drift[n] for n in ANGLES])
-                errs.append(np.degrees(np.abs(got - angles)))
-                true_mis = _true_misalignment(calib, reader, _drift(angles, calib))
-                label = est.labels["misalignment_px"]
-                mis_err.append(abs(label.value - true_mis) if label else np.nan)
-                if abs(true_mis - 1.0) > 0.1:
-                    said = label is not None and label.value > 1.0
-                    right_verdicts.append(said == (true_mis > 1.0))
-        e = np.array(errs)
-        out[f"from_{k}"] = {
-            "windows": len(e),
-            **{
-                f"{n}_deg_{q}": float(np.nanpercentile(e[:, c], p))
-                for c, n in enumerate(("alpha", "beta", "gamma"))
-                for q, p in (("median", 50), ("p90", 90))
-            },
-            "misalignment_err_p90_px": float(np.nanpercentile(mis_err, 90)),
-            "misalignment_err_median_px": float(np.nanmedian(mis_err)),
-            "verdict_accuracy": float(np.mean(right_verdicts)),
-            "verdict_windows": len(right_verdicts),
-            "ms_fit_and_labels": float(np.median(fit_ms)),
-        }
+        out[f"from_{k}"] = _window_stats(seq, drifts, k)
     return out
 
 
@@ -183,11 +224,74 @@ def sigma_scale(seed: int = 1, draws: int = 50) -> dict:
     return {"median_abs_z": med.tolist(), "sigma_scale": float(np.median(med) / 0.6745)}
 
 
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_odometry"
+SEQUENCES = ("KITTI_sequence_1", "KITTI_sequence_2")
+# (matcher, reference, sequences) of the ``make bench`` section; --quick runs the first row on
+# sequence 1 only
+RUNS = (("lk", "first", SEQUENCES), ("lk", "spread", SEQUENCES), ("sift", "first", SEQUENCES[:1]))
+
+
+def bench_estimator(quick: bool, tmp: Path) -> dict:
+    """The ``make bench`` section: :data:`RUNS` on the shared excerpts (none when absent)."""
+    if not DATA.is_dir():
+        return {"skipped": f"no KITTI odometry excerpts at {DATA}"}
+    from bench.run import machine
+
+    cv2.setNumThreads(1)
+    runs = RUNS[:1] if quick else RUNS
+    out: dict = {"machine": machine(), "runs": []}
+    for matcher, reference, sequences in runs:
+        for name in sequences[:1] if quick else sequences:
+            res = run_sequence(DATA / name, matcher, reference, np.random.default_rng(0))
+            out["runs"].append(
+                {"matcher": matcher, "reference": reference, "sequence": name, **res}
+            )
+    return out
+
+
+def markdown(res: dict | None) -> list[str]:
+    """BENCHMARKS section 7 from :func:`bench_estimator`'s result."""
+    head = "## 7. The geometric estimator on real KITTI odometry frames (issue [2/7])"
+    if not res or "runs" not in res:
+        return [head, "", (res or {}).get("skipped", "not run"), ""]
+    m = res["machine"]
+    lines = [
+        head,
+        "",
+        (__doc__ or "").split("\n\n")[1].replace("\n", " "),
+        "",
+        f"Machine: {m['cpu']}, {m['cores']} cores. Angles in degrees (p90 of the absolute "
+        "error), `mis`: the misalignment label's error (p90, px), `2 sigma`: the share of "
+        "windows whose alpha / beta / gamma error lies within 2 sigma, `verdict`: right at "
+        "1 px (windows more than 0.1 px from it). `own`: the rig's own misalignment without "
+        "a reference (median over the undrifted frames, px); `zero`: undrifted frames with "
+        "all three angles within 2 sigma of zero.",
+        "",
+        "| matcher | reference | seq | frames | alpha | yaw | gamma | mis | 2 sigma | verdict "
+        "| own | zero | ms/frame |",
+        "|---|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in res["runs"]:
+        for k in (1, WINDOW):
+            w = r[f"from_{k}"]
+            cover = " / ".join(f"{w['within_2_sigma'][n]:.2f}" for n in ANGLES)
+            lines.append(
+                f"| {r['matcher']} | {r['reference']} | {r['sequence'][-1]} | {k} | "
+                f"{w['alpha_deg_p90']:.4f} | {w['beta_deg_p90']:.4f} | {w['gamma_deg_p90']:.4f} | "
+                f"{w['misalignment_err_p90_px']:.3f} | {cover} | "
+                f"{100 * w['verdict_accuracy']:.1f} % | "
+                f"{r['undrifted']['own_misalignment_px_median']:.3f} | "
+                f"{r['undrifted']['all_angles_within_2_sigma']:.2f} | "
+                f"{r['ms_per_frame_total']:.0f} |"
+            )
+    return [*lines, "", "Command: `make bench` (or `python -m bench.run --only estimator`).", ""]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--matcher", default="lk", choices=["lk", "sift"])
     ap.add_argument("--reference", default="first", choices=sorted(REFERENCES))
-    ap.add_argument("--data", type=Path, default=Path("../shared/data/kitti_odometry"))
+    ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--out", type=Path, default=Path("bench/estimator_results.json"))
     ap.add_argument("--sigma-scale", action="store_true", help="Measure SIGMA_SCALE and stop.")
     args = ap.parse_args()
@@ -196,7 +300,7 @@ def main() -> None:
         print(json.dumps(sigma_scale()))
         return
     results = {}
-    for seq in ("KITTI_sequence_1", "KITTI_sequence_2"):
+    for seq in SEQUENCES:
         results[seq] = run_sequence(
             args.data / seq, args.matcher, args.reference, np.random.default_rng(0)
         )

@@ -262,6 +262,12 @@ def _long_runs() -> list[str]:
     return ["## 6. Long documented runs (`python -m bench.long`)", "", *long.get("markdown", [])]
 
 
+def estimator_markdown(res: dict[str, Any] | None) -> list[str]:
+    from bench.estimator import markdown
+
+    return markdown(res)
+
+
 def render(results: dict[str, Any], command: str) -> str:
     """The whole report: the machine, sections 1 to 5 from ``results``, the long runs."""
     parts = [
@@ -273,5 +279,6 @@ def render(results: dict[str, Any], command: str) -> str:
         *_figures(results["misc"]),
         *_drift(results.get("drift")),
         *_long_runs(),
+        *estimator_markdown(results.get("estimator")),
     ]
     return "\n".join(parts) + "\n"

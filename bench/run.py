@@ -10,7 +10,8 @@ this machine's absolute speed drifts. Sections:
    arrays, per compression;
 3. memory: peak RSS per worker at 1x and 4x the number of samples;
 4. training step throughput on CPU (and CUDA when present);
-5. smaller figures the issues name: crop search, synthetic rendering, the 31-step sweep.
+5. smaller figures the issues name: crop search, synthetic rendering, the 31-step sweep;
+7. the geometric estimator on the real KITTI odometry excerpts (``bench/estimator.py``).
 
 Sections 1 and 3 are in ``bench/generation.py``, 2 in ``bench/reading.py``, 4 in
 ``bench/training.py``, 5 in ``bench/figures.py``; ``bench/report.py`` writes the report.
@@ -37,6 +38,7 @@ import numpy as np
 
 from bench.common import LAST_RESULTS, REPO, Section
 from bench.drift import bench_drift
+from bench.estimator import bench_estimator
 from bench.figures import bench_misc
 from bench.generation import bench_generation, bench_memory
 from bench.reading import bench_reading
@@ -50,6 +52,7 @@ SECTIONS: dict[str, Section] = {
     "training": bench_training,
     "misc": bench_misc,
     "drift": bench_drift,
+    "estimator": bench_estimator,
 }
 
 
@@ -106,8 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         results = json.loads(LAST_RESULTS.read_text()) if LAST_RESULTS.is_file() else {}
         command += " (sections " + ", ".join(args.only) + " rerun with --only)"
-    results["machine"] = machine()
-    results["date"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    if not args.only or "machine" not in results:  # a rerun section names its own machine
+        results["machine"] = machine()
+        results["date"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     with tempfile.TemporaryDirectory(prefix="calq-bench-") as tmpdir:
         tmp = Path(tmpdir)
         for name, bench in SECTIONS.items():
