@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from calq_check.estimate import estimate
-from calq_check.geometric import RowData, RowField
+from calq_check.geometric import PARAMETERS, RowData, RowField
 from calq_check.matching import MatchSettings
 from calq_check.reference import RowReader
 from calq_common.images import read_image
@@ -194,15 +194,13 @@ def run_sequence(root: Path, matcher: str, reference: str, rng: np.random.Genera
     return out
 
 
-def sigma_scale(seed: int = 1, draws: int = 50) -> dict:
-    """The median ``|error| / sigma`` over the five parameters on the synthetic street of
-    ``seed`` (drifts uniform within 1.5 tolerance-derived ``d_thr``, a reference of 10 frames,
-    696x256), divided by 0.6745 (a normal's median ``|z|``): the factor that makes the sigmas
-    honest on that calibration set. Run with ``SIGMA_SCALE = 1``."""
-    from calq_check import estimate as est_mod
+def synthetic_drifts(seed: int, draws: int = 50) -> dict:
+    """All five parameters drifted at once on the synthetic street of ``seed`` (uniform within
+    1.5 tolerance-derived ``d_thr``, a reference of 10 of its frames, 696x256, exact depth):
+    per parameter the error (median, p90; radians and metres), the share within 2 sigma and
+    the median ``|error| / sigma``; the misalignment label's error (p90, px)."""
     from calq_datagen.synthetic.render import StereoRenderer, default_calibration, scale_calibration
 
-    assert est_mod.SIGMA_SCALE == 1.0, "measure with SIGMA_SCALE = 1"
     calib = scale_calibration(default_calibration(), (696, 256))
     renderer = StereoRenderer(calib, seed=seed)
     reader = RowReader(calib)
@@ -211,17 +209,44 @@ def sigma_scale(seed: int = 1, draws: int = 50) -> dict:
     )
     thr = np.array([0.01045, 0.01444, 0.02975, 0.001001, 0.0003701, 0.002495])
     rng = np.random.default_rng(seed)
-    z = []
+    err, z, mis = [], [], []
+    w, h = calib.image_size
     for j in range(draws):
         d = rng.uniform(-1.5, 1.5, 6) * thr
         d[0] = 0.0
         i = 40 + 2 * j
         rows = reader.rows(renderer.render(i), renderer.drifted(d).render(i, "right"))
         e = estimate([rows], calib, reader.rig, reference=field)
-        truth = dict(zip(("alpha", "beta", "gamma", "t_y", "t_z"), d[[3, 4, 5, 1, 2]], strict=True))
-        z.append([abs((e.drift[k] or 0.0) - t) / (e.sigma[k] or 1.0) for k, t in truth.items()])
-    med = np.median(np.array(z), axis=0)
-    return {"median_abs_z": med.tolist(), "sigma_scale": float(np.median(med) / 0.6745)}
+        truth = d[[3, 4, 5, 1, 2]]
+        got = np.array([e.drift[k] or 0.0 for k in PARAMETERS])
+        err.append(np.abs(got - truth))
+        z.append(np.abs(got - truth) / np.array([e.sigma[k] or np.nan for k in PARAMETERS]))
+        true = RectifiedRig.of(reader.rig.rect, apply_disturbance(calib, d))
+        label = e.labels["misalignment_px"]
+        if label is not None:
+            mis.append(abs(label.value - harm_labels(true, Crop(0, 0, w, h)).misalignment_px))
+    e_, z_ = np.array(err), np.array(z)
+    return {
+        "seed": seed,
+        "draws": draws,
+        "error_median": dict(zip(PARAMETERS, np.median(e_, axis=0).tolist(), strict=True)),
+        "error_p90": dict(zip(PARAMETERS, np.percentile(e_, 90, axis=0).tolist(), strict=True)),
+        "within_2_sigma": dict(zip(PARAMETERS, np.mean(z_ <= 2, axis=0).tolist(), strict=True)),
+        "median_abs_z": dict(zip(PARAMETERS, np.median(z_, axis=0).tolist(), strict=True)),
+        "misalignment_err_p90_px": float(np.percentile(mis, 90)),
+    }
+
+
+def sigma_scale(seed: int = 1, draws: int = 50) -> dict:
+    """The median ``|error| / sigma`` over the five parameters on the synthetic street of
+    ``seed`` (:func:`synthetic_drifts`), divided by 0.6745 (a normal's median ``|z|``): the
+    factor that makes the sigmas honest on that calibration set. Run with ``SIGMA_SCALE = 1``."""
+    from calq_check import estimate as est_mod
+
+    assert est_mod.SIGMA_SCALE == 1.0, "measure with SIGMA_SCALE = 1"
+    res = synthetic_drifts(seed, draws)
+    med = np.median(list(res["median_abs_z"].values()))
+    return {"median_abs_z": res["median_abs_z"], "sigma_scale": float(med / 0.6745)}
 
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_odometry"
@@ -284,6 +309,22 @@ def markdown(res: dict | None) -> list[str]:
                 f"{r['undrifted']['all_angles_within_2_sigma']:.2f} | "
                 f"{r['ms_per_frame_total']:.0f} |"
             )
+    syn = res.get("synthetic")
+    if syn:
+        lines += [
+            "",
+            f"The synthetic street (seed {syn['seed']}, {syn['draws']} drifts of all five "
+            "parameters at once within 1.5 tolerance-derived d_thr, one frame each, 696x256, "
+            "reference of 10 frames; the sigma scale was measured on seed 1): error median / "
+            "p90 (mrad; mm for t_y, t_z), share within 2 sigma.",
+            "",
+            "| | alpha | beta | gamma | t_y | t_z |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        for key, scale in (("error_median", 1000), ("error_p90", 1000), ("within_2_sigma", 1)):
+            cells = " | ".join(f"{syn[key][n] * scale:.3g}" for n in PARAMETERS)
+            lines.append(f"| {key.replace('_', ' ')} | {cells} |")
+        lines += ["", f"Misalignment label error p90: {syn['misalignment_err_p90_px']:.3f} px."]
     return [*lines, "", "Command: `make bench` (or `python -m bench.run --only estimator`).", ""]
 
 
