@@ -41,9 +41,7 @@ from calq_datagen.geometry.crop import Crop
 from calq_datagen.geometry.disturbance import rotation_xyz
 from calq_datagen.geometry.harm import (
     DEFAULT_DISPARITIES_PX,
-    RectifiedRig,
     grid_pixels,
-    harm_labels,
 )
 
 F64 = NDArray[np.float64]
@@ -134,20 +132,30 @@ def _full_crop(rig: RowRig) -> Crop:
     return Crop(0, 0, int(w), int(h))
 
 
-def _drift_labels(
-    d: F64, calib: StereoCalibration, rig: RowRig, disparities: tuple[float, ...]
-) -> tuple[float, float]:
-    """The harm labels of the stored rig drifted by ``d`` (true extrinsics ``dR R``, ``T + t``)."""
-    true = RectifiedRig(
-        R1=rig.rect.R1,
-        R2=rig.rect.R2,
-        P1=rig.rect.P1,
-        P2=rig.rect.P2,
-        R_true=rotation_xyz(float(d[3]), float(d[4]), float(d[5])) @ rig.R,
-        T_true=rig.T + np.asarray(d[:3], np.float64),
-    )
-    labels = harm_labels(true, _full_crop(rig), disparities)
-    return labels.misalignment_px, labels.depth_error
+def _drift_labels(ds: F64, rig: RowRig, disparities: tuple[float, ...]) -> tuple[F64, F64]:
+    """``misalignment_px`` and ``depth_error`` (each (k,)) of the stored rig drifted by each of
+    ``ds`` (k, 6): section 10 over the full image's grid (:func:`harm.point_errors` for many
+    drifts at once: true extrinsics ``dR R``, ``T + t``)."""
+    rect = rig.rect
+    xy = grid_pixels(_full_crop(rig))
+    disp = np.asarray(disparities, np.float64)
+    x, y = np.repeat(xy[:, 0], len(disp)), np.repeat(xy[:, 1], len(disp))
+    fB = -float(rect.P2[0, 3])
+    Z = fB / np.tile(disp, len(xy))
+    h = np.column_stack([x, y, np.ones_like(x)])
+    left = rect.R1.T @ np.linalg.inv(rect.P1[:, :3])
+    right = rect.P2[:, :3] @ rect.R2
+    R_true = np.stack([rotation_xyz(float(d[3]), float(d[4]), float(d[5])) @ rig.R for d in ds])
+    A = right[None] @ R_true @ left[None]  # (k, 3, 3)
+    b = (right[None] @ (rig.T[None] + ds[:, :3])[..., None])[..., 0]  # (k, 3)
+    p = Z[None, None, :] * (A @ h.T) + b[:, :, None]  # (k, 3, n)
+    x_r, y_r = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    measured = x[None] - x_r
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.where(measured > 0, np.abs(fB / measured - Z[None]) / Z[None], np.inf)
+    mis: F64 = np.sqrt(np.mean((y_r - y[None]) ** 2, axis=1))
+    dep: F64 = np.median(e, axis=1)
+    return mis, dep
 
 
 def _interval(values: F64, value: float) -> Interval:
@@ -265,10 +273,10 @@ def estimate(
         labels["misalignment_px"] = _field_misalignment(rows, rig, disparities)
         labels["depth_error"] = None
     else:
-        pairs = [_drift_labels(as_drift(c), calib, rig, disparities) for c in _draws(fit)]
-        mis, dep = _drift_labels(d, calib, rig, disparities)
-        labels["misalignment_px"] = _interval(np.array([p[0] for p in pairs]), mis)
-        labels["depth_error"] = _interval(np.array([p[1] for p in pairs]), dep)
+        draws = np.stack([d, *(as_drift(c) for c in _draws(fit))])
+        mis, dep = _drift_labels(draws, rig, disparities)
+        labels["misalignment_px"] = _interval(mis[1:], float(mis[0]))
+        labels["depth_error"] = _interval(dep[1:], float(dep[0]))
     verdict, reasons = judge(labels, tol)
     return Estimate(
         frames=len(data),

@@ -219,7 +219,10 @@ def huber_fit(
         s = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-12)
         w = np.minimum(1.0, k * s / np.maximum(np.abs(res), 1e-300))
         Aw = A * w[:, None]
-        new = np.linalg.lstsq(Aw.T @ A, Aw.T @ y, rcond=None)[0]
+        try:
+            new = np.linalg.solve(Aw.T @ A, Aw.T @ y)
+        except np.linalg.LinAlgError:
+            new = np.linalg.lstsq(Aw.T @ A, Aw.T @ y, rcond=None)[0]
         done = np.allclose(new, coef, rtol=1e-10, atol=1e-14)
         coef = new
         if done:

@@ -364,3 +364,18 @@ def test_an_opencv_rectified_rig_is_read_judged_corrected_and_plotted(tmp_path: 
         str(tmp_path / "no" / "such" / "fixed.json"),
     )
     assert code == 2 and "fixed.json: cannot write" in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_labels_of_many_drifts_at_once_are_section_10s() -> None:
+    from calq_check.estimate import _drift_labels
+    from calq_datagen.geometry.crop import Crop
+    from calq_datagen.geometry.harm import DEFAULT_DISPARITIES_PX, harm_labels
+
+    calib = default_calibration()
+    rect = stereo_rectify(calib, 0.0)
+    ds = np.random.default_rng(0).uniform(-0.003, 0.003, (5, 6))
+    mis, dep = _drift_labels(ds, RowRig.of(calib, rect), DEFAULT_DISPARITIES_PX)
+    for k, d in enumerate(ds):
+        one = harm_labels(RectifiedRig.of(rect, apply_disturbance(calib, d)), Crop(0, 0, 1392, 512))
+        assert mis[k] == pytest.approx(one.misalignment_px, rel=1e-9)
+        assert dep[k] == pytest.approx(one.depth_error, rel=1e-9, abs=1e-15)
