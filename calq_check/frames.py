@@ -8,7 +8,9 @@ needs its kind
 :func:`calq_datagen.sources.open_source_to_read`, which reads a rendered synthetic sequence as
 it is). :func:`open_frames` lists the source (its errors are raised there) and yields each
 frame's images only when asked for: listing is cheap (file names; a ROS bag's listing reads
-each image message once for its stamp, decoding no image).
+each image message once for its stamp, decoding no image). :func:`open_frame_loaders` gives
+each frame as a :class:`FrameLoader` instead, whose :meth:`~FrameLoader.load` raises for that
+frame alone, so that a stream can skip a bad frame and go on.
 
 This module is where calq_check meets calq_datagen's frame sources and calibration formats
 (calq_train imports neither).
@@ -17,10 +19,11 @@ This module is where calq_check meets calq_datagen's frame sources and calibrati
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 
@@ -29,7 +32,6 @@ from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
 
 if TYPE_CHECKING:
-    from calq_check.result import FramePredictor
     from calq_datagen.sources import Frame
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -39,6 +41,14 @@ FOLDER_CALIBRATION = "calibration.json"  # a folder of pairs' own calibration (a
 _KITTI_DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 _KITTI_DRIVE = re.compile(r"^\d{4}_\d{2}_\d{2}_drive_\d{4}_(extract|sync)$")
 _KITTI_CALIB = "calib_cam_to_cam.txt"
+
+
+class CalibrationResolver(Protocol):
+    """What reading frames needs of a method: the calibration to rectify with (a
+    :class:`calq_check.result.FramePredictor` is one)."""
+
+    def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
+        """``calib`` checked, or the method's default when ``None``."""
 
 
 def _dirs(root: Path) -> list[Path]:
@@ -178,6 +188,15 @@ def folder_pairs(root: str | Path) -> list[tuple[str, Path, Path]]:
     return pairs
 
 
+class FrameLoader(NamedTuple):
+    """One frame of a source, not read yet: its name and ``load()``, which reads the images
+    (:class:`LiveFrame`); ImageError naming the file when one is unreadable or of another size
+    than its calibration."""
+
+    name: str
+    load: Callable[[], LiveFrame]
+
+
 class OpenedFrames(NamedTuple):
     """The lazy frames of a source, and where their calibration comes from (a key of
     :data:`calq_check.result.CALIBRATION_FROM`)."""
@@ -186,13 +205,30 @@ class OpenedFrames(NamedTuple):
     calibration_from: str
 
 
+class OpenedLoaders(NamedTuple):
+    """The frames of a source as :class:`FrameLoader` s, and where their calibration comes
+    from (as :class:`OpenedFrames`)."""
+
+    loaders: Iterator[FrameLoader]
+    calibration_from: str
+
+
 def open_frames(
-    p: FramePredictor, src: StreamSource, calib: StereoCalibration | None
+    p: CalibrationResolver, src: StreamSource, calib: StereoCalibration | None
 ) -> OpenedFrames:
     """The frames of ``src`` as a lazy iterator; the source is listed (and its errors
-    raised) here, each frame's images are read when it is asked for. ``calib``: the rig's
-    stored calibration (default: each frame's own; for a folder of pairs its
-    ``calibration.json``, else the trained rig's)."""
+    raised) here, each frame's images are read when it is asked for (the first bad frame
+    ends the iteration with its ImageError). ``calib``: the rig's stored calibration (default:
+    each frame's own; for a folder of pairs its ``calibration.json``, else the trained rig's)."""
+    loaders, origin = open_frame_loaders(p, src, calib)
+    return OpenedFrames((f.load() for f in loaders), origin)
+
+
+def open_frame_loaders(
+    p: CalibrationResolver, src: StreamSource, calib: StereoCalibration | None
+) -> OpenedLoaders:
+    """The frames of ``src`` as :class:`FrameLoader` s (as :func:`open_frames`, but a frame's
+    ImageError is raised by its own ``load()``, so the frames after it can still be read)."""
     root = Path(src.root)
     kind = src.kind
     if kind is None:
@@ -215,10 +251,12 @@ def open_frames(
         raise _kind_hint(root, kind, exc) from None
     if not frames:
         raise SourceError(f"{root}: source {kind!r} has no frames")
-    return OpenedFrames(_source_frames(p, frames, calib), "given" if calib else "source")
+    return OpenedLoaders(_source_frames(p, frames, calib), "given" if calib else "source")
 
 
-def _open_folder(p: FramePredictor, root: Path, calib: StereoCalibration | None) -> OpenedFrames:
+def _open_folder(
+    p: CalibrationResolver, root: Path, calib: StereoCalibration | None
+) -> OpenedLoaders:
     """A folder with ``left/`` and ``right/`` (:func:`folder_pairs`); without them, the kinds
     of source ``root`` looks like (:class:`KindNeededError`)."""
     try:
@@ -231,23 +269,33 @@ def _open_folder(p: FramePredictor, root: Path, calib: StereoCalibration | None)
     origin = "given" if calib is not None else "trained"
     if calib is None and (root / FOLDER_CALIBRATION).is_file():
         calib, origin = read_calibration(root / FOLDER_CALIBRATION), "folder"
-    return OpenedFrames(_folder_frames(pairs, p.resolve_calibration(calib)), origin)
+    return OpenedLoaders(_folder_frames(pairs, p.resolve_calibration(calib)), origin)
+
+
+def _folder_frame(name: str, fl: Path, fr: Path, cal: StereoCalibration) -> LiveFrame:
+    img_l, img_r = read_image(fl), read_image(fr)
+    check_pair_size(fl, fr, img_l, img_r, cal)
+    return LiveFrame(name, img_l, img_r, cal)
 
 
 def _folder_frames(
     pairs: list[tuple[str, Path, Path]], cal: StereoCalibration
-) -> Iterator[LiveFrame]:
+) -> Iterator[FrameLoader]:
     for name, fl, fr in pairs:
-        img_l, img_r = read_image(fl), read_image(fr)
-        check_pair_size(fl, fr, img_l, img_r, cal)
-        yield LiveFrame(name, img_l, img_r, cal)
+        yield FrameLoader(name, partial(_folder_frame, name, fl, fr, cal))
+
+
+def _source_frame(
+    p: CalibrationResolver, frame: Frame, calib: StereoCalibration | None
+) -> LiveFrame:
+    cal = p.resolve_calibration(calib if calib is not None else frame.calibration)
+    img_l, img_r = frame.load()
+    check_pair_size(frame.left_path, frame.right_path, img_l, img_r, cal)
+    return LiveFrame(frame.frame_id, img_l, img_r, cal)
 
 
 def _source_frames(
-    p: FramePredictor, frames: Sequence[Frame], calib: StereoCalibration | None
-) -> Iterator[LiveFrame]:
+    p: CalibrationResolver, frames: Sequence[Frame], calib: StereoCalibration | None
+) -> Iterator[FrameLoader]:
     for frame in frames:
-        cal = p.resolve_calibration(calib if calib is not None else frame.calibration)
-        img_l, img_r = frame.load()
-        check_pair_size(frame.left_path, frame.right_path, img_l, img_r, cal)
-        yield LiveFrame(frame.frame_id, img_l, img_r, cal)
+        yield FrameLoader(frame.frame_id, partial(_source_frame, p, frame, calib))
