@@ -27,8 +27,15 @@ import numpy as np
 import torch
 
 from calq_check.aggregate import DEFAULT_RULE, FrameSigmas, Rule, parse_sigma_frames, to_decide
-from calq_check.frames import check_pair_size
-from calq_check.result import CheckResult, FramePredictor, check_rule, ignored_tolerances, judge
+from calq_check.frames import LiveFrame, check_pair_size
+from calq_check.result import (
+    CheckResult,
+    Companion,
+    FramePredictor,
+    check_rule,
+    ignored_tolerances,
+    judge,
+)
 from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -277,15 +284,20 @@ def check_pair(
     calib: StereoCalibration | None = None,
     device: str = "cpu",
     rule: Rule = DEFAULT_RULE,
+    companion: Companion | None = None,
 ) -> CheckResult:
     """Verdict on one raw pair (files) rectified with ``calib`` (default: the trained rig's).
-    ``checkpoint``: a CalQNet checkpoint, or any :class:`~calq_check.result.FramePredictor`."""
+    ``checkpoint``: a CalQNet checkpoint, or any :class:`~calq_check.result.FramePredictor`;
+    ``companion``: given the pair too."""
     p = loaded(checkpoint, device)
     check_rule(p, rule)
     cal = p.resolve_calibration(calib)
     img_l, img_r = read_image(left), read_image(right)
     check_pair_size(Path(left), Path(right), img_l, img_r, cal)
     values, _ = p.predict_frame(img_l, img_r, cal)
+    if companion is not None:
+        companion.observe(LiveFrame(Path(left).name, img_l, img_r, cal), True)
+    also = companion.labels if companion is not None else ()
     judgements, overall = judge(p, values[None, :], rule)
     return CheckResult(
         frames=((Path(left).name, tuple(float(x) for x in values)),),
@@ -294,7 +306,7 @@ def check_pair(
         verdict=overall,
         rule=rule.name,
         calibration=cal.source,
-        warnings=p.warnings([cal]) + ignored_tolerances(p.labels, rule),
+        warnings=p.warnings([cal]) + ignored_tolerances(p.labels, rule, also),
         method=p.description,
         calibration_from="given" if calib is not None else "trained",
         to_decide=to_decide(judgements, p.frame_sigmas),

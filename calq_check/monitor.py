@@ -7,8 +7,9 @@ predicted, and added to the running median (:class:`calq_check.aggregate.Running
 as a repeat of the view before it when its rectified left image is nearly the same
 (:class:`calq_check.still.StillScene`: a still scene's frames count as one independent frame
 for the sigma); the stream stops at the first decision, or as
-:class:`calq_check.aggregate.StreamOptions` says, and no frame after it is read. Its text is
-:mod:`calq_check.text`'s.
+:class:`calq_check.aggregate.StreamOptions` says, and no frame after it is read. A
+:class:`~calq_check.result.Companion` (the geometric estimator, ``check --checkpoint``) is
+given every frame judged, with its new-view flag. Its text is :mod:`calq_check.text`'s.
 """
 
 from __future__ import annotations
@@ -32,7 +33,13 @@ from calq_check.aggregate import (
 )
 from calq_check.check import loaded
 from calq_check.frames import LiveFrame, StreamSource, open_frames
-from calq_check.result import CheckResult, FramePredictor, check_rule, ignored_tolerances
+from calq_check.result import (
+    CheckResult,
+    Companion,
+    FramePredictor,
+    check_rule,
+    ignored_tolerances,
+)
 from calq_check.still import StillScene
 from calq_datagen.geometry.calibration import StereoCalibration
 
@@ -44,7 +51,8 @@ PAPER_BASIS = "the paper's rule: the median against 2 sigma of one frame, over e
 class Stream:
     """The running aggregation of ``p``'s predictions over the live frames of ``src``; iterate
     it for its :class:`~calq_check.aggregate.Step` s. Opening lists the source (its errors are
-    raised here); ``used`` holds the calibrations the frames read so far were rectified with."""
+    raised here); ``used`` holds the calibrations the frames read so far were rectified with;
+    ``companion`` (if any) is given each frame judged."""
 
     def __init__(
         self,
@@ -53,9 +61,11 @@ class Stream:
         calib: StereoCalibration | None = None,
         rule: Rule = DEFAULT_RULE,
         options: StreamOptions = UNTIL_DECIDED,
+        companion: Companion | None = None,
     ) -> None:
         check_rule(p, rule)
         self.predictor = p
+        self.companion = companion
         self.rule = rule
         self.options = options
         self.running = RunningVerdict(p.labels, p.frame_sigmas, rule.resolve(p.tolerances), rule)
@@ -71,7 +81,8 @@ class Stream:
     def warnings(self) -> tuple[str, ...]:
         """The predictor's warnings for the calibrations used so far, and the tolerances given
         that the rule does not use."""
-        ignored = ignored_tolerances(self.predictor.labels, self.rule)
+        also = self.companion.labels if self.companion is not None else ()
+        ignored = ignored_tolerances(self.predictor.labels, self.rule, also)
         return self.predictor.warnings(self.used) + ignored
 
     def _predicted(self, frames: Iterable[LiveFrame]) -> Iterator[tuple[str, np.ndarray, bool]]:
@@ -79,7 +90,10 @@ class Stream:
             if not any(c is f.calibration for c in self.used):
                 self.used.append(f.calibration)
             values, seen = self.predictor.predict_frame(f.left, f.right, f.calibration)
-            yield f.name, values, self.still.is_new_view(seen)
+            new_view = self.still.is_new_view(seen)
+            if self.companion is not None:
+                self.companion.observe(f, new_view)
+            yield f.name, values, new_view
 
     def __iter__(self) -> Iterator[Step]:
         return run_stream(self._predicted(self._frames), self.running, self.options)
@@ -101,13 +115,15 @@ def check_pairs(
     device: str = "cpu",
     rule: Rule = DEFAULT_RULE,
     options: StreamOptions = UNTIL_DECIDED,
+    companion: Companion | None = None,
 ) -> CheckResult:
     """The verdict on the running median over the pairs of ``src``, in frame order, stopping
     at the first decision (valid or recalibrate) unless ``options`` says otherwise
     (``max_frames``: the first frames only); the result holds every step and the frames used.
-    ``checkpoint``: a CalQNet checkpoint, or any :class:`~calq_check.result.FramePredictor`."""
+    ``checkpoint``: a CalQNet checkpoint, or any :class:`~calq_check.result.FramePredictor`;
+    ``companion``: given each frame used."""
     p = loaded(checkpoint, device)
-    stream = Stream(p, src, calib, rule, options)
+    stream = Stream(p, src, calib, rule, options, companion)
     steps = tuple(stream)
     last = steps[-1].estimate
     return CheckResult(

@@ -5,19 +5,24 @@ other method) turns one raw pair and its stored calibration into a prediction pe
 knows the sigma of a median of n of its predictions; :mod:`calq_check.aggregate` judges the
 running median with it. :class:`CheckResult` is the outcome of a check: the frames, the
 judgement per label, the overall verdict, and what it rests on (method, calibration, sigma).
+A :class:`Companion` (the geometric estimator beside a network) sees the same frames; the
+tolerances of the labels it judges are not ignored.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from calq_check.aggregate import FrameSigmas, Judgement, Rule, Step, ToDecide, judge_medians
 from calq_common.errors import CheckpointError
 from calq_datagen.geometry.calibration import StereoCalibration
+
+if TYPE_CHECKING:
+    from calq_check.frames import LiveFrame
 
 # Where the calibration a result was rectified with came from (CheckResult.calibration_from).
 CALIBRATION_FROM = {
@@ -61,21 +66,40 @@ class FramePredictor(Protocol):
         """One line each about what the sigma does not cover for the calibrations ``used``."""
 
 
+class Companion(Protocol):
+    """A second method that sees every frame a predictor judges (the geometric estimator beside
+    a network: :class:`calq_check.rowstream.RowWindow`)."""
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The labels it judges (their tolerances are used, not ignored)."""
+
+    def observe(self, frame: LiveFrame, new_view: bool) -> None:
+        """Take a frame the predictor judged; ``new_view`` False: it repeated the view."""
+
+
 def flag_of(label: str) -> str:
     """The tolerance option of a label: ``depth_error`` -> ``--max-depth-error``."""
     return "--max-" + label.replace("_", "-")
 
 
-def ignored_tolerances(labels: Sequence[str], rule: Rule) -> tuple[str, ...]:
+def ignored_tolerances(
+    labels: Sequence[str], rule: Rule, also: Sequence[str] = ()
+) -> tuple[str, ...]:
     """One line when tolerances were given that ``rule`` does not use: for labels not in
-    ``labels``, or any under the paper's rule (it judges WODE against 2 sigma of 0)."""
-    given = [k for k, t in rule.tolerances.items() if t is not None]
+    ``labels``, or any under the paper's rule (it judges WODE against 2 sigma of 0); ``also``:
+    the labels the geometric estimator judges beside the model (never ignored)."""
+    given = [k for k, t in rule.tolerances.items() if t is not None and k not in also]
     if rule.name == "paper":
         unused = given
         why = "the paper's rule judges wode against 2 sigma of 0"
     else:
         unused = [k for k in given if k not in labels]
         why = f"this model predicts {', '.join(labels)} only"
+        if also:
+            why += f", the geometric estimator judges {' and '.join(also)} only"
+            if "depth_error" in unused:
+                why += " (depth_error with --reference)"
     if not unused:
         return ()
     return (f"{', '.join(sorted(flag_of(k) for k in unused))} ignored: {why}",)
@@ -104,7 +128,9 @@ class CheckResult:
     aggregation's ``steps`` (one per frame used, :class:`calq_check.aggregate.Step`) and where
     the sigma of the median came from (``sigma_basis``). ``method``: the predictor's
     description; ``calibration``: the source of the calibration used, ``calibration_from`` a
-    key of :data:`CALIBRATION_FROM`; ``to_decide``: what would decide each uncertain label."""
+    key of :data:`CALIBRATION_FROM`; ``to_decide``: what would decide each uncertain label;
+    ``notes``: lines printed before the overall verdict (the geometric estimator's judgement of
+    the same frames, :func:`calq_check.rowstream.with_estimator`)."""
 
     frames: tuple[tuple[str, tuple[float, ...]], ...]
     labels: tuple[str, ...]
@@ -119,6 +145,7 @@ class CheckResult:
     method: str = ""
     calibration_from: str = ""
     to_decide: tuple[ToDecide, ...] = ()
+    notes: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         running = {}
@@ -160,6 +187,7 @@ class CheckResult:
                 for d in self.to_decide
             },
             "warnings": list(self.warnings),
+            **({"notes": list(self.notes)} if self.notes else {}),
             **running,
             **self.extra,
         }

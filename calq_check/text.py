@@ -1,8 +1,9 @@
 """The text of ``calq-check``: a verdict, a stream frame by frame, and its summary.
 
 :func:`format_check` prints a :class:`~calq_check.check.CheckResult` (one pair, or the running
-median over many); :func:`step_line`, :class:`StreamLog`, :func:`decision_line` and
-:func:`summary_lines` are the lines of ``monitor``.
+median over many; its notes, the geometric estimator's lines, before the overall verdict);
+:func:`step_line`, :class:`StreamLog`, :func:`decision_line` and :func:`summary_lines` are the
+lines of ``monitor --method network`` (the estimator's are :mod:`calq_check.rowtext`'s).
 """
 
 from __future__ import annotations
@@ -200,6 +201,8 @@ def format_check(result: CheckResult, as_json: bool = False) -> str:
     lines += [decide_line(d, still) for d in result.to_decide]
     if result.rule == "tolerance":
         lines.append(f"({PREDICTION_NOTE})")
+    lines += list(result.notes)
+    if result.rule == "tolerance" or result.notes:
         more = " (look at more frames)" if result.verdict == "uncertain" else ""
         lines.append(f"overall: {result.verdict}{more}")
     return "\n".join(lines)
