@@ -1,13 +1,18 @@
 """``calq-check``: is this rig's stored calibration still good enough?
 
-The verbs ``check`` (one raw pair, or the running median over many) and ``monitor`` (a stream,
-frame by frame) load, call one library function and print; user errors are one line on
-stderr and exit code 2 (:func:`calq_common.cli.run_cli`).
+The verbs ``check`` (one raw pair, or many up to a decision) and ``monitor`` (a stream, frame
+by frame) load, call one library function and print; user errors are one line on stderr and
+exit code 2 (:func:`calq_common.cli.run_cli`). Both judge with the geometric estimator
+(:mod:`calq_check.rowstream`) when no checkpoint is given; with one, ``monitor --method
+network`` judges by the network's running median (:mod:`calq_check.monitor`) and ``check`` by
+the network with the estimator beside it on the same frames
+(:func:`calq_check.rowstream.with_estimator`).
 
 More verbs register on the same group from their own modules: such a module imports
 :data:`cli` and decorates its commands with ``@cli.command()``, using the shared options below
 (:func:`tolerance_options`, :func:`rule_of`, :func:`read_calib`, :func:`kind_option`,
-:func:`echo_warnings`, :data:`PATH`, :data:`DEVICE`, :data:`KINDS`, :data:`RULE`), and is
+:func:`echo_warnings`, :func:`estimator_options`, :data:`PATH`, :data:`DEVICE`, :data:`KINDS`,
+:data:`RULE`), and is
 named in :data:`VERB_MODULES`, which :func:`main` imports before it runs the group.
 """
 
@@ -26,13 +31,15 @@ from calq_common.errors import ConfigError, SourceError
 
 if TYPE_CHECKING:
     from calq_check.aggregate import Rule
+    from calq_check.rowstream import RowMethod
     from calq_datagen.geometry.calibration import StereoCalibration
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 GROUP_HELP = (
-    "Is this rig's stored calibration still good enough? check: one raw pair, or the running "
-    "median over many; monitor: a stream, frame by frame."
+    "Is this rig's stored calibration still good enough? check: one raw pair, or many; "
+    "monitor: a stream, frame by frame; judged by the geometric estimator (the rows of the "
+    "pairs), or by a network's checkpoint."
 )
 
 # Modules whose import adds verbs to ``cli`` (each does ``@cli.command()``); main imports them.
@@ -42,6 +49,8 @@ PATH = click.Path(path_type=Path)
 DEVICE = click.Choice(["auto", "cpu", "cuda"])
 KINDS = click.Choice(["kitti", "euroc", "folder", "synthetic", "rosbag"])
 RULE = click.Choice(["tolerance", "paper"])
+METHODS = click.Choice(["network", "geometric"])
+MATCHERS = click.Choice(["lk", "sift"])
 RULE_HELP = "tolerance: each label against your tolerance; paper: WODE within 2 sigma of 0."
 
 # option name -> (label, what it tolerates): ``--max-misalignment-px`` and so on.
@@ -107,8 +116,56 @@ def cli() -> None:
     pass
 
 
+def estimator_options(f: F) -> F:
+    """``--reference``, ``--rectified``, ``--matcher``: how the geometric estimator reads the
+    pairs (they reach the command as ``reference``, ``rectified``, ``matcher``)."""
+    options = [
+        click.option(
+            "--reference",
+            type=PATH,
+            help="A reference of `calq-check reference` (the rig's static row field): the "
+            "estimator then reads the yaw and judges the depth error too.",
+        ),
+        click.option(
+            "--rectified",
+            is_flag=True,
+            help="The images are already rectified with the stored calibration (estimator only).",
+        ),
+        click.option("--matcher", type=MATCHERS, default="lk", show_default=True),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def row_method(
+    reference: Path | None, rectified: bool, matcher: str, values: Mapping[str, float | None]
+) -> RowMethod:
+    """The geometric estimator of the options of :func:`estimator_options` and
+    :func:`tolerance_options`."""
+    from calq_check.rowstream import RowMethod, RowSettings
+
+    return RowMethod(RowSettings(reference, rectified, matcher, tolerances_of(values)))
+
+
+def _check_options(single: bool, pairs: Path | None, source, limit, all_pairs) -> None:
+    if single == (pairs is not None):
+        raise ConfigError("check: give either --left and --right, or --pairs")
+    if source is not None and pairs is None:
+        raise ConfigError("check: --source needs --pairs")
+    if limit is not None and limit < 1:
+        raise ConfigError(f"--limit: expected a positive integer, got {limit}")
+    if all_pairs and pairs is None:
+        raise ConfigError("check: --all needs --pairs")
+
+
 @cli.command()
-@click.option("--checkpoint", required=True, type=PATH, help="A checkpoint with sigma.")
+@click.option(
+    "--checkpoint",
+    type=PATH,
+    help="A CalQNet checkpoint with sigma (without one the geometric estimator judges alone; "
+    "with one it also runs on the same frames).",
+)
 @click.option(
     "--calib",
     type=PATH,
@@ -126,6 +183,7 @@ def cli() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @click.option("--device", type=DEVICE, default="cpu", show_default=True)
 @click.option("--rule", type=RULE, default="tolerance", show_default=True, help=RULE_HELP)
+@estimator_options
 @tolerance_options
 def check(
     checkpoint,
@@ -139,40 +197,78 @@ def check(
     as_json,
     device,
     rule,
+    reference,
+    rectified,
+    matcher,
     **tolerances,
 ) -> None:
-    """Verdict (valid / recalibrate / uncertain) on a raw pair, or on the running median over
-    many pairs, stopping at the first decision (unless --all): recalibrate when prediction -
-    2 sigma exceeds the tolerance, valid when prediction + 2 sigma is below it."""
+    """Verdict (valid / recalibrate / uncertain) on a raw pair, or over many pairs, stopping
+    at the first decision (unless --all). Without --checkpoint the geometric estimator judges:
+    the 95 % interval of the measured row misalignment against the tolerance. With one the
+    network judges its running median (recalibrate when prediction - 2 sigma exceeds the
+    tolerance, valid when prediction + 2 sigma is below it) and the estimator runs on the same
+    frames: the network's valid becomes uncertain when the estimator measures more than the
+    tolerance."""
     from calq_check.aggregate import StreamOptions
-    from calq_check.check import check_pair
-    from calq_check.monitor import StreamSource, check_pairs
-    from calq_check.text import format_check
+    from calq_check.monitor import StreamSource
 
     single = left is not None or right is not None
-    if single == (pairs is not None) or (single and (left is None or right is None)):
+    if single and (left is None or right is None):
         raise ConfigError("check: give either --left and --right, or --pairs")
-    if source is not None and pairs is None:
-        raise ConfigError("check: --source needs --pairs")
-    if limit is not None and limit < 1:
-        raise ConfigError(f"--limit: expected a positive integer, got {limit}")
-    if all_pairs and pairs is None:
-        raise ConfigError("check: --all needs --pairs")
+    _check_options(single, pairs, source, limit, all_pairs)
     cal = read_calib(calib)
-    how = rule_of(rule, tolerances)
-    if single:
-        result = check_pair(checkpoint, left, right, cal, device, how)
+    method = row_method(reference, rectified, matcher, tolerances)
+    options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
+    src = None if single else StreamSource(pairs, source)
+    if checkpoint is None:
+        _check_rows(method, src, (left, right), cal, options, rule, as_json)
+        return
+    if rectified:
+        raise ConfigError(
+            "--rectified is the estimator's alone: a checkpoint's network takes raw pairs "
+            "(leave --checkpoint out to judge rectified pairs with the estimator)"
+        )
+    from calq_check.check import check_pair
+    from calq_check.monitor import check_pairs
+    from calq_check.rowstream import RowWindow, with_estimator
+    from calq_check.text import format_check
+
+    window, how = RowWindow(method), rule_of(rule, tolerances)
+    if src is None:
+        result = check_pair(checkpoint, left, right, cal, device, how, window)
     else:
-        options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
         with kind_option("--source"):
-            result = check_pairs(checkpoint, StreamSource(pairs, source), cal, device, how, options)
+            result = check_pairs(checkpoint, src, cal, device, how, options, window)
+    result = with_estimator(result, window)
     echo_warnings(result.warnings)
     click.echo(format_check(result, as_json))
 
 
+def _check_rows(method: RowMethod, src, pair, cal, options, rule: str, as_json: bool) -> None:
+    """``check`` without a checkpoint: the geometric estimator on one pair or on ``src``."""
+    from calq_check.rowstream import check_row_pair, check_rows
+    from calq_check.rowtext import format_rows
+
+    if rule == "paper":
+        raise ConfigError("--rule paper judges WODE, a network's label: give --checkpoint")
+    if src is None:
+        result = check_row_pair(method, pair[0], pair[1], cal)
+    else:
+        with kind_option("--source"):
+            result = check_rows(method, src, cal, options)
+    echo_warnings(result.warnings)
+    click.echo(format_rows(result, as_json))
+
+
 @cli.command()
 @click.argument("source", type=PATH)
-@click.option("--checkpoint", required=True, type=PATH, help="A checkpoint with sigma.")
+@click.option(
+    "--method",
+    type=METHODS,
+    help="network: a checkpoint's CalQNet (the default with --checkpoint); geometric: the "
+    "row estimator (the default without).",
+)
+@click.option("--checkpoint", type=PATH, help="A checkpoint with sigma (--method network).")
 @click.option(
     "--kind",
     type=KINDS,
@@ -193,26 +289,67 @@ def check(
 )
 @click.option("--device", type=DEVICE, default="cpu", show_default=True)
 @click.option("--rule", type=RULE, default="tolerance", show_default=True, help=RULE_HELP)
+@click.option(
+    "--plot",
+    type=PATH,
+    help="Write the running estimate per frame, its interval and the tolerance (PNG).",
+)
+@estimator_options
 @tolerance_options
 def monitor(
-    source, checkpoint, kind, calib, max_frames, continuous, device, rule, **tolerances
+    source,
+    method,
+    checkpoint,
+    kind,
+    calib,
+    max_frames,
+    continuous,
+    device,
+    rule,
+    plot,
+    reference,
+    rectified,
+    matcher,
+    **tolerances,
 ) -> None:
-    """Judge a stream of raw pairs frame by frame: one line per frame (its prediction, the
-    running median +- 1 sigma, the verdict so far), stopping at the first decision unless
-    --continuous, then a summary."""
+    """Judge a stream of raw pairs frame by frame, stopping at the first decision unless
+    --continuous, then a summary. --method geometric: one line per frame with its matches,
+    the running misalignment (95 % interval) against the tolerance and the verdict so far;
+    --method network: its prediction, the running median +- 1 sigma and the verdict so far."""
     from calq_check.aggregate import StreamOptions
-    from calq_check.check import Predictor
-    from calq_check.monitor import Stream, StreamSource
-    from calq_check.text import StreamLog, decision_line, header_lines, step_line, summary_lines
+    from calq_check.monitor import StreamSource
 
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
-    cal = read_calib(calib)
-    p = Predictor.load(checkpoint, device)
+    method = method or ("network" if checkpoint is not None else "geometric")
     options = StreamOptions(continuous=continuous, max_frames=max_frames)
+    cal, src = read_calib(calib), StreamSource(source, kind)
+    if method == "geometric":
+        if checkpoint is not None:
+            raise ConfigError("--checkpoint is a network's: give --method network, or leave it out")
+        if rule == "paper":
+            raise ConfigError("--rule paper judges WODE, a network's label: use --method network")
+        _monitor_rows(
+            row_method(reference, rectified, matcher, tolerances), src, cal, options, plot
+        )
+        return
+    if checkpoint is None:
+        raise ConfigError("--method network needs --checkpoint")
+    if reference is not None or rectified:
+        raise ConfigError("--reference and --rectified are the estimator's: --method geometric")
+    _monitor_network(checkpoint, src, cal, device, rule_of(rule, tolerances), options, plot)
+
+
+def _monitor_network(checkpoint, src, cal, device: str, how: Rule, options, plot) -> None:
+    """``monitor --method network``: a checkpoint's running median, frame by frame."""
+    from calq_check.check import Predictor
+    from calq_check.monitor import Stream
+    from calq_check.text import StreamLog, decision_line, header_lines, step_line, summary_lines
+
+    p = Predictor.load(checkpoint, device)
     with kind_option("--kind"):
-        stream = Stream(p, StreamSource(source, kind), cal, rule_of(rule, tolerances), options)
-    log, interrupted = StreamLog(), False
+        stream = Stream(p, src, cal, how, options)
+    log, interrupted, steps = StreamLog(), False, []
     try:
         for step in stream:
             if not log.frames:
@@ -222,14 +359,56 @@ def monitor(
                     click.echo(line)
                 echo_warnings(stream.warnings())
             decision = log.add(step)
+            if plot is not None:
+                steps.append(step)
             click.echo(step_line(step, p.labels))
-            if decision is not None and continuous:
+            if decision is not None and options.continuous:
                 click.echo(decision_line(decision))
     except KeyboardInterrupt:
         interrupted = True
     decide = stream.to_decide(log.last.estimate) if log.last is not None else ()
     for line in summary_lines(log, stream.sigma_basis, interrupted, decide):
         click.echo(line)
+    if plot is not None:
+        from calq_check.plot import network_series, plot_running
+
+        plot_running(plot, network_series(steps), f"calq-check monitor: {p.description}")
+        click.echo(f"plot: {plot}")
+
+
+def _monitor_rows(method: RowMethod, src, cal, options, plot: Path | None) -> None:
+    """``monitor --method geometric``: the estimator over all rows so far, frame by frame."""
+    from calq_check.rowstream import RowStream
+    from calq_check.rowtext import RowLog, decision_line, step_line, summary_lines
+    from calq_check.text import header_lines
+
+    with kind_option("--kind"):
+        stream = RowStream(method, src, cal, options)
+    log, interrupted, steps = RowLog(), False, []
+    try:
+        for step in stream:
+            if not log.frames:
+                for line in header_lines(
+                    method.description, stream.calibration, stream.calibration_from
+                ):
+                    click.echo(line)
+                echo_warnings(method.ignored())
+            decision = log.add(step)
+            if plot is not None:
+                steps.append(step)
+            click.echo(step_line(step, method.tolerances))
+            if decision is not None and options.continuous:
+                click.echo(decision_line(decision))
+    except KeyboardInterrupt:
+        interrupted = True
+    for line in summary_lines(log, method.tolerances, interrupted):
+        click.echo(line)
+    if plot is not None:
+        from calq_check.plot import plot_running, row_series
+
+        series = row_series(steps, method.labels, method.tolerances)
+        plot_running(plot, series, f"calq-check monitor: {method.description}")
+        click.echo(f"plot: {plot}")
 
 
 def register() -> None:

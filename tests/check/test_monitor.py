@@ -21,7 +21,7 @@ from calq_check.aggregate import Rule, StreamOptions
 from calq_check.check import Predictor
 from calq_check.monitor import StreamSource, check_pairs
 from calq_common.errors import CheckpointError
-from calq_common.images import write_image
+from calq_common.images import read_image, write_image
 from calq_train.checkpoint import update_checkpoint
 
 N_PAIRS = 8
@@ -82,7 +82,11 @@ def test_check_pairs_on_the_command_line(capsys, ckpt, pairs, tmp_path):
     assert code == 0, err
     assert len(_frame_lines(out)) == 3 and _frame_lines(out)[0].startswith("f00  wode ")
     assert "median over 3 pairs (f00 .. f02), decided:" in out
-    assert out.strip().endswith("overall: valid")
+    # the network decides valid at the third pair, but these right images are 0-2 px lower: the
+    # geometric estimator beside it measures that, and the verdict is not valid
+    assert re.search(r"^WODE .*: valid$", out, re.MULTILINE), out
+    assert "but the geometric estimator on the same frames measures vertical misalignment" in out
+    assert out.strip().endswith("overall: uncertain (look at more frames)")
     code, out, _ = run_cli(
         capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--all", *TOLERANCE
     )
@@ -318,6 +322,15 @@ def test_tolerances_the_model_does_not_use_are_said_to_be_ignored(capsys, ckpt, 
     )  # fmt: skip
     assert code == 0, err
     assert (
+        "warning: --max-depth-error ignored: this model predicts wode only, the geometric "
+        "estimator judges misalignment_px only (depth_error with --reference)"
+    ) in err.splitlines()
+    code, _, err = run_cli(
+        capsys, "monitor", pairs, "--checkpoint", ckpt, "--max-depth-error", "0.01",
+        "--max-misalignment-px", "0.5", "--max-frames", "1", *TOLERANCE,
+    )  # fmt: skip
+    assert code == 0, err
+    assert (
         "warning: --max-depth-error, --max-misalignment-px ignored: this model predicts wode only"
         in err.splitlines()
     )
@@ -394,3 +407,41 @@ def test_the_text_names_the_method_the_calibration_and_what_would_decide(
     )
     assert out.splitlines()[:2] == lines[:2]
     assert "  to decide WODE: " in out
+
+
+def test_check_with_a_checkpoint_runs_the_estimator_on_the_same_frames(capsys, ckpt, pairs):
+    """These pairs' right images are 0, 1, 2 px lower: the network (forced to decide valid at
+    the third pair) is overruled to uncertain by the rows the estimator measures."""
+    code, out, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", *TOLERANCE
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["network_verdict"] == "valid" and doc["verdict"] == "uncertain"
+    assert doc["estimator"]["frames"] == doc["frames_used"] == 3
+    assert doc["estimator"]["verdict"] == "recalibrate"
+    assert doc["estimator_method"].startswith("geometric estimator (lk row matches")
+    assert any(n.startswith("uncertain: the network says valid (WODE ") for n in doc["notes"])
+    left, right = pairs / "left" / "f00.png", pairs / "right" / "f00.png"  # not shifted
+    code, out, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--left", left, "--right", right, *TOLERANCE
+    )
+    assert code == 0, err
+    assert "geometric estimator on the same frames: vertical misalignment " in out
+    assert out.strip().endswith("overall: valid")
+    code, _, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--rectified")
+    assert_one_line_error(code, err, "--rectified is the estimator's alone")
+
+
+def test_monitor_network_plot(capsys, ckpt, pairs, tmp_path):
+    from calq_check.plot import network_series
+
+    plot = tmp_path / "net.png"
+    code, out, err = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, "--plot", plot,
+                             *TOLERANCE)  # fmt: skip
+    assert code == 0, err
+    assert out.strip().endswith(f"plot: {plot}") and read_image(plot).ndim == 3
+    result = check_pairs(ckpt, StreamSource(pairs), rule=rule_tolerance(100.0))
+    (series,) = network_series(result.steps)
+    assert series.label == "wode" and series.tolerance == 100.0 and series.decided == (2,)
+    assert series.high[0] == pytest.approx(series.value[0] + 2 * 1000.0)

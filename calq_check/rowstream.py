@@ -1,0 +1,402 @@
+"""Judging live pairs with the geometric estimator: ``check`` without a checkpoint, ``monitor
+--method geometric``, and the estimator beside a network (``check --checkpoint``).
+
+Each frame of a :class:`~calq_check.frames.StreamSource` is rectified with the rig's stored
+calibration (or taken as it is, already rectified with it), its rows are matched
+(:func:`calq_check.matching.match_rows`) and added to the window's rows, and the estimator
+(:func:`calq_check.estimate.estimate`) is run again on all rows so far; the stream stops at the
+first decision (valid or recalibrate), or as :class:`calq_check.aggregate.StreamOptions` says.
+
+- **A still scene adds no rows.** The estimator's covariance treats the image cells of every
+  frame passed as independent clusters; a frame that repeats the window's view
+  (:class:`calq_check.still.StillScene`, on the rectified left image) would shrink the interval
+  for nothing, so its rows are not added (the frame is counted as a repeat).
+- **A bad frame is skipped.** A frame whose image is unreadable or of another size than its
+  calibration is skipped (the step says why) and counted; the stream goes on.
+- **Rows beyond the band.** The matcher's rows prior keeps matches within ``band_px`` rows
+  (:class:`calq_check.matching.MatchSettings`, 8 px), but a rig far out of calibration offsets
+  its rows by more: 0.05 rad about x is 50 px at 1392x512, 17 px at 464x172, and gives no match
+  at all within 8 px. When a frame gives fewer than ``MIN_MATCHES`` matches in the band, or more
+  than :data:`EDGE_SHARE` of them in its outer half, it is matched again within
+  :data:`WIDE_BAND_FRACTION` of the image height, and those rows are kept when there are at least
+  ``MIN_MATCHES`` of them and more than in the band.
+
+Its text is :mod:`calq_check.rowtext`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from calq_check.aggregate import UNTIL_DECIDED, StreamOptions
+from calq_check.estimate import (
+    DEFAULT_TOLERANCES,
+    MIN_MATCHES,
+    RECALIBRATE,
+    UNCERTAIN,
+    VALID,
+    Estimate,
+    estimate,
+)
+from calq_check.frames import FrameLoader, LiveFrame, StreamSource, open_frame_loaders
+from calq_check.geometric import RowData, RowField
+from calq_check.matching import DEFAULT_MATCHER, MatchSettings, match_rows
+from calq_check.reference import RowReader, calibration_hash, read_reference
+from calq_check.result import CheckResult, flag_of
+from calq_check.still import StillScene
+from calq_common.errors import ConfigError, ImageError, SourceError
+from calq_common.images import read_image
+from calq_datagen.geometry.calibration import StereoCalibration
+
+WIDE_BAND_FRACTION = 0.2  # the band of the second matching, a fraction of the image height
+EDGE_SHARE = 0.25  # share of the band's matches in its outer half that sends a frame wide
+
+
+def estimator_labels(reference: bool) -> tuple[str, ...]:
+    """The labels the estimator judges: ``misalignment_px``, and ``depth_error`` with a
+    reference (without one the yaw, which makes the depth error, is not read)."""
+    return ("misalignment_px", "depth_error") if reference else ("misalignment_px",)
+
+
+@dataclass(frozen=True)
+class RowSettings:
+    """How the estimator reads a stream.
+
+    Attributes:
+        reference: a reference of ``calq-check reference`` (None: none).
+        rectified: the images are already rectified with the stored calibration.
+        matcher: ``lk`` or ``sift`` (:mod:`calq_check.matching`).
+        tolerances: the given tolerance per label (None or missing: the estimator's default,
+            :data:`calq_check.estimate.DEFAULT_TOLERANCES`).
+    """
+
+    reference: Path | None = None
+    rectified: bool = False
+    matcher: str = DEFAULT_MATCHER
+    tolerances: Mapping[str, float | None] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class RowRigOf:
+    """One stored calibration ready for rows: its reader and the reference field (or None)."""
+
+    calibration: StereoCalibration
+    reader: RowReader
+    reference: RowField | None
+
+
+class RowMethod:
+    """The estimator for live pairs (a :class:`calq_check.frames.CalibrationResolver`): the
+    match settings, the resolved tolerances, and per stored calibration its reader and
+    reference (read once, checked against that calibration)."""
+
+    def __init__(self, settings: RowSettings | None = None) -> None:
+        self.settings = settings or RowSettings()
+        self.match_settings = MatchSettings(matcher=self.settings.matcher)
+        given = {k: v for k, v in self.settings.tolerances.items() if v is not None}
+        self.tolerances = {k: float(given.get(k, v)) for k, v in DEFAULT_TOLERANCES.items()}
+        self._rigs: list[tuple[str, RowRigOf]] = []
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The labels this estimator judges (:func:`estimator_labels`)."""
+        return estimator_labels(self.settings.reference is not None)
+
+    @property
+    def description(self) -> str:
+        """``geometric estimator (lk row matches, no reference)`` and the like."""
+        s = self.settings
+        ref = f"reference {s.reference}" if s.reference is not None else "no reference"
+        how = "; images already rectified" if s.rectified else ""
+        return f"geometric estimator ({s.matcher} row matches, {ref}{how})"
+
+    def resolve_calibration(self, calib: StereoCalibration | None) -> StereoCalibration:
+        """``calib``; ConfigError when there is none (the estimator has no trained rig)."""
+        if calib is None:
+            raise ConfigError(
+                "no stored calibration: give --calib (the geometric estimator has no trained "
+                "rig; a folder of pairs may hold its calibration.json)"
+            )
+        return calib
+
+    def ignored(self) -> tuple[str, ...]:
+        """One line when tolerances were given for labels the estimator does not judge."""
+        unused = [k for k, t in self.settings.tolerances.items() if t is not None]
+        unused = [k for k in unused if k not in self.labels]
+        if not unused:
+            return ()
+        flags = ", ".join(sorted(flag_of(k) for k in unused))
+        why = "the geometric estimator judges " + " and ".join(self.labels) + " only"
+        if "depth_error" in unused:
+            why += " (depth_error with --reference)"
+        return (f"{flags} ignored: {why}",)
+
+    def rig(self, calib: StereoCalibration) -> RowRigOf:
+        """The reader and reference of ``calib`` (made once per calibration; CalqError when
+        the reference was recorded for another calibration)."""
+        for _, r in self._rigs:
+            if r.calibration is calib:
+                return r
+        key = calibration_hash(calib)
+        for c, r in self._rigs:
+            if c == key:
+                return r
+        s = self.settings
+        reader = RowReader(calib, rectified=s.rectified, settings=self.match_settings)
+        field = None if s.reference is None else read_reference(s.reference, calib)
+        made = RowRigOf(calib, reader, field)
+        self._rigs.append((key, made))
+        return made
+
+    def rows(self, rig: RowRigOf, left: np.ndarray, right: np.ndarray) -> tuple[RowData, bool]:
+        """The rows of a rectified pair, and whether they were matched again in the wide band
+        (module docstring)."""
+        s = self.match_settings
+        found = match_rows(left, right, s)
+        dy = np.abs(found.right[:, 1] - found.left[:, 1])
+        near_edge = len(dy) > 0 and float(np.mean(dy > s.band_px / 2)) > EDGE_SHARE
+        if len(dy) < MIN_MATCHES or near_edge:
+            band = max(s.band_px, WIDE_BAND_FRACTION * left.shape[0])
+            wide = match_rows(left, right, dataclasses.replace(s, band_px=band))
+            if len(wide.left) >= MIN_MATCHES and len(wide.left) > len(found.left):
+                return RowData.of(wide, rig.reader.rig), True
+        return RowData.of(found, rig.reader.rig), False
+
+    def estimate(self, rows: list[RowData], rig: RowRigOf) -> Estimate:
+        """The estimator over ``rows`` (one per frame) of ``rig``."""
+        return estimate(rows, rig.calibration, rig.reader.rig, rig.reference, dict(self.tolerances))
+
+
+class Added(NamedTuple):
+    """What a frame gave a window: its matches (0 for a repeat), whether it was a new view
+    (False: a repeat, its rows not added), and whether it was matched in the wide band."""
+
+    matches: int
+    new_view: bool
+    wide: bool = False
+
+
+class RowWindow:
+    """The rows of the frames of one window and the estimate over them; a frame that repeats
+    the view adds none (module docstring), a window's first frame always does. Counts the
+    frames read, the repeats and the skipped frames of the window."""
+
+    def __init__(self, method: RowMethod) -> None:
+        self.method = method
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new window."""
+        self.rows: list[RowData] = []
+        self.rig: RowRigOf | None = None
+        self.estimate: Estimate | None = None
+        self.frames = self.repeats = self.skipped = 0
+
+    def skip(self) -> None:
+        """Count a frame that could not be read."""
+        self.frames += 1
+        self.skipped += 1
+
+    def add(
+        self, frame: LiveFrame, still: StillScene | None = None, new_view: bool = True
+    ) -> Added:
+        """Add ``frame``: a new view (``still`` tells, on the rectified left image; without
+        it, ``new_view``) adds its rows and re-estimates. SourceError when its calibration is
+        not the window's; ImageError when an image does not fit it."""
+        rig = self.method.rig(frame.calibration)
+        if self.rig is not None and rig is not self.rig:
+            raise SourceError(
+                f"{frame.name}: another stored calibration ({frame.calibration.source}) than "
+                f"the frames before it ({self.rig.calibration.source}): judge one rig at a time"
+            )
+        left, right = rig.reader.rectify(frame.left, frame.right)
+        if still is not None:
+            new_view = still.is_new_view(left)
+        self.frames += 1
+        if not new_view and self.rows:
+            self.repeats += 1
+            return Added(0, False)
+        data, wide = self.method.rows(rig, left, right)
+        self.rig = rig
+        self.rows.append(data)
+        self.estimate = self.method.estimate(self.rows, rig)
+        return Added(len(data), True, wide)
+
+    def observe(self, frame: LiveFrame, new_view: bool) -> None:
+        """Add a frame another method has read and judged (``new_view``: its own still-scene
+        test): the estimator beside a network, on the same frames."""
+        self.add(frame, new_view=new_view)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The labels the estimator judges (their tolerances are not ignored)."""
+        return self.method.labels
+
+
+@dataclass(frozen=True)
+class RowStep:
+    """One frame of a stream judged by the estimator.
+
+    Attributes:
+        index, name: its position from 0 in the stream, its name.
+        window_start: the index of its window's first frame.
+        estimate: the window's estimate after it (None while no frame has added rows).
+        decided: whether that estimate is valid or recalibrate.
+        added: what it gave the window (:class:`Added`; None when it was skipped).
+        skipped: why it was skipped, one line ("" when it was read).
+        frames, repeats, skips: the window's frames read, repeats and skipped frames so far.
+    """
+
+    index: int
+    name: str
+    window_start: int
+    estimate: Estimate | None
+    decided: bool
+    added: Added | None = None
+    skipped: str = ""
+    frames: int = 1
+    repeats: int = 0
+    skips: int = 0
+
+    @property
+    def verdict(self) -> str:
+        """The window's verdict so far (uncertain before any estimate)."""
+        return self.estimate.verdict if self.estimate is not None else UNCERTAIN
+
+
+class RowStream:
+    """The estimator over the live frames of ``src``; iterate it for its :class:`RowStep` s.
+    Opening lists the source (its errors are raised here); ``used`` holds the calibrations
+    of the frames read so far."""
+
+    def __init__(
+        self,
+        method: RowMethod,
+        src: StreamSource,
+        calib: StereoCalibration | None = None,
+        options: StreamOptions = UNTIL_DECIDED,
+    ) -> None:
+        self.method = method
+        self.options = options
+        self.window = RowWindow(method)
+        self.still = StillScene()
+        self.used: list[StereoCalibration] = []
+        self._loaders, self.calibration_from = open_frame_loaders(method, src, calib)
+
+    @property
+    def calibration(self) -> str:
+        """The source of the calibration of the last frame read ("" before the first)."""
+        return self.used[-1].source if self.used else ""
+
+    def _step(self, i: int, loader: FrameLoader, start: int) -> RowStep:
+        w = self.window
+        try:
+            frame = loader.load()
+            if not any(c is frame.calibration for c in self.used):
+                self.used.append(frame.calibration)
+            added: Added | None = w.add(frame, self.still)
+            why = ""
+        except ImageError as exc:
+            w.skip()
+            added, why = None, str(exc)
+        est = w.estimate
+        decided = est is not None and est.verdict != UNCERTAIN
+        return RowStep(
+            i, loader.name, start, est, decided, added, why, w.frames, w.repeats, w.skipped
+        )
+
+    def __iter__(self) -> Iterator[RowStep]:
+        start = 0
+        for i, loader in enumerate(self._loaders):
+            step = self._step(i, loader, start)
+            yield step
+            if step.decided and self.options.continuous:
+                self.window.reset()
+                start = i + 1
+            elif step.decided and self.options.stop_at_decision:
+                return
+            if self.options.max_frames is not None and i + 1 >= self.options.max_frames:
+                return
+
+
+@dataclass(frozen=True)
+class RowResult:
+    """The estimator's verdict on one pair or a stream: its steps, the method, the calibration
+    (its source, and ``calibration_from``: a key of
+    :data:`calq_check.result.CALIBRATION_FROM`), the tolerances and the warnings."""
+
+    steps: tuple[RowStep, ...]
+    method: str
+    calibration: str
+    calibration_from: str
+    tolerances: dict[str, float]
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def estimate(self) -> Estimate | None:
+        """The last window's estimate (None when no frame was read)."""
+        return self.steps[-1].estimate if self.steps else None
+
+    @property
+    def verdict(self) -> str:
+        return self.estimate.verdict if self.estimate is not None else UNCERTAIN
+
+
+def check_rows(
+    method: RowMethod,
+    src: StreamSource,
+    calib: StereoCalibration | None = None,
+    options: StreamOptions = UNTIL_DECIDED,
+) -> RowResult:
+    """The estimator over the pairs of ``src`` in frame order, stopping at the first decision
+    unless ``options`` says otherwise; bad frames are skipped, repeats add no rows."""
+    stream = RowStream(method, src, calib, options)
+    steps = tuple(stream)
+    origin = stream.calibration_from
+    return RowResult(
+        steps, method.description, stream.calibration, origin, method.tolerances, method.ignored()
+    )
+
+
+def check_row_pair(
+    method: RowMethod, left: Path, right: Path, calib: StereoCalibration | None
+) -> RowResult:
+    """The estimator on one raw pair (files); an unreadable image is an ImageError."""
+    from calq_check.frames import check_pair_size
+
+    cal = method.resolve_calibration(calib)
+    img_l, img_r = read_image(left), read_image(right)
+    check_pair_size(left, right, img_l, img_r, cal)
+    window = RowWindow(method)
+    added = window.add(LiveFrame(Path(left).name, img_l, img_r, cal))
+    est = window.estimate
+    step = RowStep(0, Path(left).name, 0, est, est is not None and est.verdict != UNCERTAIN, added)
+    return RowResult(
+        (step,), method.description, cal.source, "given", method.tolerances, method.ignored()
+    )
+
+
+def with_estimator(result: CheckResult, window: RowWindow) -> CheckResult:
+    """A network's ``result`` with the estimator's judgement of the same frames (``window``):
+    ``estimator`` in its JSON, its verdict in the text, and *uncertain* in place of the
+    network's *valid* when the estimator says *recalibrate* (a label's 95 % interval lies
+    above its tolerance), with one line naming both."""
+    from calq_check.rowtext import conflict_line, estimator_line
+
+    est = window.estimate
+    method = window.method
+    doc = None if est is None else est.to_dict()
+    extra = {**result.extra, "estimator": doc, "network_verdict": result.verdict}
+    extra["estimator_method"] = method.description
+    notes = [*result.notes, estimator_line(est, method.tolerances)]
+    verdict = result.verdict
+    if verdict == VALID and est is not None and est.verdict == RECALIBRATE:
+        verdict = UNCERTAIN
+        notes.append(conflict_line(result, est, method.tolerances))
+    return dataclasses.replace(result, verdict=verdict, notes=tuple(notes), extra=extra)
