@@ -4,6 +4,8 @@ Formats (see each module for its layout and conventions):
 
 - ``kitti``: KITTI raw ``calib_cam_to_cam.txt`` (:mod:`calq_datagen.formats.kitti`), raw or
   rectified mode, camera pair selectable.
+- ``kitti_odometry``: a KITTI odometry ``calib.txt``, labelled ``P0: .. P3: Tr:`` rows or
+  unlabelled rows of 12 numbers: the rectified rig (:mod:`calq_datagen.formats.kitti_odometry`).
 - ``euroc``: EuRoC ``mav0/camX/sensor.yaml`` (:mod:`calq_datagen.formats.euroc`).
 - ``kalibr``: Kalibr ``camchain.yaml`` / ``camchain-imucam.yaml`` and OpenVINS copies, any
   camera pair (:mod:`calq_datagen.formats.kalibr`).
@@ -44,11 +46,13 @@ from calq_datagen.formats.kitti import (
     write_kitti_cam_to_cam,
 )
 from calq_datagen.formats.kitti import FILE_NAME as KITTI_FILE_NAME
+from calq_datagen.formats.kitti_odometry import FILE_NAME as KITTI_ODOMETRY_FILE
+from calq_datagen.formats.kitti_odometry import looks_like_kitti_odometry, read_kitti_odometry
 from calq_datagen.formats.opencv import INTRINSICS as OPENCV_INTRINSICS
 from calq_datagen.formats.opencv import OPENCV_KEYS, read_opencv
 from calq_datagen.geometry.calibration import StereoCalibration
 
-FORMATS = ("kitti", "euroc", "kalibr", "opencv", "json", "rosbag")
+FORMATS = ("kitti", "kitti_odometry", "euroc", "kalibr", "opencv", "json", "rosbag")
 PathLike = str | Path
 CalibrationPath = PathLike | Sequence[PathLike]
 
@@ -95,6 +99,8 @@ def _detect_text(text: str) -> str | None:
         return "opencv"
     if _KITTI_LINE.search(text):
         return "kitti"
+    if looks_like_kitti_odometry(text):
+        return "kitti_odometry"
     return None
 
 
@@ -121,12 +127,17 @@ def _detect_folder(path: Path) -> str:
         return "euroc"
     if (path / KITTI_FILE_NAME).is_file():
         return "kitti"
+    if (path / KITTI_ODOMETRY_FILE).is_file() and _content_format(path / KITTI_ODOMETRY_FILE) in (
+        None,
+        "kitti_odometry",
+    ):
+        return "kitti_odometry"
     if any((path / n).is_file() for n in OPENCV_INTRINSICS):
         return "opencv"
     if _kalibr_chains(path):
         return "kalibr"
     raise CalibrationError(
-        "folder holds no known calibration (expected mav0/, calib_cam_to_cam.txt, "
+        "folder holds no known calibration (expected mav0/, calib_cam_to_cam.txt, calib.txt, "
         "intrinsics.yml + extrinsics.yml or a Kalibr camchain .yaml)",
         path,
     )
@@ -136,6 +147,8 @@ def _detect_name(name: str) -> str | None:
     """The format a file name implies (used when the content says nothing, e.g. empty)."""
     if name == KITTI_FILE_NAME:
         return "kitti"
+    if name == KITTI_ODOMETRY_FILE:
+        return "kitti_odometry"
     if name == "sensor.yaml":
         return "euroc"
     if name.startswith(("intrinsics.", "extrinsics.")) and name.endswith(_OPENCV_SUFFIXES):
@@ -169,7 +182,8 @@ def detect_format(path: CalibrationPath) -> str:
     if text.lstrip().startswith("%YAML"):
         return "opencv"
     raise CalibrationError(
-        "unrecognised calibration file, expected KITTI calib_cam_to_cam.txt, EuRoC sensor.yaml, "
+        "unrecognised calibration file, expected KITTI calib_cam_to_cam.txt or odometry calib.txt, "
+        "EuRoC sensor.yaml, "
         "Kalibr camchain.yaml, OpenCV FileStorage (YAML, XML, JSON) or calq JSON "
         "(or pass --format)",
         path,
@@ -194,7 +208,8 @@ def load_calibration(
         cameras: the camera pair (left, right): KITTI numbers (default ``("02", "03")``) or
             Kalibr names / numbers (default ``("cam0", "cam1")``); other formats have one pair.
         rectified: KITTI only: the calibration of the rectified ("sync") images.
-        image_size: ``(width, height)`` for formats whose file may lack it (OpenCV).
+        image_size: ``(width, height)`` for formats whose file may lack it (OpenCV; KITTI
+            odometry, which otherwise reads it from the sequence's first image).
         units: the length unit of the file's translations, ``m``, ``cm`` or ``mm`` (OpenCV
             files are in the unit of the target's square size); the result is in metres.
 
@@ -207,6 +222,8 @@ def load_calibration(
     _check_options(path, fmt, format, cameras, rectified, units)
     if fmt == "opencv":
         calib = read_opencv(path, image_size=image_size)
+    elif fmt == "kitti_odometry":
+        calib = read_kitti_odometry(path, image_size=image_size, cameras=cameras)  # type: ignore[arg-type]
     else:
         calib = _load(Path(path), fmt, cameras, rectified)  # type: ignore[arg-type]
     if image_size is not None and tuple(image_size) != calib.image_size:
@@ -251,7 +268,7 @@ def _check_options(
         raise CalibrationError(
             f"rectified mode is defined for KITTI only, not format {fmt!r}", where, "rectified"
         )
-    if fmt not in ("kitti", "kalibr") and cameras is not None:
+    if fmt not in ("kitti", "kitti_odometry", "kalibr") and cameras is not None:
         raise CalibrationError(
             f"a camera pair is selectable for KITTI and Kalibr only; format {fmt!r} has one pair",
             where,

@@ -83,8 +83,8 @@ from calq_datagen.run.checks import (
     size_value,
     substitute,
 )
+from calq_datagen.sources import SOURCE_KINDS
 
-SOURCE_KINDS = ("kitti", "euroc", "folder", "rosbag", "synthetic")
 COMPRESSIONS = ("none", "lzf", "blosc-lz4")
 LABELS = ("wode", "misalignment_px", "depth_error", "e_epi")
 HARM_LABELS = ("misalignment_px", "depth_error")
@@ -98,6 +98,7 @@ PREFER = ("extract", "sync")
 CALIBRATION_UNITS = ("m", "cm", "mm")
 KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "kitti": ("drives", "cameras", "prefer"),
+    "kitti_odometry": ("sequences",),
     "euroc": ("sequences", "tolerance_ns"),
     "folder": ("calibration", "image_size", "name", "units"),
     "rosbag": ("bags", "left_topic", "right_topic", "tolerance_ns", "every", "calibration"),

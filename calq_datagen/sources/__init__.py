@@ -1,4 +1,5 @@
-"""Frame sources: KITTI raw, EuRoC, plain folders, ROS bags, and the embedded synthetic street.
+"""Frame sources: KITTI raw and odometry, EuRoC, plain folders, ROS bags, and the embedded
+synthetic street.
 
 ``open_source(kind, root, **options)`` builds a source from a pipeline config; its
 ``frames()`` lists :class:`Frame` objects (paths only, images read by ``Frame.load``) and its
@@ -24,15 +25,17 @@ from calq_datagen.sources.base import (
 from calq_datagen.sources.euroc import EurocSource
 from calq_datagen.sources.folder import FolderSource
 from calq_datagen.sources.kitti import KittiSource
+from calq_datagen.sources.kitti_odometry import KittiOdometrySource
 from calq_datagen.sources.rosbag import RosbagSource
 
-SOURCE_KINDS = ("kitti", "euroc", "folder", "rosbag", "synthetic")
+SOURCE_KINDS = ("kitti", "kitti_odometry", "euroc", "folder", "rosbag", "synthetic")
 
 __all__ = [
     "SOURCE_KINDS",
     "EurocSource",
     "FolderSource",
     "Frame",
+    "KittiOdometrySource",
     "KittiSource",
     "RosbagSource",
     "SequenceReport",
@@ -53,6 +56,7 @@ def _factory(kind: str):
         return synthetic_source
     return {
         "kitti": KittiSource,
+        "kitti_odometry": KittiOdometrySource,
         "euroc": EurocSource,
         "folder": FolderSource,
         "rosbag": RosbagSource,
@@ -74,6 +78,8 @@ def open_source(kind: str, root: str | Path, **options: Any) -> SequenceSource:
 
     - ``"kitti"``: ``drives`` (names or globs), ``cameras`` (``("02", "03")``), ``prefer``
       (``"extract"`` raw or ``"sync"`` rectified).
+    - ``"kitti_odometry"``: ``sequences`` (names or globs), ``cameras`` (``"gray"`` or
+      ``"colour"``), ``calibration``.
     - ``"euroc"``: ``sequences`` (names or globs), ``tolerance_ns`` (default 0).
     - ``"folder"``: ``calibration`` (path), ``image_size``, ``rate_hz``, ``name``, ``units``.
     - ``"rosbag"``: ``bags`` (names or globs), ``left_topic``, ``right_topic``,

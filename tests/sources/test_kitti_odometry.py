@@ -1,0 +1,134 @@
+"""KITTI odometry (issue [3/7] section 1): both calib.txt layouts, both folder layouts, the
+identity rectification of a rectified rig, and the pipelines of the two shared excerpts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO_ROOT, SHARED_DATA
+
+from calq_common.errors import CalibrationError, SourceError
+from calq_common.images import read_image
+from calq_datagen.formats import detect_format, load_calibration
+from calq_datagen.sources import open_source
+
+pytestmark = pytest.mark.usefixtures("shared_data")
+ODOMETRY = SHARED_DATA / "kitti_odometry"
+# sequence: (f, P1[0, 3], image size) as the data README states them
+EXPECTED = {
+    "KITTI_sequence_1": (707.0912, -379.8145, (1226, 370)),
+    "KITTI_sequence_2": (718.856, -386.1448, (1241, 376)),
+}
+
+
+def _labelled(seq: str, folder: Path) -> Path:
+    """The excerpt's numbers in the official layout: P0: .. P3:, Tr:."""
+    rows = np.loadtxt(ODOMETRY / seq / "calib.txt")
+    lines = [f"P{i}: " + " ".join(f"{v:.12e}" for v in rows[min(i, 1)]) for i in range(4)]
+    lines.append("Tr: " + " ".join(["1 0 0 0 0 1 0 0 0 0 1 0"]))
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "calib.txt").write_text("\n".join(lines) + "\n")
+    return folder / "calib.txt"
+
+
+@pytest.mark.parametrize("seq", sorted(EXPECTED))
+def test_both_calib_txt_layouts_load_exactly(seq: str, tmp_path: Path) -> None:
+    f, p1, size = EXPECTED[seq]
+    unlabelled = ODOMETRY / seq / "calib.txt"
+    labelled = _labelled(seq, tmp_path / "odd-name")
+    labelled = labelled.rename(labelled.with_name("rig.txt"))  # recognised by content
+    for path, image_size in ((unlabelled, None), (labelled, size)):
+        assert detect_format(path) == "kitti_odometry"
+        c = load_calibration(path, image_size=image_size)
+        assert c.K_left[0, 0] == f and c.K_left[1, 1] == f
+        assert c.T_right_left[0] == pytest.approx(p1 / f, abs=1e-15)
+        assert c.baseline_m == pytest.approx(-p1 / f, abs=1e-15)
+        assert c.image_size == size  # the excerpt's: read from image_l/
+        assert np.array_equal(c.R_right_left, np.eye(3)) and not np.any(c.D_left)
+
+
+def test_a_calib_txt_without_images_needs_a_size(tmp_path: Path) -> None:
+    path = _labelled("KITTI_sequence_1", tmp_path)
+    with pytest.raises(CalibrationError, match="no image size"):
+        load_calibration(path)
+    path.write_text("P0: 1 2 3\nP1: 4 5 6\n")
+    with pytest.raises(CalibrationError, match="12 finite numbers"):
+        load_calibration(path, format="kitti_odometry", image_size=(10, 10))
+
+
+@pytest.mark.parametrize("seq", sorted(EXPECTED))
+def test_the_excerpts_give_51_pairs_paired_by_name(seq: str) -> None:
+    frames = open_source("kitti_odometry", ODOMETRY, sequences=[seq]).frames()
+    assert len(frames) == 51
+    assert all(f.left_path.name == f.right_path.name for f in frames)
+    assert frames[10].timestamp == pytest.approx(1.0)
+    assert frames[0].calibration.image_size == EXPECTED[seq][2]
+
+
+def test_the_official_layout_with_times(tmp_path: Path) -> None:
+    seq = tmp_path / "sequences" / "04"
+    for src, dst in (("image_l", "image_0"), ("image_r", "image_1")):
+        (seq / dst).mkdir(parents=True)
+        for i in range(3):
+            name = f"{i:06d}.png"
+            (seq / dst / name).symlink_to(ODOMETRY / "KITTI_sequence_1" / src / name)
+    _labelled("KITTI_sequence_1", seq)
+    (seq / "times.txt").write_text("0.0\n0.103\n0.207\n")
+    frames = open_source("kitti_odometry", tmp_path).frames()
+    assert [f.frame_id for f in frames] == ["04/000000", "04/000001", "04/000002"]
+    assert [f.timestamp for f in frames] == [0.0, 0.103, 0.207]
+    with pytest.raises(SourceError, match="no KITTI odometry sequence"):
+        open_source("kitti_odometry", tmp_path / "sequences" / "04" / "image_0").frames()
+
+
+def test_a_rectified_rig_rectifies_to_its_own_images(tmp_path: Path) -> None:
+    """Rectifying an excerpt pair with a zero disturbance at its own size is the identity."""
+    from calq_datagen.cli import main
+
+    seq = ODOMETRY / "KITTI_sequence_1"
+    args = [
+        "rectify",
+        "--calib",
+        str(seq / "calib.txt"),
+        "--left",
+        str(seq / "image_l/000007.png"),
+        "--right",
+        str(seq / "image_r/000007.png"),
+        "--out",
+        str(tmp_path),
+    ]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code in (0, None)
+    for out, src in (("left.png", "image_l"), ("right.png", "image_r")):
+        assert np.array_equal(read_image(tmp_path / out), read_image(seq / src / "000007.png"))
+
+
+@pytest.mark.parametrize("seq", ["1", "2"])
+def test_the_pipelines_of_the_excerpts_generate(seq: str, tmp_path: Path, monkeypatch) -> None:
+    from calq_datagen.cli import main
+    from calq_datagen.shards import ShardReader
+
+    monkeypatch.chdir(REPO_ROOT)
+    out = tmp_path / "shards"
+    args = [
+        "generate",
+        f"kitti_odometry_{seq}",
+        "--data-root",
+        str(ODOMETRY),
+        "--out",
+        str(out),
+        "--max-frames",
+        "5",
+        "--samples-per-frame",
+        "2",
+        "--no-progress",
+    ]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code in (0, None)
+    shards = sorted((out / "train").glob("*.h5"))
+    reader = ShardReader(shards[0])
+    assert reader.geometry == "drift" and len(reader) > 0
