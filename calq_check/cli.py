@@ -131,7 +131,11 @@ def estimator_options(f: F) -> F:
             is_flag=True,
             help="The images are already rectified with the stored calibration (estimator only).",
         ),
-        click.option("--matcher", type=MATCHERS, default="lk", show_default=True),
+        click.option(
+            "--matcher",
+            type=MATCHERS,
+            help="Row matches: lk (corners tracked left to right, the default) or sift.",
+        ),
     ]
     for option in reversed(options):
         f = option(f)
@@ -139,13 +143,23 @@ def estimator_options(f: F) -> F:
 
 
 def row_method(
-    reference: Path | None, rectified: bool, matcher: str, values: Mapping[str, float | None]
+    reference: Path | None,
+    rectified: bool,
+    matcher: str | None,
+    values: Mapping[str, float | None],
+    defaults: Mapping[str, float] | None = None,
 ) -> RowMethod:
     """The geometric estimator of the options of :func:`estimator_options` and
-    :func:`tolerance_options`."""
-    from calq_check.rowstream import RowMethod, RowSettings
+    :func:`tolerance_options`; ``defaults``: the tolerance per label when none is given (a
+    checkpoint's, so that the estimator beside a network judges against the same; else the
+    estimator's own)."""
+    from calq_check.rowstream import RowMethod, RowSettings, estimator_labels
 
-    return RowMethod(RowSettings(reference, rectified, matcher, tolerances_of(values)))
+    given = tolerances_of(values)
+    for label, t in (defaults or {}).items():
+        if given.get(label) is None and label in estimator_labels(True):
+            given[label] = t
+    return RowMethod(RowSettings(reference, rectified, matcher or "lk", given))
 
 
 def _check_options(single: bool, pairs: Path | None, source, limit, all_pairs) -> None:
@@ -170,7 +184,7 @@ def _check_options(single: bool, pairs: Path | None, source, limit, all_pairs) -
     "--calib",
     type=PATH,
     help="The rig's stored calibration (any calq format; default: with --pairs the folder's "
-    "calibration.json or the source's own, else the trained rig's).",
+    "calibration.json or the source's own, else, with --checkpoint, the trained rig's).",
 )
 @click.option("--left", type=PATH, help="Raw left image.")
 @click.option("--right", type=PATH, help="Raw right image.")
@@ -217,10 +231,10 @@ def check(
         raise ConfigError("check: give either --left and --right, or --pairs")
     _check_options(single, pairs, source, limit, all_pairs)
     cal = read_calib(calib)
-    method = row_method(reference, rectified, matcher, tolerances)
     options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
     src = None if single else StreamSource(pairs, source)
     if checkpoint is None:
+        method = row_method(reference, rectified, matcher, tolerances)
         _check_rows(method, src, (left, right), cal, options, rule, as_json)
         return
     if rectified:
@@ -228,17 +242,19 @@ def check(
             "--rectified is the estimator's alone: a checkpoint's network takes raw pairs "
             "(leave --checkpoint out to judge rectified pairs with the estimator)"
         )
-    from calq_check.check import check_pair
+    from calq_check.check import Predictor, check_pair
     from calq_check.monitor import check_pairs
     from calq_check.rowstream import RowWindow, with_estimator
     from calq_check.text import format_check
 
-    window, how = RowWindow(method), rule_of(rule, tolerances)
+    p = Predictor.load(checkpoint, device)
+    window = RowWindow(row_method(reference, rectified, matcher, tolerances, p.tolerances))
+    how = rule_of(rule, tolerances)
     if src is None:
-        result = check_pair(checkpoint, left, right, cal, device, how, window)
+        result = check_pair(p, left, right, cal, device, how, window)
     else:
         with kind_option("--source"):
-            result = check_pairs(checkpoint, src, cal, device, how, options, window)
+            result = check_pairs(p, src, cal, device, how, options, window)
     result = with_estimator(result, window)
     echo_warnings(result.warnings)
     click.echo(format_check(result, as_json))
@@ -279,7 +295,8 @@ def _check_rows(method: RowMethod, src, pair, cal, options, rule: str, as_json: 
     "--calib",
     type=PATH,
     help="The rig's stored calibration (any calq format; default: the source's own, for a "
-    "folder with left/ and right/ its calibration.json, else the trained rig's).",
+    "folder with left/ and right/ its calibration.json, else, with --checkpoint, the trained "
+    "rig's).",
 )
 @click.option("--max-frames", type=int, help="Read at most N frames.")
 @click.option(
@@ -335,8 +352,10 @@ def monitor(
         return
     if checkpoint is None:
         raise ConfigError("--method network needs --checkpoint")
-    if reference is not None or rectified:
-        raise ConfigError("--reference and --rectified are the estimator's: --method geometric")
+    if reference is not None or rectified or matcher is not None:
+        raise ConfigError(
+            "--reference, --rectified and --matcher are the estimator's: --method geometric"
+        )
     _monitor_network(checkpoint, src, cal, device, rule_of(rule, tolerances), options, plot)
 
 

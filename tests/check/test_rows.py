@@ -244,6 +244,9 @@ def test_one_line_errors(capsys, rig, tmp_path):
     code, _, err = run_cli(capsys, "monitor", rig["good"], "--checkpoint", tmp_path / "x.pt",
                            "--method", "geometric")  # fmt: skip
     assert_one_line_error(code, err, "--checkpoint is a network's")
+    code, _, err = run_cli(capsys, "monitor", rig["good"], "--checkpoint", tmp_path / "x.pt",
+                           "--matcher", "sift")  # fmt: skip
+    assert_one_line_error(code, err, "--matcher are the estimator's: --method geometric")
     code, _, err = run_cli(capsys, "check", "--pairs", rig["good"], "--rule", "paper")
     assert_one_line_error(code, err, "--rule paper judges WODE")
     bare = shutil.copytree(rig["good"], tmp_path / "bare")
@@ -294,3 +297,17 @@ def test_beside_a_network_the_estimator_never_lets_it_say_valid_against_measured
             assert "above the tolerance 5.00 px" in line
         else:
             assert not why
+
+
+def test_beside_a_network_the_estimator_takes_the_checkpoint_s_tolerance_unless_given():
+    from calq_check.cli import row_method
+
+    defaults = {"wode": 1.0, "misalignment_px": 0.5}
+    none = {"max_misalignment_px": None, "max_depth_error": None, "max_wode": None}
+    assert row_method(None, False, None, none, defaults).tolerances["misalignment_px"] == 0.5
+    given = {**none, "max_misalignment_px": 2.0}
+    assert row_method(None, False, None, given, defaults).tolerances["misalignment_px"] == 2.0
+    assert row_method(None, False, None, none).tolerances == {
+        "misalignment_px": 1.0,
+        "depth_error": 0.02,
+    }
