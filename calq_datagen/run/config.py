@@ -100,7 +100,7 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "kitti": ("drives", "cameras", "prefer"),
     "kitti_odometry": ("sequences",),
     "euroc": ("sequences", "tolerance_ns"),
-    "folder": ("calibration", "image_size", "name", "units"),
+    "folder": ("calibration", "image_size", "name", "units", "cameras"),
     "rosbag": ("bags", "left_topic", "right_topic", "tolerance_ns", "every", "calibration"),
     "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
@@ -259,8 +259,24 @@ class PipelineConfig:
         return from_dict(data, where="config")
 
 
+def _folder_names(c: Checker, data: Any) -> Any:
+    """A folder source's ``left:`` / ``right:`` (its two image folders) as ``cameras``."""
+    if not isinstance(data, Mapping) or data.get("kind") != "folder":
+        return data
+    if "cameras" in data:
+        raise ConfigError(f"{c.where}: source.cameras: a folder source names left: and right:")
+    names = {side: data.get(side, side) for side in ("left", "right")}
+    for side, name in names.items():
+        c.string(f"source.{side}", name)
+    rest = {k: v for k, v in data.items() if k not in ("left", "right")}
+    if names != {"left": "left", "right": "right"}:
+        rest["cameras"] = (names["left"], names["right"])
+    return rest
+
+
 def _source(c: Checker, data: Any, data_root: str | None) -> SourceConfig:
     known = tuple(f.name for f in SourceConfig.__dataclass_fields__.values())
+    data = _folder_names(c, data)
     c.keys(data, known, ("kind", "root"), "source.")
     kind = c.choice("source.kind", data["kind"], SOURCE_KINDS)
     # a KITTI / EuRoC source may replace its calibration with a file, in that file's units
@@ -277,7 +293,9 @@ def _source(c: Checker, data: Any, data_root: str | None) -> SourceConfig:
     for key in ("drives", "sequences", "bags"):
         if data.get(key) is not None:
             opt[key] = c.strings(f"source.{key}", data[key])
-    if data.get("cameras") is not None:
+    if kind == "folder" and data.get("cameras") is not None:
+        opt["cameras"] = tuple(data["cameras"])
+    elif data.get("cameras") is not None:
         cams = data["cameras"]
         if isinstance(cams, str):
             cams = [p.strip() for p in cams.split(",")]

@@ -7,6 +7,9 @@ Layout::
         right/      frame_000.png, frame_001.png ...   right camera images, same stems
         calibration.json                               or any supported calibration (below)
 
+The two image folders may have other names (``cameras``, in a pipeline ``left: image_l`` and
+``right: image_r``, or ``image_0`` / ``image_1``).
+
 Images pair by file stem (``left/a.png`` with ``right/a.jpg``). The calibration is the file or
 folder given as ``calibration`` (any format :func:`calq_datagen.formats.load_calibration`
 reads: KITTI, EuRoC ``mav0/``, Kalibr camchain, OpenCV FileStorage, calq JSON); by default
@@ -41,6 +44,7 @@ class FolderSource(SequenceSource):
         rate_hz: frames per second used for the timestamps.
         name: the sequence name (default: the folder's name).
         units: the length unit of the calibration file's translations (m, cm, mm).
+        cameras: the names of the left and the right image folder.
     """
 
     kind = "folder"
@@ -53,8 +57,12 @@ class FolderSource(SequenceSource):
         rate_hz: float = 10.0,
         name: str | None = None,
         units: str = "m",
+        cameras: tuple[str, str] | list[str] = ("left", "right"),
     ):
         super().__init__(root)
+        if len(cameras) != 2 or not all(isinstance(c, str) and c for c in cameras):
+            raise ConfigError(f"cameras: expected two folder names, got {cameras!r}")
+        self.cameras = (str(cameras[0]), str(cameras[1]))
         self.units = units
         if not float(rate_hz) > 0:
             raise ConfigError(f"rate_hz: expected a positive number, got {rate_hz!r}")
@@ -96,7 +104,7 @@ class FolderSource(SequenceSource):
         return load_calibration(path, format=fmt, image_size=size, units=self.units)
 
     def _layouts(self) -> list[SequenceLayout]:
-        left, right = self.root / "left", self.root / "right"
+        left, right = self.root / self.cameras[0], self.root / self.cameras[1]
         for d, side in ((left, "left"), (right, "right")):
             if not d.is_dir():
                 raise SourceError(f"{d}: missing, expected the folder of the {side} images")
@@ -106,7 +114,7 @@ class FolderSource(SequenceSource):
                 f"image_size: {self.image_size[0]}x{self.image_size[1]} differs from the "
                 f"calibration's {calib.width}x{calib.height}"
             )
-        return [SequenceLayout(self.name, left, right, calib, ("left", "right"))]
+        return [SequenceLayout(self.name, left, right, calib, self.cameras)]
 
     def _timestamp(self, layout: SequenceLayout, key: object, left: Entry, index: int) -> float:
         return index / self.rate_hz

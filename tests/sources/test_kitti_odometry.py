@@ -132,3 +132,23 @@ def test_the_pipelines_of_the_excerpts_generate(seq: str, tmp_path: Path, monkey
     shards = sorted((out / "train").glob("*.h5"))
     reader = ShardReader(shards[0])
     assert reader.geometry == "drift" and len(reader) > 0
+
+
+def test_a_folder_source_takes_the_names_of_its_image_folders(tmp_path: Path) -> None:
+    from calq_common.errors import ConfigError
+    from calq_datagen.run.config import load_config
+
+    seq = ODOMETRY / "KITTI_sequence_2"
+    frames = open_source("folder", seq, cameras=("image_l", "image_r")).frames()
+    assert len(frames) == 51 and frames[0].calibration.image_size == (1241, 376)
+    text = f"""name: own_rig
+source: {{kind: folder, root: {seq}, left: image_l, right: image_r}}
+d_thr: 0.05
+samples_per_frame: 1
+"""
+    (tmp_path / "p.yaml").write_text(text)
+    cfg = load_config(tmp_path / "p.yaml")
+    assert len(open_source(cfg.source.kind, cfg.source.root, **cfg.source.options()).frames()) == 51
+    (tmp_path / "q.yaml").write_text(text.replace("kind: folder", "kind: kitti_odometry"))
+    with pytest.raises(ConfigError, match="unknown key source.'left'"):
+        load_config(tmp_path / "q.yaml")
