@@ -24,6 +24,7 @@ def _register() -> None:
         analysis,
         calib,
         dataset,
+        drift,
         geometry,
         odometry,
         sequence,

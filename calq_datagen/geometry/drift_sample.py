@@ -263,3 +263,56 @@ def make_drifted_render_sample(
     wode, harm = label_drift(plan.calib, plan.rectification, plan.crop, d, d_thr, disparities_px)
     d.setflags(write=False)
     return DriftSample(pair.left, pair.right, plan.crop, d, wode, harm, plan.rectification)
+
+
+def rectified_calibration(
+    rect: Rectification, crop: Crop, size: tuple[int, int]
+) -> StereoCalibration:
+    """The calibration of images rectified with ``rect``, cropped to ``crop`` and resized to
+    ``size``: a rectified rig (no distortion, ``R = I``, ``T = (P2[0, 3] / f, 0, 0)``) whose
+    intrinsics are ``P1``'s, shifted by the crop and scaled, pixel centres kept."""
+    sx, sy = size[0] / crop.w, size[1] / crop.h
+    K = np.array(rect.P1[:, :3], dtype=np.float64)
+    K[0, 0] *= sx
+    K[0, 1] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] - crop.x + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] - crop.y + 0.5) * sy - 0.5
+    return StereoCalibration(
+        K_left=K,
+        D_left=np.zeros(5),
+        K_right=K.copy(),
+        D_right=np.zeros(5),
+        R_right_left=np.eye(3),
+        T_right_left=np.array([rect.P2[0, 3] / rect.P1[0, 0], 0.0, 0.0]),
+        image_size=(int(size[0]), int(size[1])),
+        distortion_model="radtan",
+        source="rectified",
+    )
+
+
+def drifted_pair(
+    calib: StereoCalibration,
+    left: Image,
+    right: Image,
+    d: F64,
+    inv_depth: F32,
+    spec: RectificationSpec | None = None,
+) -> tuple[DriftSample, StereoCalibration]:
+    """What a rig whose right camera drifted by ``d`` shows, rectified with the stored
+    ``calib``: the drift sample over the fixed crop valid for ``d`` (the rotation exact, the
+    move by parallax from ``inv_depth``) and the rectified calibration of its images
+    (:func:`rectified_calibration`), to judge them with as an already-rectified rig.
+
+    Args:
+        calib: the stored calibration; ``left``, ``right``: its raw pair.
+        d: (6,) the drift, metres and radians; ``inv_depth``: (H, W) 1/Z of the raw right.
+        spec: output size (default the raw size), alpha and method.
+    """
+    d = as_disturbance(d)
+    spec = spec or RectificationSpec()
+    # the crop covers the box |d_i| (at least 1e-4 m or rad, so that WODE's norm is not 0)
+    dplan = plan_drift(calib, spec, np.maximum(np.abs(d), 1e-4), 1.0)
+    sample = make_drift_sample(dplan, left, right, d, inv_depth)
+    size = (sample.left.shape[1], sample.left.shape[0])
+    return sample, rectified_calibration(dplan.rectification, dplan.crop, size)
