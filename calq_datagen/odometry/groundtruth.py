@@ -51,7 +51,7 @@ class GroundTruth:
         times: (M,) float64 seconds of the poses.
         T_world_cam: (M, 4, 4) float64 left camera to world, metres.
         frame_times: (N,) float64 seconds of the N frames asked for, on the clock of ``times``.
-        kind: ``"poses.txt"``, ``"kitti-oxts"`` or ``"euroc"``.
+        kind: ``"poses.txt"``, ``"kitti-oxts"``, ``"kitti-odometry"`` or ``"euroc"``.
         path: the file the poses came from.
         max_diff: largest time difference (s) at which a pose and a frame are associated.
     """
@@ -321,6 +321,25 @@ def _from_euroc(frames: Sequence[_FrameLike], mav0: Path) -> GroundTruth:
     )
 
 
+def _from_kitti_odometry(frames: Sequence[_FrameLike], path: Path) -> GroundTruth:
+    """KITTI odometry: one pose per frame number (the file stem) in ``path``."""
+    poses = read_kitti_poses(path)
+    idx = np.asarray([_frame_index(f) for f in frames])
+    if idx.max() >= len(poses):
+        raise SourceError(f"{path}: expected a pose for frame {idx.max()}, found {len(poses)}")
+    times = np.asarray([f.timestamp for f in frames], dtype=np.float64)
+    return GroundTruth(times, poses[idx], times, "kitti-odometry", path, max_diff=1e-6)
+
+
+def kitti_odometry_poses(left_path: Path) -> Path | None:
+    """The poses of the KITTI odometry sequence ``<seq>/<image folder>/<n>.png`` belongs to."""
+    from calq_datagen.formats.kitti_odometry import FILE_NAME
+    from calq_datagen.sources.kitti_odometry import poses_path
+
+    seq = Path(left_path).parents[1]
+    return poses_path(seq) if (seq / FILE_NAME).is_file() else None
+
+
 def load_ground_truth(frames: Sequence[_FrameLike]) -> GroundTruth:
     """Ground-truth left-camera poses for ``frames`` (one sequence), found next to them.
 
@@ -329,6 +348,9 @@ def load_ground_truth(frames: Sequence[_FrameLike]) -> GroundTruth:
     if not frames:
         raise SourceError("no frames given, expected at least one to find ground truth")
     first = Path(frames[0].left_path)
+    odometry = kitti_odometry_poses(first)
+    if odometry is not None:
+        return _from_kitti_odometry(frames, odometry)
     drive = kitti_drive(first)
     if drive is not None:
         if (drive / "poses.txt").is_file():

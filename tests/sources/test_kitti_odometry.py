@@ -152,3 +152,17 @@ samples_per_frame: 1
     (tmp_path / "q.yaml").write_text(text.replace("kind: folder", "kind: kitti_odometry"))
     with pytest.raises(ConfigError, match="unknown key source.'left'"):
         load_config(tmp_path / "q.yaml")
+
+
+def test_the_poses_feed_the_odometry_ground_truth() -> None:
+    from calq_datagen.odometry.groundtruth import load_ground_truth
+
+    frames = open_source("kitti_odometry", ODOMETRY, sequences=["KITTI_sequence_2"]).frames()
+    gt = load_ground_truth(frames[:20])
+    assert gt.kind == "kitti-odometry" and gt.T_world_cam.shape == (20, 4, 4)
+    assert np.allclose(gt.T_world_cam[0], np.eye(4), atol=1e-6)  # poses of the first frame
+    travelled = np.linalg.norm(gt.T_world_cam[19][:3, 3] - gt.T_world_cam[0][:3, 3])
+    assert 10 < travelled < 40  # about 1 m per frame (the data README)
+    # sequence 1's file ends without a newline (50 line breaks, 51 poses): all frames have one
+    one = open_source("kitti_odometry", ODOMETRY, sequences=["KITTI_sequence_1"]).frames()
+    assert load_ground_truth(one).T_world_cam.shape == (51, 4, 4)
