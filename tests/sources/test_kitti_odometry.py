@@ -150,7 +150,7 @@ samples_per_frame: 1
     cfg = load_config(tmp_path / "p.yaml")
     assert len(open_source(cfg.source.kind, cfg.source.root, **cfg.source.options()).frames()) == 51
     (tmp_path / "q.yaml").write_text(text.replace("kind: folder", "kind: kitti_odometry"))
-    with pytest.raises(ConfigError, match="unknown key source.'left'"):
+    with pytest.raises(ConfigError, match=r"unknown key source\.'left'"):
         load_config(tmp_path / "q.yaml")
 
 
