@@ -12,13 +12,14 @@ defaults for ``check``), each ``{label: value}``. A checkpoint without ``labels`
 checkpoint, and its ``sigma`` a single number: :func:`labels_of`, :func:`per_label` read both.
 
 Beside each checkpoint ``X.pt`` lies ``X.pt.sha256`` (``sha256sum`` format): the SHA-256 of the
-file, written after it. :func:`load_checkpoint` compares the two, so a flipped bit anywhere in
-the weights is caught before the network is used.
+file, committed with it as one unit (:mod:`calq_common.commit`). :func:`load_checkpoint`
+compares the two (or, while a killed writer's commit is pending, the hash its journal lists),
+so a flipped bit anywhere in the weights is caught before the network is used.
 """
 
 from __future__ import annotations
 
-import hashlib
+import io
 import json
 import math
 from collections.abc import Mapping
@@ -28,6 +29,13 @@ from typing import Any
 import torch
 
 from calq_common.atomic import atomic_path, atomic_write_text
+from calq_common.commit import (
+    commit_files,
+    committed_path,
+    pending_sha256,
+    sha256_bytes,
+    sha256_file,
+)
 from calq_common.errors import CheckpointError, ConfigError
 from calq_train.config import DEFAULT_TOLERANCES, TrainConfig, config_from_dict
 from calq_train.data import Normalisation
@@ -54,45 +62,67 @@ def checksum_path(path: str | Path) -> Path:
     return p.with_name(p.name + ".sha256")
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 22):
-            h.update(block)
-    return h.hexdigest()
+def checkpoint_bytes(obj: Any) -> bytes:
+    """The bytes ``torch.save`` writes for ``obj``."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def checksum_text(name: str, digest: str) -> str:
+    """The checksum file's line (``sha256sum`` format) of the file ``name``."""
+    return f"{digest}  {name}\n"
 
 
 def write_checksum(path: str | Path) -> None:
     """Write ``path``'s SHA-256 to its checksum file (atomically)."""
     p = Path(path)
     try:
-        atomic_write_text(checksum_path(p), f"{_file_sha256(p)}  {p.name}\n")
+        atomic_write_text(checksum_path(p), checksum_text(p.name, sha256_file(p)))
     except OSError as exc:
         raise CheckpointError(f"{p}: cannot write its checksum ({exc.strerror or exc})") from exc
 
 
-def verify_checksum(path: str | Path) -> None:
-    """CheckpointError when ``path`` differs from its checksum file (none: nothing to check)."""
-    p = Path(path)
-    side = checksum_path(p)
+def stored_checksum(path: str | Path) -> str | None:
+    """The SHA-256 that ``path``'s checksum file records; None when there is none.
+    CheckpointError when it is unreadable."""
+    side = checksum_path(path)
     if not side.is_file():
-        return
+        return None
     try:
-        stored = side.read_text(encoding="utf-8").split()[0]
-        actual = _file_sha256(p)
+        return side.read_text(encoding="utf-8").split()[0]
     except (OSError, IndexError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{side}: unreadable checksum file ({exc})") from None
-    if stored != actual:
+
+
+def verify_checksum(path: str | Path) -> None:
+    """CheckpointError when ``path`` differs from its checksum file (none: nothing to check)
+    and from the hash a pending commit lists for it."""
+    p = Path(path)
+    stored = stored_checksum(p)
+    if stored is None:
+        return
+    try:
+        actual = sha256_file(p)
+    except OSError as exc:
+        raise CheckpointError(f"{p}: unreadable checkpoint ({exc.strerror or exc})") from None
+    if actual not in (stored, pending_sha256(p.parent, p.name)):
         raise CheckpointError(
-            f"{p}: damaged checkpoint, its SHA-256 differs from {side.name} (if a fit was "
-            "killed while writing it, fit --resume repairs it)"
+            f"{p}: damaged checkpoint, its SHA-256 differs from {checksum_path(p).name} (if a "
+            "fit was killed while writing it, fit --resume repairs it)"
         )
 
 
 def save_checkpoint(obj: Any, path: str | Path) -> None:
-    """:func:`atomic_torch_save`, then the checksum file beside it."""
-    atomic_torch_save(obj, path)
-    write_checksum(path)
+    """Write the checkpoint ``obj`` to ``path`` and its checksum file, as one unit."""
+    p = Path(path)
+    data = checkpoint_bytes(obj)
+    digest = sha256_bytes(data)
+    files = [(p.name, data), (checksum_path(p).name, checksum_text(p.name, digest).encode())]
+    try:
+        commit_files(p.parent, files)
+    except OSError as exc:
+        raise CheckpointError(f"{p}: cannot write checkpoint ({exc.strerror or exc})") from exc
 
 
 def load_checkpoint(path: str | Path, *, verify: bool = True) -> dict[str, Any]:
@@ -182,9 +212,14 @@ def update_checkpoint(path: str | Path, **values: Any) -> None:
     save_checkpoint(ckpt, path)
 
 
-def resume_config(run_dir: str | Path) -> TrainConfig:
-    """The config stored in ``run_dir/last.pt`` (the base for ``fit --resume``)."""
-    return config_from_dict(load_checkpoint(Path(run_dir) / "last.pt")["config"], "last.pt")
+def resume_config(run_dir: str | Path) -> TrainConfig | None:
+    """The config stored in ``run_dir/last.pt`` (the base for ``fit --resume``; None when there
+    is none). Read from the committed bytes, even those a killed fit left staged, and not
+    verified: ``fit --resume`` repairs the run and checks it before it continues."""
+    path = committed_path(Path(run_dir), "last.pt")
+    if not path.is_file():
+        return None
+    return config_from_dict(load_checkpoint(path, verify=False)["config"], "last.pt")
 
 
 def rectify_settings(attrs: Mapping[str, Any]) -> dict[str, Any]:

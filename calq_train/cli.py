@@ -115,8 +115,8 @@ def fit(
         "workers": workers,
         "device": device,
     }
-    if resume and (Path(out) / "last.pt").is_file():
-        base = resume_config(out)
+    base = resume_config(out) if resume else None
+    if base is not None:
         if config_path is not None:
             base = load_config(config_path)
         config = base.replace(**overrides)

@@ -1,11 +1,11 @@
 """Fitting CalQNet on a shard folder: restore, build, then one step per epoch.
 
 Method section 7: mean squared error on ``wode``, Adam (lr 1e-4), the learning rate halved
-every 20 epochs, dropout, Xavier initialisation, everything seeded. Each epoch writes a row
-of ``RUN_DIR/metrics.csv`` (train loss, test loss, sigma on the ``test`` split), an atomic
-``last.pt`` and, when the test loss improves, ``best.pt``. ``resume`` continues from
-``last.pt``: the batch order depends only on (seed, epoch), and the RNG states are restored,
-so on CPU a resumed run ends with the same weights as an uninterrupted one.
+every 20 epochs, dropout, Xavier initialisation, everything seeded. Each epoch commits, as one
+unit (:mod:`calq_train.rundir`), a row of ``RUN_DIR/metrics.csv`` (train loss, test loss, sigma
+on the ``test`` split), ``last.pt`` and, when the test loss improves, ``best.pt``. ``resume``
+continues from ``last.pt``: the batch order depends only on (seed, epoch), and the RNG states
+are restored, so on CPU a resumed run ends with the same weights as an uninterrupted one.
 
 Multi-GPU / multi-node: launch with ``torchrun``; with ``WORLD_SIZE > 1`` in the environment
 :func:`fit` joins the process group (:mod:`calq_train.distributed`), wraps the model in
@@ -62,6 +62,7 @@ from calq_train.rundir import (
     claim_run_folder,
     commit_epoch,
     metrics_columns,
+    metrics_text,
     refuse_existing_run,
     repair_run,
     write_metrics,
@@ -210,8 +211,9 @@ def _fit(run: _Run, resume: bool, overwrite: bool) -> FitResult:
     if run.rt.is_main:  # the data is fine: now take the run folder, for the fit's life
         lock = claim_run_folder(run.out, resume=resume, overwrite=overwrite)
     try:
-        if resume and run.rt.is_main and run.last_path.is_file():
-            history = repair_run(run.out).get("history", [])
+        repaired = repair_run(run.out) if resume and run.rt.is_main else None
+        if repaired is not None:
+            history = repaired.get("history", [])
             write_metrics(run.out / "metrics.csv", history, metrics_columns(data.labels))
         barrier(run.rt)
         ckpt = _restore(run, data) if resume else None
@@ -408,8 +410,8 @@ def _epoch(run: _Run, data: _Data, training: _Training, loaders: _Loaders, recor
     rngs = gather_objects(rt, _rng_state(training.generator, rt))
     if rt.is_main:
         state = _checkpoint(run, data, training, record, rngs)
-        commit_epoch(run.out, state, improved)
-        write_metrics(run.out / "metrics.csv", record.history, metrics_columns(data.labels))
+        metrics = metrics_text(record.history, metrics_columns(data.labels))
+        commit_epoch(run.out, state, improved, metrics)
         sigmas = ", ".join(f"{v:.4f}" for v in sigma.values())
         names = "" if len(sigma) == 1 else f" ({', '.join(sigma)})"
         run.log(

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 
 import numpy as np
@@ -99,40 +98,55 @@ def _essence(run) -> tuple:
     return (last["epoch"], last["best_epoch"], best["epoch"], weights(last), weights(best), rows)
 
 
+class _Killed(BaseException):
+    """Stands for SIGKILL: no handler catches it."""
+
+
+def _kill_after_step(monkeypatch, at: int) -> dict[str, int]:
+    """Patch the unit commit's steps (:mod:`calq_common.commit`) to die after the ``at``-th."""
+    from calq_common import commit
+
+    calls = {"n": 0}
+    for name in ("_stage", "_write_journal", "_move", "_drop"):
+        real = getattr(commit, name)
+
+        def step(*args, _real=real):
+            _real(*args)
+            calls["n"] += 1
+            if calls["n"] == at:
+                raise _Killed(f"killed after step {at}")
+
+        monkeypatch.setattr(commit, name, step)
+    return calls
+
+
 def test_a_kill_at_any_write_resumes_to_the_uninterrupted_run(tmp_path, monkeypatch):
+    """A real fit killed in an improving epoch's commit (of 12 steps: 5 staged files, the
+    journal, 5 renames, the journal's removal) after the first and the last staged file, the
+    journal, the renames of last.pt, best.pt and metrics.csv, and the removal; then resumed:
+    the uninterrupted run's files. tests/train/test_run_commit.py kills every step of every
+    kind of epoch, of fit's own commit_epoch and repair_run."""
     shards = write_shards(tmp_path / "small", {"train": 4, "test": 4}, seed=3)
     config = load_config(None, {"epochs": 2, "lr": 3e-3, "norm_samples": 4, **QUICK})
     ref = tmp_path / "ref"
     fit(shards, ref, config, log=quiet)
     expected = _essence(ref)
     assert expected[:3] == (2, 2, 2)  # epoch 2 improves: its best.pt write is exercised too
-    real_replace = os.replace
-    calls = {"n": 0}
-    writes = None
-    k = 0
-    while writes is None or k < writes:
-        calls["n"] = 0
-
-        def killed(src, dst, _k=k):
-            calls["n"] += 1
-            if calls["n"] > _k:
-                raise KeyboardInterrupt(f"killed before write {_k + 1}")
-            return real_replace(src, dst)
-
+    first = tmp_path / "first"
+    fit(shards, first, config.replace(epochs=1), log=quiet)
+    calls = _kill_after_step(monkeypatch, 0)
+    fit(shards, tmp_path / "count", config.replace(epochs=1), log=quiet)
+    monkeypatch.undo()
+    assert calls["n"] == 12
+    for k in (1, 5, 6, 7, 9, 11, 12):
         run = tmp_path / f"k{k}"
-        monkeypatch.setattr(os, "replace", killed)
-        try:
-            fit(shards, run, config, log=quiet)
-            writes = calls["n"] if writes is None else writes
-        except KeyboardInterrupt:
-            pass
-        monkeypatch.setattr(os, "replace", real_replace)
-        if writes is None and calls["n"] <= k:
-            writes = calls["n"]
-        fit(shards, run, config, resume=(run / "last.pt").is_file(), log=quiet)
-        assert _essence(run) == expected, f"killed before write {k + 1}"
-        k += 1
-    assert writes == 10  # per epoch: last.pt, best.pt, their checksums, metrics.csv
+        shutil.copytree(first, run)
+        _kill_after_step(monkeypatch, k)
+        with pytest.raises(_Killed):
+            fit(shards, run, config, resume=True, log=quiet)
+        monkeypatch.undo()
+        fit(shards, run, config, resume=True, log=quiet)
+        assert _essence(run) == expected, f"killed after step {k}"
 
 
 # 5 and 8 --------------------------------------------------------------------------------------
