@@ -22,11 +22,12 @@ that loads but looks wrong warns with :class:`CalibrationWarning`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -34,8 +35,10 @@ from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     UNITS,
     CalibrationWarning,
+    RotationWarning,
     as_float_array,
     atomic_write,
+    check_rotation,
     read_text,
 )
 from calq_datagen.formats.euroc import read_euroc
@@ -216,16 +219,19 @@ def load_calibration(
     Returns:
         The calibration, ``T_right_left`` in metres; its ``source`` names the path (and the
         camera pair / mode, the transform used, the unit when not metres). A
-        :class:`CalibrationWarning` reports a baseline outside 5 mm .. 3 m.
+        :class:`CalibrationWarning` reports a baseline outside 5 mm .. 3 m, and one line the
+        rotations that were rounded in the file (|R^T R - I| over 1e-3, up to 0.05) and
+        projected to the nearest rotations.
     """
     fmt = detect_format(path) if format == "auto" else format
     _check_options(path, fmt, format, cameras, rectified, units)
-    if fmt == "opencv":
-        calib = read_opencv(path, image_size=image_size)
-    elif fmt == "kitti_odometry":
-        calib = read_kitti_odometry(path, image_size=image_size, cameras=cameras)  # type: ignore[arg-type]
-    else:
-        calib = _load(Path(path), fmt, cameras, rectified)  # type: ignore[arg-type]
+    with _one_rotation_line():
+        if fmt == "opencv":
+            calib = read_opencv(path, image_size=image_size)
+        elif fmt == "kitti_odometry":
+            calib = read_kitti_odometry(path, image_size=image_size, cameras=cameras)  # type: ignore[arg-type]
+        else:
+            calib = _load(Path(path), fmt, cameras, rectified)  # type: ignore[arg-type]
     if image_size is not None and tuple(image_size) != calib.image_size:
         raise CalibrationError(
             f"the file records image size {calib.width}x{calib.height}, but "
@@ -236,6 +242,32 @@ def load_calibration(
     calib = in_metres(calib, units)
     _warn_implausible(calib, units)
     return calib
+
+
+@contextlib.contextmanager
+def _one_rotation_line() -> Iterator[None]:
+    """Merge the :class:`RotationWarning` of a file's rotations into one line; other warnings
+    pass as they came."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    rotations = [w.message for w in caught if isinstance(w.message, RotationWarning)]
+    for w in caught:
+        if not isinstance(w.message, RotationWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if len(rotations) == 1:
+        warnings.warn(rotations[0], stacklevel=3)
+    elif rotations:
+        worst = max(rotations, key=lambda r: r.deviation)
+        turn = max(r.turn_deg for r in rotations)
+        warnings.warn(
+            f"{worst.path}: {len(rotations)} rotations not orthonormal "
+            f"({', '.join(r.key for r in rotations)}), largest |R^T R - I| = "
+            f"{worst.deviation:.3g} (rounded in the file?); projected to the nearest rotations, "
+            f"which turn a direction by at most {turn:.3g} deg",
+            CalibrationWarning,
+            stacklevel=3,
+        )
 
 
 def _check_options(
@@ -398,6 +430,8 @@ def read_json(path: PathLike) -> StereoCalibration:
         raise CalibrationError(f"expected a string, got {model!r}", path, "distortion_model")
     if not d.get("source"):
         d = {**d, "source": str(path)}
+    R = as_float_array(d["R_right_left"], path, "R_right_left", 9).reshape(3, 3)
+    d = {**d, "R_right_left": check_rotation(R, path, "R_right_left").tolist()}
     try:
         return StereoCalibration.from_dict(d, source=str(path))
     except CalibrationError as exc:

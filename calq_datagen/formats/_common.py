@@ -7,6 +7,7 @@ that names the file and, where there is one, the key.
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -16,15 +17,29 @@ import yaml
 
 from calq_common.atomic import atomic_path
 from calq_common.errors import CalibrationError
-from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.calibration import StereoCalibration, orthonormalize
 
-_ORTHO_LIMIT = 1e-3  # the repair limit of StereoCalibration: larger errors are not rounding
+_ORTHO_QUIET = 1e-3  # the repair limit of StereoCalibration: below it, print precision
+ORTHO_LIMIT = 0.05  # up to it, a rotation rounded in the file: projected, with a warning
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}  # the length unit of a file's translations, in metres
 
 
 class CalibrationWarning(UserWarning):
     """A calibration that loads but looks wrong (implausible baseline, inconsistent chain)."""
+
+
+class RotationWarning(CalibrationWarning):
+    """A rotation of the file rounded beyond print precision, projected to the nearest one
+    (``load_calibration`` merges a file's into one line). Carries the numbers."""
+
+    def __init__(self, path: Path, key: str, deviation: float, turn_deg: float):
+        self.path, self.key, self.deviation, self.turn_deg = path, key, deviation, turn_deg
+        super().__init__(
+            f"{path} [{key}]: rotation not orthonormal, |R^T R - I| = {deviation:.3g} (rounded in "
+            f"the file?); projected to the nearest rotation, which turns a direction by at most "
+            f"{turn_deg:.3g} deg"
+        )
 
 
 class CalqLoader(yaml.SafeLoader):
@@ -116,30 +131,45 @@ def parse_numbers(text: str, path: Path, key: str, n: int | None = None) -> np.n
 
 
 def check_rotation(R: np.ndarray, path: Path, key: str) -> np.ndarray:
-    """Check that ``R`` (3, 3) is a rotation within the repair limit of StereoCalibration."""
+    """``R`` (3, 3) checked as a rotation: returned as it is within print precision
+    (|R^T R - I| <= 1e-3, which StereoCalibration repairs silently), projected to the nearest
+    rotation (SVD, det +1) with a :class:`RotationWarning` up to :data:`ORTHO_LIMIT` (a file
+    rounded to few decimals), refused beyond it or with det <= 0."""
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise CalibrationError(f"expected a 3x3 rotation, got shape {R.shape}", path, key)
     err = float(np.abs(R.T @ R - np.eye(3)).max())
     det = float(np.linalg.det(R))
-    if err > _ORTHO_LIMIT or det <= 0:
+    if not err <= ORTHO_LIMIT or det <= 0:
         raise CalibrationError(
             f"expected an orthonormal rotation with det +1, got |R^T R - I| = {err:.3g}, "
             f"det = {det:.6g}",
             path,
             key,
         )
-    return R
+    if err <= _ORTHO_QUIET:
+        return R
+    warnings.warn(RotationWarning(path, key, err, _projection_turn_deg(R)), stacklevel=2)
+    return orthonormalize(R)
+
+
+def _projection_turn_deg(R: np.ndarray) -> float:
+    """The largest angle (degrees) between ``R v`` and ``P v`` over directions ``v``, ``P``
+    the nearest rotation to ``R`` (3, 3, det > 0). ``R = P S`` with ``S`` symmetric, singular
+    values ``s``: the angle is ``atan((s_max - s_min) / (2 sqrt(s_max s_min)))``."""
+    s = np.linalg.svd(R, compute_uv=False)
+    return float(np.degrees(np.arctan((s[0] - s[-1]) / (2.0 * np.sqrt(s[0] * s[-1])))))
 
 
 def check_transform(M: np.ndarray, path: Path, key: str) -> np.ndarray:
-    """Check a homogeneous (4, 4) rigid transform: rotation block and last row [0 0 0 1]."""
-    M = np.asarray(M, dtype=np.float64)
+    """Check a homogeneous (4, 4) rigid transform: last row [0 0 0 1] and the rotation block
+    (:func:`check_rotation`: the result holds the projected rotation of a rounded file)."""
+    M = np.array(M, dtype=np.float64)
     if M.shape != (4, 4):
         raise CalibrationError(f"expected a 4x4 transform, got shape {M.shape}", path, key)
     if not np.allclose(M[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise CalibrationError(f"expected last row [0, 0, 0, 1], got {M[3].tolist()}", path, key)
-    check_rotation(M[:3, :3], path, key)
+    M[:3, :3] = check_rotation(M[:3, :3], path, key)
     return M
 
 
