@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,8 @@ import click
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import CAMERAS, SIZE
 from calq_datagen.sources import SOURCE_KINDS, open_source_to_read, split_frames
+from calq_datagen.sources.base import Frame
+from calq_datagen.sources.rosbag import BagPair, NoCameraInfoError, RosbagSource
 
 
 @cli.command(name="synth")
@@ -103,9 +106,22 @@ def frames_cmd(
     }
     options = {k: v for k, v in given.items() if v is not None}
     source = open_source_to_read(kind, root, **options)
-    frames = source.frames()
-    for line in source.report.lines():
+    uncalibrated = False
+    try:
+        frames: Sequence[BagPair | Frame] = source.frames()
+        report = source.report
+    except NoCameraInfoError:
+        if not isinstance(source, RosbagSource):
+            raise
+        report, frames = source.list_pairs()
+        uncalibrated = True
+    for line in report.lines():
         click.echo(line)
+    if uncalibrated:
+        click.echo(
+            "no sensor_msgs/CameraInfo pair in the bag: generating will need --calib FILE "
+            "(pipeline: source.calibration)"
+        )
     split = split_frames(frames, ratio=ratio, seed=seed)
     click.echo(
         f"split (ratio {ratio}, seed {seed}): {len(split['train'])} train, "

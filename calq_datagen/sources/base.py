@@ -21,7 +21,7 @@ from bisect import bisect_left
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Protocol, TypeVar
 
 import numpy as np
 
@@ -382,9 +382,17 @@ def _draw(seed: int, frame_id: str) -> float:
     return int.from_bytes(digest, "big") / 2.0**64
 
 
-def split_frames(
-    frames: Sequence[Frame], ratio: float = 0.8, seed: int = 0
-) -> dict[str, list[Frame]]:
+class _Identified(Protocol):
+    """Anything with a frame id: a :class:`Frame`, or a pair listed without a calibration."""
+
+    @property
+    def frame_id(self) -> str: ...
+
+
+_F = TypeVar("_F", bound=_Identified)
+
+
+def split_frames(frames: Sequence[_F], ratio: float = 0.8, seed: int = 0) -> dict[str, list[_F]]:
     """Split by frame: each frame goes to ``train`` when its draw is below ``ratio``, else ``test``.
 
     The draw of a frame depends only on ``(seed, frame_id)``, so the split is deterministic and
@@ -443,7 +451,7 @@ def split_by_sequence(
     }
 
 
-def _check_unique(frames: Sequence[Frame]) -> None:
+def _check_unique(frames: Sequence[_Identified]) -> None:
     seen: set[str] = set()
     for f in frames:
         if f.frame_id in seen:

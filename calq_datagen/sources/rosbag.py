@@ -23,7 +23,8 @@ timestamps the left stamp in seconds.
 
 The calibration is ``calibration`` (a file in any supported format) or else the bag's
 ``sensor_msgs/CameraInfo`` topics next to the image topics (``/cam0/image_raw`` ->
-``/cam0/camera_info``), see :mod:`calq_datagen.formats.camerainfo`.
+``/cam0/camera_info``), see :mod:`calq_datagen.formats.camerainfo`. Listing the pairs needs
+none: :meth:`RosbagSource.list_pairs` pairs a bag without ``CameraInfo`` too.
 
 Listing reads every message of the two image topics once (for its header stamp); a frame holds
 only references (:class:`~calq_datagen.sources.bags.MessageRef`) and :meth:`BagFrame.load`
@@ -67,6 +68,35 @@ from calq_datagen.sources.base import (
 )
 
 TOLERANCE_FRACTION = 4  # default tolerance: the frame period / 4
+
+
+class NoCameraInfoError(SourceError):
+    """A bag without a ``sensor_msgs/CameraInfo`` pair, and no calibration given."""
+
+
+@dataclass(frozen=True)
+class BagPair:
+    """A stereo pair of a bag as listed without a calibration: its frame id, sequence and the
+    left stamp in seconds (:meth:`RosbagSource.list_pairs`)."""
+
+    frame_id: str
+    sequence: str
+    timestamp: float
+
+
+@dataclass(frozen=True)
+class _Matched:
+    """How one sequence's two image topics paired: the messages by stamp, the kept pairs of
+    stamps, the unpaired stamps of each side and the notes for the report."""
+
+    left: dict[int, MessageRef]
+    right: dict[int, MessageRef]
+    kept: list[tuple[int, int]]
+    left_only: list[int]
+    right_only: list[int]
+    notes: tuple[str, ...]
+
+
 _PARTNERS = (("left", "right"), ("Left", "Right"), ("cam0", "cam1"), ("infra1", "infra2"))
 
 
@@ -173,7 +203,7 @@ def bag_calibration(
             the bag's two CameraInfo topics in name order, or those beside its image pair.
 
     Raises:
-        SourceError: no CameraInfo pair in the bag (listing what exists).
+        NoCameraInfoError: no CameraInfo pair in the bag (listing what exists).
         CalibrationError: an unusable CameraInfo (all zeros, an unknown model, ...).
     """
     types = topic_types(reader(bag))
@@ -192,7 +222,7 @@ def bag_calibration(
             topics = (infos[0], infos[1])
         else:
             expected = " and ".join(beside) or "two CameraInfo topics"
-            raise SourceError(
+            raise NoCameraInfoError(
                 f"{bag}: no sensor_msgs/CameraInfo pair (expected {expected}; CameraInfo topics: "
                 f"{', '.join(infos) or 'none'}); give a calibration file as calibration"
             )
@@ -320,22 +350,52 @@ class RosbagSource(SequenceSource):
             self._report = SourceReport(self.kind, self.root, tuple(reports))
         return list(self._frames)
 
-    def _pair(self, layout: SequenceLayout) -> tuple[list[Frame], SequenceReport]:
-        seq = self._sequences[layout.name]
+    def list_pairs(self) -> tuple[SourceReport, list[BagPair]]:
+        """The pairing report and the pairs of the selected sequences without a calibration
+        (what ``frames`` lists for a bag without ``CameraInfo``; generating needs one)."""
+        reports, pairs = [], []
+        for seq in self._select():
+            matched = self._match(seq, seq.notes)
+            reports.append(self._sequence_report(seq.name, seq.topics, matched))
+            pairs += [BagPair(f"{seq.name}/{kl}", seq.name, kl / 1e9) for kl, _ in matched.kept]
+        return SourceReport(self.kind, self.root, tuple(reports)), pairs
+
+    def _match(self, seq: _Sequence, notes: Iterable[str]) -> _Matched:
+        """Pair the two image topics of ``seq`` by header stamp (module docstring)."""
         left, right = self._side(seq, 0), self._side(seq, 1)
         tol, note = self._tolerance(left)
         pairs, left_only, right_only = pair_keys(left, right, tol)
         a, b = seq.topics
         if not pairs:
             raise SourceError(
-                f"{layout.name}: no {a} image has a {b} partner within {tol} ns of its "
+                f"{seq.name}: no {a} image has a {b} partner within {tol} ns of its "
                 f"header.stamp ({len(left)} on {a}, first {min(left)}; {len(right)} on {b}, "
                 f"first {min(right)}); set tolerance_ns or check the topics"
             )
-        notes = list(layout.notes) + ([note] if note else [])
+        notes = list(notes) + ([note] if note else [])
         kept = cast(list[tuple[int, int]], pairs[:: self.every])  # keys are stamps (int)
         if self.every > 1:
             notes.append(f"every {self.every}th pair: {len(kept)} of {len(pairs)} kept")
+        return _Matched(left, right, kept, left_only, right_only, tuple(notes))
+
+    @staticmethod
+    def _sequence_report(name: str, sides: tuple[str, str], matched: _Matched) -> SequenceReport:
+        return SequenceReport(
+            sequence=name,
+            sides=sides,
+            pairs=len(matched.kept),
+            left_only=len(matched.left_only),
+            right_only=len(matched.right_only),
+            first_left_only=tuple(str(k) for k in matched.left_only[:FIRST_NAMES]),
+            first_right_only=tuple(str(k) for k in matched.right_only[:FIRST_NAMES]),
+            notes=matched.notes,
+        )
+
+    def _pair(self, layout: SequenceLayout) -> tuple[list[Frame], SequenceReport]:
+        seq = self._sequences[layout.name]
+        matched = self._match(seq, layout.notes)
+        a, b = seq.topics
+        left, right = matched.left, matched.right
         frames: list[Frame] = [
             BagFrame(
                 frame_id=f"{layout.name}/{kl}",
@@ -347,16 +407,6 @@ class RosbagSource(SequenceSource):
                 left_ref=left[kl],
                 right_ref=right[kr],
             )
-            for kl, kr in kept
+            for kl, kr in matched.kept
         ]
-        report = SequenceReport(
-            sequence=layout.name,
-            sides=layout.sides,
-            pairs=len(kept),
-            left_only=len(left_only),
-            right_only=len(right_only),
-            first_left_only=tuple(str(k) for k in left_only[:FIRST_NAMES]),
-            first_right_only=tuple(str(k) for k in right_only[:FIRST_NAMES]),
-            notes=tuple(notes),
-        )
-        return frames, report
+        return frames, self._sequence_report(layout.name, layout.sides, matched)

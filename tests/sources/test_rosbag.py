@@ -394,6 +394,26 @@ def test_frames_cli_lists_a_bag(tmp_path):
     assert f"rosbag source {bag}: 3 pairs in 1 sequence" in run.stdout
 
 
+def test_frames_cli_lists_a_bag_without_camera_info(tmp_path):
+    """Issue 28, defect 3: listing needs no calibration; it says that generating will."""
+    bag = euroc_bag(tmp_path / "V1_01_easy.bag")
+    run = subprocess.run(
+        [calq_datagen_cli(), "frames", "--kind", "rosbag", bag], capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.splitlines()
+    assert lines[0] == f"rosbag source {bag}: 6 pairs in 1 sequence"
+    assert "generating will need --calib" in run.stdout and "CameraInfo" in run.stdout
+    assert lines[-1].startswith("split (ratio 0.8, seed 0): ") and run.stderr == ""
+    with_calib = subprocess.run(
+        [calq_datagen_cli(), "frames", "--kind", "rosbag", bag, "--calib", MAV0],
+        capture_output=True,
+        text=True,
+    )
+    assert with_calib.stdout.splitlines()[-1] == lines[-1]  # the same pairs, the same split
+    assert "will need --calib" not in with_calib.stdout
+
+
 # -- decoding ----------------------------------------------------------------------------------
 
 
