@@ -44,6 +44,7 @@ then writes ``bench/exp_estimator_results.json`` and prints the table.
 from __future__ import annotations
 
 import argparse
+import csv
 import hashlib
 import json
 import math
@@ -142,10 +143,18 @@ def row_numbers(out: str, estimated: np.ndarray | None) -> dict[str, Any]:
 
 
 def _same_samples(a: str, b: str) -> None:
+    """Refuse two evaluations unless they list the same frames with the same true labels (to
+    float32: the network's loader carries the label as float32)."""
     ta, _ = _predictions(REPO / a / "predictions.csv", VISIBLE)
     tb, _ = _predictions(REPO / b / "predictions.csv", VISIBLE)
-    if not np.array_equal(ta, tb):
-        raise SystemExit(f"{a} and {b} are not the same samples (their true labels differ)")
+    fa, fb = (_frames(REPO / p / "predictions.csv") for p in (a, b))
+    if fa != fb or not np.allclose(ta, tb, rtol=1e-6, atol=0.0):
+        raise SystemExit(f"{a} and {b} are not the same samples (frames or true labels differ)")
+
+
+def _frames(path: Path) -> list[str]:
+    with path.open() as fh:
+        return [row["frame_id"] for row in csv.DictReader(fh)]
 
 
 def decide(rows: dict[str, dict[str, Any]], scale: str) -> dict[str, Any]:
