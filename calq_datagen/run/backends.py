@@ -1,5 +1,7 @@
 """Where the shard tasks run: in this process, in joblib ``loky`` processes, or on Dask (a
-scheduler address or a local cluster). Results arrive in completion order."""
+scheduler address or a local cluster). Results arrive in completion order. The worker
+processes of loky and of the local Dask cluster end once the generating process is gone
+(:func:`exit_with_parent`; :mod:`calq_datagen.run.dask_watch`)."""
 
 from __future__ import annotations
 
@@ -126,6 +128,9 @@ def _execute_dask(
                 )
             )
             client = stack.enter_context(Client(cluster))
+            from calq_datagen.run.dask_watch import ExitWithParent
+
+            client.register_plugin(ExitWithParent(os.getpid()))
         futures = [client.submit(run_task, job, spec, pure=False) for job in pending]
         for fut in as_completed(futures):
             yield fut.result()

@@ -3,6 +3,7 @@ strays, and the messages and values nobody checked (tiny KITTI runs, 64x24)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -253,6 +254,51 @@ def test_loky_workers_exit_when_the_parent_dies(tmp_path):
     parent.kill()
     parent.wait()
     assert wait_gone(child, 10), "the orphaned worker is still running"
+
+
+_NO_DASK_MONITOR = """\
+import distributed.process as p
+p.AsyncProcess._immediate_exit_when_closed = classmethod(lambda cls, pipe: None)
+"""
+
+
+@pytest.mark.parametrize("monitor", ["shipped", "calq-only"])
+def test_dask_workers_exit_when_generate_is_killed(tmp_path, repo_root, monitor):
+    """Issue 28, defect 4: ``generate --backend dask`` killed with SIGKILL while its workers
+    write shards leaves none of them running. ``calq-only`` takes distributed's own monitor
+    out of every process (a ``sitecustomize``), so that calq's watchdog alone must do it."""
+    pytest.importorskip("distributed")
+    psutil = pytest.importorskip("psutil")
+    paths = [os.getcwd()]
+    if monitor == "calq-only":
+        (tmp_path / "site").mkdir()
+        (tmp_path / "site" / "sitecustomize.py").write_text(_NO_DASK_MONITOR)
+        paths.insert(0, str(tmp_path / "site"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-c", "from calq_datagen.cli import main; main()", "generate"]
+    cmd += [str(repo_root / "pipelines" / "kitti_0926.yaml"), "--data-root", str(KITTI_ROOT)]
+    cmd += ["--out", str(out), "--backend", "dask", "--workers", "2", "--no-progress"]
+    cmd += ["--samples-per-frame", "200"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
+    parent = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    workers = []
+    try:
+        end = time.monotonic() + 120
+        while not list(out.rglob("*.tmp-*")) and parent.poll() is None:
+            assert time.monotonic() < end, "no worker started writing a shard"
+            time.sleep(0.2)
+        assert parent.poll() is None, parent.stderr.read() if parent.stderr else ""
+        workers = psutil.Process(parent.pid).children(recursive=True)
+        assert len(workers) >= 2
+        parent.kill()
+        parent.wait()
+        left = [w.pid for w in workers if not wait_gone(w.pid, 15)]
+        assert not left, f"workers {left} still run 15 s after their generate was killed"
+    finally:
+        parent.kill()
+        for w in workers:
+            with contextlib.suppress(psutil.Error):
+                w.kill()
 
 
 def wait_gone(pid: int, seconds: float) -> bool:
