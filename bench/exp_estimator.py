@@ -38,7 +38,8 @@ Decided before any of it ran (this docstring was committed before the first comm
 
 ``python -m bench.exp_estimator run [--scales tolerance paper] [--archs ...]`` generates,
 trains and evaluates what is missing (resumable: section 6's fits are reused where present),
-then writes ``bench/exp_estimator_results.json`` and prints the table.
+then writes ``bench/exp_estimator_results.json`` and prints the table; ``... table`` makes the
+table of what is on disk, running nothing (what is missing is listed as not run).
 """
 
 from __future__ import annotations
@@ -205,34 +206,58 @@ def _code_state() -> dict[str, Any]:
     return {"commit": head, "estimator_files": files, "differ_from_commit": dirty}
 
 
+def _scale_rows(scale: str, args: argparse.Namespace, record: dict[str, Any]) -> None:
+    """The rows of one scale into ``record``; with ``args.what == "table"`` only from what is
+    on disk (what is missing is listed as not run)."""
+    fresh = args.what == "run"
+    shards = f"data/shards/a16_{scale}_uniform"  # bench.exp_archs._shards's folder
+    if fresh:
+        shards = _shards(scale, "uniform", record["commands"])
+    elif not (REPO / shards / "manifest.json").is_file():
+        record["not_run"].append(f"{scale}: every row")
+        return
+    primary = None
+    for band in BANDS[scale]:
+        out = _estimator_dir(scale, band)
+        if fresh:
+            run_estimator(shards, scale, band, record["commands"])
+        elif not (REPO / out / "predictions.csv").is_file():
+            record["not_run"].append(f"{scale}: the estimator at {band:g} px")
+            continue
+        record["rows"][f"{scale}/estimator band {band:g}"] = row_numbers(out, None)
+        primary = primary or out
+    if primary is None:
+        return
+    _, est_pred = _predictions(REPO / primary / "predictions.csv", VISIBLE)
+    for arch in ARCHS:
+        out = f"runs/exp_archs/{_network_key(scale, arch)}/eval_drift"  # _fit's run folder
+        if fresh and arch in args.archs:
+            out = run_network(shards, scale, arch, _load_state())
+        if not (REPO / out / "predictions.csv").is_file():
+            record["not_run"].append(f"{scale}: {arch}")
+            continue
+        _same_samples(primary, out)
+        record["rows"][f"{scale}/{arch}"] = row_numbers(out, np.isfinite(est_pred))
+    record.setdefault("decisions", {})[scale] = decide(record["rows"], scale)
+
+
 def run(args: argparse.Namespace) -> None:
+    """``run``: generate, train and evaluate what is missing, then the table; ``table``: the
+    table of what is on disk. The commands of earlier runs (this file's, and bench.exp_archs's
+    state for the fits) are kept."""
     record: dict[str, Any] = {"date": _now(), "machine": _machine(), "code": _code_state()}
-    record["commands"], record["rows"], record["not_run"] = [], {}, []
-    state = _load_state()
+    old = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    if args.what == "table" and "machine" in old:
+        record["machine"] = old["machine"]  # where the rows ran, not where the table is made
+    record["commands"], record["rows"], record["not_run"] = old.get("commands", []), {}, []
     for scale in SCALES:
         if scale not in args.scales:
             record["not_run"] += [f"{scale}: every row"]
             continue
-        shards = _shards(scale, "uniform", record["commands"])
-        primary = None
-        for band in BANDS[scale]:
-            out = run_estimator(shards, scale, band, record["commands"])
-            record["rows"][f"{scale}/estimator band {band:g}"] = row_numbers(out, None)
-            primary = primary or out
-        assert primary is not None
-        _, est_pred = _predictions(REPO / primary / "predictions.csv", VISIBLE)
-        for arch in ARCHS:
-            if arch not in args.archs:
-                record["not_run"].append(f"{scale}: {arch}")
-                continue
-            out = run_network(shards, scale, arch, state)
-            state = _load_state()
-            record["commands"] += [c for c in state["commands"] if c not in record["commands"]]
-            _same_samples(primary, out)
-            record["rows"][f"{scale}/{arch}"] = row_numbers(out, np.isfinite(est_pred))
-        record.setdefault("decisions", {})[scale] = decide(record["rows"], scale)
+        _scale_rows(scale, args, record)
+        arch_commands = _load_state()["commands"]
+        record["commands"] += [c for c in arch_commands if c not in record["commands"]]
         _write(record)
-    _write(record)
     print("\n".join(markdown(record)))
 
 
@@ -286,10 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scales", nargs="+", default=list(SCALES), choices=SCALES)
     ap.add_argument("--archs", nargs="+", default=list(ARCHS), choices=ARCHS)
     args = ap.parse_args(argv)
-    if args.what == "run":
-        run(args)
-    else:
-        print("\n".join(json.loads(RESULTS.read_text())["markdown"]))
+    run(args)
     return 0
 
 
