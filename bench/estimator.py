@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from calq_check.estimate import estimate
-from calq_check.geometric import PARAMETERS, RowData, RowField
+from calq_check.geometric import PARAMETERS, RowData, RowField, reference_field
 from calq_check.matching import MatchSettings
 from calq_check.reference import RowReader
 from calq_common.images import read_image
@@ -98,7 +98,7 @@ class _Sequence:
         calib = kitti_odometry_calibration(root, (pairs[0][0].shape[1], pairs[0][0].shape[0]))
         reader = RowReader(calib, rectified=True, settings=MatchSettings(matcher=matcher))
         ref = REFERENCES[reference]
-        field = RowField.fit(RowData.concat([reader.rows(*pairs[i]) for i in ref]))
+        field = reference_field([reader.rows(*pairs[i]) for i in ref], reader.rig)
         evaluated = [i for i in range(len(pairs)) if i not in ref]
         return cls(calib, reader, pairs, field, evaluated)
 

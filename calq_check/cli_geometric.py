@@ -94,23 +94,29 @@ def _common(f):
 @click.option("--out", required=True, type=PATH, help="The reference file to write (JSON).")
 def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, out) -> None:
     """Record the rig's static row field over frames you declare good."""
-    from calq_check.geometric import RowData, RowField
+    from calq_check.geometric import LEAVE_ONE_OUT_MIN, RowData, reference_field
     from calq_check.reference import reference_document, write_reference
 
     cal = _calibration(calib, fmt, image_size)
     reader = _reader(cal, rectified, matcher)
     frames = _pairs(lefts, rights, pairs)
-    rows = RowData.concat([reader.rows_of_files(a, b) for _, a, b in frames])
-    if len(rows) < 100:
+    per_frame = [reader.rows_of_files(a, b) for _, a, b in frames]
+    n = len(RowData.concat(per_frame))
+    if n < 100:
         raise ConfigError(
-            f"only {len(rows)} matches over {len(frames)} frames: a reference "
-            f"needs at least 100 (more, textured frames)"
+            f"only {n} matches over {len(frames)} frames: a reference needs at least 100 "
+            "(more, textured frames)"
         )
-    field = RowField.fit(rows)
+    field = reference_field(per_frame, reader.rig)
     write_reference(out, reference_document(field, cal, [n for n, _, _ in frames], rectified))
+    scale = (
+        f"sigma scale {field.sigma_scale:.2f} (measured on these frames)"
+        if field.sigma_scale is not None
+        else f"no sigma scale (it needs {LEAVE_ONE_OUT_MIN} frames or more)"
+    )
     click.echo(
-        f"reference {out}: {len(frames)} frames, {len(rows)} matches, residual "
-        f"{field.scale * reader.rig.f:.3f} px (calibration {cal.source})"
+        f"reference {out}: {len(frames)} frames, {n} matches, residual "
+        f"{field.scale * reader.rig.f:.3f} px, {scale} (calibration {cal.source})"
     )
 
 

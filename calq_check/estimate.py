@@ -52,7 +52,9 @@ DRAWS = 200
 # calibration set (the synthetic street of seed 1, 50 drifts within 1.5 d_thr, a reference of
 # 10 of its frames, 696x256): the median |error| / sigma over the five parameters, divided by
 # the normal's 0.6745; ``python -m bench.estimator --sigma-scale``. Applied to every sigma and
-# interval; checked on seed 0 (tests/check) and on the real KITTI frames (BENCHMARKS 7).
+# interval; checked on seed 0 (tests/check) and on the real KITTI frames (BENCHMARKS 7). A
+# reference recorded by calq-check reference measures its rig's own factor on its frames
+# (geometric.reference_field), which replaces this one.
 SIGMA_SCALE = 1.2  # measured 1.184 (BENCHMARKS 7)
 VALID, UNCERTAIN, RECALIBRATE = "valid", "uncertain", "recalibrate"
 DEFAULT_TOLERANCES = {"misalignment_px": 1.0, "depth_error": 0.02}
@@ -259,7 +261,8 @@ def estimate(
     if n < MIN_MATCHES:
         return _too_few(len(data), n, reference is not None)
     raw = fit_drift(rows, rig, reference)
-    fit = RobustFit(raw.coef, raw.cov * SIGMA_SCALE**2, raw.scale, raw.weights)
+    k = SIGMA_SCALE if reference is None or reference.sigma_scale is None else reference.sigma_scale
+    fit = RobustFit(raw.coef, raw.cov * k**2, raw.scale, raw.weights)
     d = as_drift(fit.coef)
     drift: dict[str, float | None] = dict(zip(PARAMETERS, fit.coef.tolist(), strict=True))
     sigma: dict[str, float | None] = dict(

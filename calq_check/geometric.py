@@ -21,6 +21,7 @@ five-parameter fit. Pure computation on arrays.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -261,12 +262,15 @@ class RowField:
         cov: (19, 19) their covariance.
         matches: how many matches it was fitted on.
         scale: the residual scale of that fit (normalised units).
+        sigma_scale: the factor that makes the drift's sigmas honest on this rig, measured on
+            the reference frames themselves (:func:`reference_field`); None: not measured.
     """
 
     coef: F64
     cov: F64
     matches: int
     scale: float
+    sigma_scale: float | None = None
 
     @classmethod
     def fit(cls, data: RowData) -> RowField:
@@ -287,6 +291,7 @@ class RowField:
             "cov": self.cov.tolist(),
             "matches": self.matches,
             "scale": self.scale,
+            "sigma_scale": self.sigma_scale,
         }
 
     @classmethod
@@ -298,7 +303,11 @@ class RowField:
         n = _field_design(np.zeros(1), np.zeros(1), np.zeros(1)).shape[1]
         if coef.shape != (n,) or cov.shape != (n, n) or not np.all(np.isfinite(coef)):
             raise ValueError(f"field: expected {n} finite coefficients and an {n}x{n} covariance")
-        return cls(coef, cov, int(d["matches"]), float(d["scale"]))
+        sigma_scale = d.get("sigma_scale")
+        if sigma_scale is not None and not float(sigma_scale) > 0:
+            raise ValueError(f"field: sigma_scale must be positive, got {sigma_scale!r}")
+        scale = None if sigma_scale is None else float(sigma_scale)
+        return cls(coef, cov, int(d["matches"]), float(d["scale"]), scale)
 
 
 # -- the drift ----------------------------------------------------------------------------------
@@ -394,6 +403,29 @@ def drift_vector(theta: F64, rig: RowRig) -> F64:
     rhs = np.asarray(theta[3:5], np.float64) - (R2 @ ((np.eye(3) - dR) @ rig.T))[1:3]
     t_yz = np.linalg.solve(R2[1:3, 1:3], rhs)
     return np.array([0.0, t_yz[0], t_yz[1], *angles])
+
+
+LEAVE_ONE_OUT_MIN = 4  # reference frames needed to measure a rig's sigma scale
+
+
+def reference_field(frames: Sequence[RowData], rig: RowRig) -> RowField:
+    """The static row field of reference frames (declared undrifted), with the rig's sigma
+    scale measured on them: each frame's drift is fitted against the field of the others
+    (leave one out); their drift is zero, so ``|estimate| / sigma`` of the five parameters
+    shows how much the fit's sigmas understate the frame-to-frame scatter (errors correlated
+    across a whole frame: the scene, the interpolation phase). The scale is their median
+    divided by a normal's 0.6745, and never below 1. Fewer than ``LEAVE_ONE_OUT_MIN`` frames:
+    not measured (None)."""
+    field = RowField.fit(RowData.concat(list(frames)))
+    if len(frames) < LEAVE_ONE_OUT_MIN:
+        return field
+    z: list[float] = []
+    for i, rows in enumerate(frames):
+        others = RowField.fit(RowData.concat([f for j, f in enumerate(frames) if j != i]))
+        fit = fit_drift(rows, rig, others)
+        z.extend(np.abs(fit.coef) / np.sqrt(np.diag(fit.cov)))
+    scale = max(1.0, float(np.median(z)) / 0.6745)
+    return dataclasses.replace(field, sigma_scale=scale)
 
 
 def as_drift(p: F64) -> F64:

@@ -379,3 +379,14 @@ def test_the_labels_of_many_drifts_at_once_are_section_10s() -> None:
         one = harm_labels(RectifiedRig.of(rect, apply_disturbance(calib, d)), Crop(0, 0, 1392, 512))
         assert mis[k] == pytest.approx(one.misalignment_px, rel=1e-9)
         assert dep[k] == pytest.approx(one.depth_error, rel=1e-9, abs=1e-15)
+
+
+def test_a_reference_measures_its_rigs_sigma_scale(street: tuple) -> None:
+    from calq_check.geometric import reference_field
+
+    _, renderer, reader, _ = street
+    frames = [reader.rows(*renderer.render_pair(i)) for i in (0, 3, 6, 9, 12)]
+    field = reference_field(frames, reader.rig)
+    assert field.sigma_scale is not None and 1.0 <= field.sigma_scale < 5.0
+    assert RowField.from_dict(field.to_dict()).sigma_scale == field.sigma_scale
+    assert reference_field(frames[:3], reader.rig).sigma_scale is None  # too few to measure
