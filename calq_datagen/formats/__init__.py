@@ -413,6 +413,10 @@ def read_json(path: PathLike) -> StereoCalibration:
             path,
             "K_left",
         ) from exc
+    except RecursionError:
+        raise CalibrationError(
+            "JSON nested too deeply to read, expected a calq calibration", path, "K_left"
+        ) from None
     if not isinstance(d, dict):
         raise CalibrationError(f"expected a JSON object, got {type(d).__name__}", path, "K_left")
     for key, n in _JSON_ARRAYS.items():

@@ -274,6 +274,10 @@ def load_yaml(
             path,
             _key_at_line(body, line) or first_key,
         ) from exc
+    except RecursionError:
+        raise CalibrationError(
+            f"YAML nested too deeply to read, expected {what}", path, first_key
+        ) from None
     if not isinstance(data, dict):
         raise CalibrationError(
             f"expected {what} (a YAML mapping of keys), got a YAML {type(data).__name__}",

@@ -33,6 +33,17 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tif
 FIRST_NAMES = 5  # unmatched names kept per side in a report
 
 
+def read_text_file(path: Path) -> str:
+    """The UTF-8 text of a layout's index file (timestamps, ``data.csv``); SourceError naming
+    the file when it is unreadable or not UTF-8 text."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SourceError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise SourceError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+
+
 @dataclass(frozen=True)
 class Frame:
     """One raw stereo pair of a sequence (paths only; :meth:`load` reads the images).

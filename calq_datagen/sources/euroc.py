@@ -31,6 +31,7 @@ from calq_datagen.sources.base import (
     SequenceLayout,
     SequenceSource,
     list_images,
+    read_text_file,
     select_names,
 )
 
@@ -45,10 +46,9 @@ def read_data_csv(path: Path) -> dict[int, Entry]:
     """
     out: dict[int, Entry] = {}
     folder = path.parent / "data"
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SourceError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    text = read_text_file(path)
+    if "\x00" in text:
+        raise SourceError(f"{path}: holds a NUL byte, expected 'timestamp_ns,filename' rows")
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
         if not row or not row[0].strip() or row[0].lstrip().startswith("#"):
             continue

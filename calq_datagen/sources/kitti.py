@@ -31,7 +31,13 @@ from pathlib import Path
 
 from calq_common.errors import ConfigError, SourceError
 from calq_datagen.geometry.calibration import StereoCalibration
-from calq_datagen.sources.base import Entry, SequenceLayout, SequenceSource, select_names
+from calq_datagen.sources.base import (
+    Entry,
+    SequenceLayout,
+    SequenceSource,
+    read_text_file,
+    select_names,
+)
 
 CALIB_FILE = "calib_cam_to_cam.txt"
 _DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
@@ -62,10 +68,7 @@ def read_timestamps(path: Path) -> list[float]:
         SourceError: naming the file and line when a line is not a timestamp.
     """
     out = []
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise SourceError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    lines = read_text_file(path).splitlines()
     for i, line in enumerate(lines, start=1):
         if not line.strip():
             continue
