@@ -84,7 +84,8 @@ def spearman(x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
     ranked worst; so may ``x``: a depth error with no positive disparity left)."""
     keep = ~np.isnan(x) & ~np.isnan(y)
     n = int(keep.sum())
-    if n < 3 or np.ptp(x[keep]) == 0 or np.ptp(y[keep]) == 0:
+    constant = np.unique(x[keep]).size < 2 or np.unique(y[keep]).size < 2  # every run failed too
+    if n < 3 or constant:
         return {"r": None, "p": None, "n": n, "ci95": None}
     from scipy.stats import spearmanr  # heavy: see _rank_corr
 

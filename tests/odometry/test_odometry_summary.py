@@ -242,3 +242,12 @@ def test_trial_result_reads_records_without_harm_labels():
     old = {k: v for k, v in d.items() if k not in ("misalignment_px", "depth_error")}
     back = TrialResult.from_dict(old)
     assert math.isnan(back.misalignment_px) and math.isnan(back.depth_error)
+
+
+def test_every_trial_failed_gives_no_correlation_and_a_writable_summary():
+    """Issue 28: every run failed (no ATE; ranked worst, +inf): Spearman is undefined (None),
+    not a NaN that summary.json cannot hold."""
+    results = [_result(k, 0.1 * k, 0.2 * k, math.nan, tracked=False) for k in range(6)]
+    summary = summarize(results)
+    assert spearman(np.arange(6.0), np.full(6, np.inf))["r"] is None
+    json.dumps(summary, allow_nan=False)  # as write_outputs does
