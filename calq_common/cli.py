@@ -1,4 +1,11 @@
-"""The one place that turns calq's user errors into a CLI exit: one line on stderr, code 2."""
+"""The one place that turns calq's user errors into a CLI exit: one line on stderr, code 2.
+
+Ctrl-C in any verb is one line too (``<prog>: interrupted``) and exit code 130. What the verb
+leaves is its own: every file calq writes reaches its final name atomically, so nothing
+half-written is left under one, and the verbs that resume (``generate``, ``fit --resume``,
+``odometry``) resume from what was finished. Pool workers leave the signal to the main process
+(:mod:`calq_common.workers`), so no worker prints a traceback of its own.
+"""
 
 from __future__ import annotations
 
@@ -21,8 +28,12 @@ def run_cli(group: click.Group, args: list[str] | None = None) -> None:
         rv = group.main(args=args, prog_name=prog, standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
-        click.echo(f"{prog}: aborted", err=True)
+    except click.exceptions.Abort as exc:
+        interrupted = isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt)
+        click.echo(f"{prog}: {'interrupted' if interrupted else 'aborted'}", err=True)
+        sys.exit(130)
+    except KeyboardInterrupt:  # outside click's own handling: while a verb's context closes
+        click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
     except click.ClickException as exc:
         ctx = getattr(exc, "ctx", None)

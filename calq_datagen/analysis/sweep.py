@@ -19,6 +19,7 @@ at 0), re-rectify a real raw pair with the disturbed calibration exactly as the 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
@@ -29,6 +30,7 @@ import numpy as np
 
 from calq_common.errors import ConfigError, ImageError
 from calq_common.progress import Progress
+from calq_common.workers import init_worker
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance, d_thr_vector
 from calq_datagen.geometry.epipolar import DEFAULT_RATIO, MIN_MATCHES, epipolar_error
@@ -361,7 +363,13 @@ def _run(
         from joblib import Parallel, delayed
 
         # loky processes; the images are memory-mapped into the workers once, not pickled per task.
-        parallel = Parallel(n_jobs=workers, backend="loky", return_as="generator")
+        parallel = Parallel(
+            n_jobs=workers,
+            backend="loky",
+            return_as="generator",
+            initializer=init_worker,
+            initargs=(os.getpid(),),
+        )
         results = parallel(
             delayed(_evaluate)(t.left, t.right, t.calib_true, d, t.d_thr, t.spec, True)
             for d in disturbances

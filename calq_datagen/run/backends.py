@@ -1,25 +1,25 @@
 """Where the shard tasks run: in this process, in joblib ``loky`` processes, or on Dask (a
 scheduler address or a local cluster). Results arrive in completion order. The worker
-processes of loky and of the local Dask cluster end once the generating process is gone
-(:func:`exit_with_parent`; :mod:`calq_datagen.run.dask_watch`)."""
+processes of loky and of the local Dask cluster leave Ctrl-C to the generating process and end
+once it is gone (:mod:`calq_common.workers`; :mod:`calq_datagen.run.dask_watch`)."""
 
 from __future__ import annotations
 
 import contextlib
 import errno
 import os
-import threading
-import time
 from collections.abc import Iterator, Sequence
 
 import cv2
 
 from calq_common.errors import ConfigError, ShardError
+from calq_common.workers import exit_with_parent, init_worker
 from calq_datagen.run.output import ShardResult
 from calq_datagen.run.plan import ShardJob
 from calq_datagen.run.worker import RunSpec, run_shard
 
 BACKENDS = ("loky", "dask")
+__all__ = ["BACKENDS", "execute", "exit_with_parent", "run_task"]
 
 
 def execute(
@@ -49,26 +49,10 @@ def execute(
         n_jobs=workers,
         backend="loky",
         return_as="generator_unordered",
-        initializer=exit_with_parent,
+        initializer=init_worker,
         initargs=(os.getpid(),),
     )
     yield from parallel(delayed(run_task)(job, spec) for job in pending)
-
-
-_WATCH_PERIOD_S = 1.0
-
-
-def exit_with_parent(parent: int) -> None:
-    """Worker initialiser: a daemon thread ends this process once ``parent`` is gone (its
-    parent changes: SIGKILL of the main process leaves no one to stop loky's workers)."""
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(_WATCH_PERIOD_S)
-        os._exit(1)
-
-    if os.getppid() == parent:
-        threading.Thread(target=watch, name="calq-exit-with-parent", daemon=True).start()
 
 
 def _disk_full(exc: BaseException) -> bool:

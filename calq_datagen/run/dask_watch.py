@@ -1,10 +1,10 @@
 """The Dask backend's watchdog for a lost parent (imported only with ``--backend dask``).
 
-The local cluster's workers are processes of the generating process. A worker plugin starts
-:func:`~calq_datagen.run.backends.exit_with_parent` in each (those that start later too): once
-the generating process is gone -- killed with SIGKILL, which runs no cleanup -- its workers end
-within a second instead of finishing their shards for no one. distributed has a monitor of its
-own in its processes; calq's does not rest on that internal.
+The local cluster's workers are processes of the generating process. A worker plugin runs
+:func:`~calq_common.workers.init_worker` in each (those that start later too): a Ctrl-C is left
+to the generating process, and once that is gone -- killed with SIGKILL, which runs no cleanup
+-- its workers end within a second instead of finishing their shards for no one. distributed
+has a monitor of its own in its processes; calq's does not rest on that internal.
 """
 
 from __future__ import annotations
@@ -13,11 +13,12 @@ from typing import Any
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from calq_datagen.run.backends import exit_with_parent
+from calq_common.workers import init_worker
 
 
 class ExitWithParent(WorkerPlugin):
-    """Ends each worker process once the process ``parent`` (the generator) is gone."""
+    """Leaves Ctrl-C to the process ``parent`` (the generator) and ends each worker process
+    once it is gone."""
 
     name = "calq-exit-with-parent"
 
@@ -25,4 +26,4 @@ class ExitWithParent(WorkerPlugin):
         self.parent = parent
 
     def setup(self, worker: Any) -> None:
-        exit_with_parent(self.parent)
+        init_worker(self.parent)

@@ -48,6 +48,7 @@ import numpy as np
 from calq_common.errors import SourceError
 from calq_common.images import write_image
 from calq_common.progress import Progress
+from calq_common.workers import init_worker
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.synthetic.depthmap import write_inverse_depth
 from calq_datagen.synthetic.render import (
@@ -288,7 +289,13 @@ def _render_all(
         return
     from joblib import Parallel, delayed
 
-    pool = Parallel(n_jobs=workers, backend="loky", return_as="generator_unordered")
+    pool = Parallel(
+        n_jobs=workers,
+        backend="loky",
+        return_as="generator_unordered",
+        initializer=init_worker,
+        initargs=(os.getpid(),),
+    )
     for n, _ in pool(delayed(_render_chunk)(*task) for task in tasks):
         if progress:
             progress(n)

@@ -256,6 +256,31 @@ def test_loky_workers_exit_when_the_parent_dies(tmp_path):
     assert wait_gone(child, 10), "the orphaned worker is still running"
 
 
+def test_pool_workers_leave_ctrl_c_to_the_main_process(tmp_path):
+    """A terminal's Ctrl-C reaches every worker of a pool too: with calq's initialiser a worker
+    goes on (its main process stops the run), without it a worker dies with a traceback."""
+    script = (
+        "import os, signal\n"
+        "from joblib import Parallel, delayed\n"
+        "from calq_common.workers import init_worker\n"
+        "def task(i):\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    return i\n"
+        "pool = Parallel(n_jobs=2, backend='loky', initializer=init_worker,\n"
+        "                initargs=(os.getpid(),))\n"
+        "print(sum(pool(delayed(task)(i) for i in range(6))))\n"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": os.getcwd()},
+    )
+    assert p.returncode == 0 and p.stdout.strip() == "15", p.stderr
+    assert "Traceback" not in p.stderr
+
+
 _NO_DASK_MONITOR = """\
 import distributed.process as p
 p.AsyncProcess._immediate_exit_when_closed = classmethod(lambda cls, pipe: None)
