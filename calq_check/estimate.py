@@ -8,8 +8,9 @@ calibration) and:
   and ``depth_error`` over section 10's grid from the estimated drift (the harm labels of
   :mod:`calq_datagen.geometry.harm`, ``t_x = 0``: the rows do not see the baseline length);
 - without one: the measured row field is the rig's whole row error. ``misalignment_px`` is the
-  RMS over the grid of a smooth field fitted to this frame's rows; the yaw (``beta``) and the
-  depth error are "needs a reference" (a static lens pattern shapes the rows like a yaw).
+  RMS of a smooth field fitted to the rows, read at the matches (where the scene is); the yaw
+  (``beta``) and the depth error are "needs a reference" (a static lens pattern shapes the
+  rows like a yaw).
 
 Intervals are 95 % (2.5 and 97.5 percentiles of the labels of ``DRAWS`` parameter draws from
 the fit's normal distribution); sigmas are 1 sigma. The tolerance rule: a label is *valid* when
@@ -172,24 +173,24 @@ def _draws(fit: RobustFit, n: int = DRAWS) -> F64:
     return out
 
 
-def _grid_rows(rig: RowRig, disparities: tuple[float, ...]) -> tuple[F64, F64, F64]:
-    """``(u, v, delta)`` of section 10's grid points, one per disparity."""
-    xy = grid_pixels(_full_crop(rig))
-    disp = np.asarray(disparities, np.float64)
-    x = np.repeat(xy[:, 0], len(disp))
-    y = np.repeat(xy[:, 1], len(disp))
-    dd = np.tile(disp, len(xy))
-    return (x - dd - rig.cx) / rig.f, (y - rig.cy) / rig.f, dd / rig.f
+def _field_misalignment(data: RowData, rig: RowRig) -> Interval:
+    """The RMS of a smooth field fitted to the measured rows, over the matches (no reference).
 
-
-def _field_misalignment(data: RowData, rig: RowRig, disparities: tuple[float, ...]) -> Interval:
-    """RMS over the grid of a smooth field fitted to the measured rows (no reference)."""
+    Read where the scene gives matches, at its own depths: section 10's grid would have the
+    polynomial extrapolate into the sky, blank walls and disparities the scene does not show
+    (on the synthetic street 0.3 to 0.9 px of invented rows where the matches' field is
+    0.06 px). The mean square is corrected for the fit's noise, ``mean((D c)^2) -
+    mean(diag(D cov D^T))`` (a noisy field's RMS is biased upward), by twice that term for the
+    interval's draws, which add the same noise again."""
     fitted = RowField.fit(data)
-    u, v, delta = _grid_rows(rig, disparities)
-    D = fitted.design(u, v, delta)
-    rms = lambda c: float(np.sqrt(np.mean((D @ c) ** 2))) * rig.f  # noqa: E731
+    D = fitted.design(data.u, data.v, data.delta)
+    noise = float(np.mean(np.einsum("ij,jk,ik->i", D, fitted.cov, D)))
+
+    def rms(c: F64, times: float) -> float:
+        return float(np.sqrt(max(0.0, float(np.mean((D @ c) ** 2)) - times * noise))) * rig.f
+
     draws = _draws(RobustFit(fitted.coef, fitted.cov, fitted.scale, np.ones(0)))
-    return _interval(np.array([rms(c) for c in draws]), rms(fitted.coef))
+    return _interval(np.array([rms(c, 2.0) for c in draws]), rms(fitted.coef, 1.0))
 
 
 def judge(
@@ -273,7 +274,7 @@ def estimate(
     if reference is None:
         drift["beta"] = sigma["beta"] = None
         missing["beta"] = missing["depth_error"] = NEEDS_REFERENCE
-        labels["misalignment_px"] = _field_misalignment(rows, rig, disparities)
+        labels["misalignment_px"] = _field_misalignment(rows, rig)
         labels["depth_error"] = None
     else:
         draws = np.stack([d, *(as_drift(c) for c in _draws(fit))])

@@ -21,6 +21,7 @@ Pure computation on arrays; no file I/O.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -172,6 +173,35 @@ def match_sift(left: U8, right: U8, s: MatchSettings) -> RowMatches:
     gl, gr = _gray("left", left), _gray("right", right)
     pl, pr = _sift_candidates(gl, gr, s)
     return _refined(gl, gr, pl, pr, s)
+
+
+WIDE_BAND_FRACTION = 0.2  # the band of the second matching, a fraction of the image height
+EDGE_SHARE = 0.25  # share of the band's matches in its outer half that sends a frame wide
+MIN_IN_BAND = 40  # fewer matches in the band send a frame wide (the estimator's minimum)
+
+
+def match_rows_widening(
+    left: U8, right: U8, settings: MatchSettings | None = None
+) -> tuple[RowMatches, bool]:
+    """:func:`match_rows`, matched again in a band of ``WIDE_BAND_FRACTION`` of the image height
+    when the rows prior may have cut the rig's real offsets: fewer than ``MIN_IN_BAND`` matches,
+    or more than ``EDGE_SHARE`` of them in the band's outer half (a rig far out of calibration:
+    0.05 rad about x moves rows by 50 px at 1392x512 and leaves no match within 8 px). The wide
+    matches are kept when there are at least ``MIN_IN_BAND`` and more than in the band.
+
+    Returns:
+        The matches and whether they come from the wide band.
+    """
+    s = settings or MatchSettings()
+    found = match_rows(left, right, s)
+    dy = np.abs(found.right[:, 1] - found.left[:, 1])
+    near_edge = len(dy) > 0 and float(np.mean(dy > s.band_px / 2)) > EDGE_SHARE
+    if len(dy) < MIN_IN_BAND or near_edge:
+        band = max(s.band_px, WIDE_BAND_FRACTION * np.asarray(left).shape[0])
+        wide = match_rows(left, right, dataclasses.replace(s, band_px=band))
+        if len(wide) >= MIN_IN_BAND and len(wide) > len(found):
+            return wide, True
+    return found, False
 
 
 def match_rows(left: U8, right: U8, settings: MatchSettings | None = None) -> RowMatches:

@@ -31,7 +31,7 @@ from calq_check.geometric import (
     corrected_extrinsics,
     identity_rectification,
 )
-from calq_check.matching import MatchSettings, match_rows
+from calq_check.matching import MatchSettings, match_rows_widening
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalqError, ConfigError, ImageError
 from calq_common.images import read_image
@@ -87,8 +87,14 @@ class RowReader:
         )
 
     def rows(self, left: np.ndarray, right: np.ndarray) -> RowData:
-        rl, rr = self.rectify(left, right)
-        return RowData.of(match_rows(rl, rr, self.settings), self.rig)
+        """The rows of a pair (rectified first unless ``rectified``)."""
+        return self.rows_and_band(*self.rectify(left, right))[0]
+
+    def rows_and_band(self, left: np.ndarray, right: np.ndarray) -> tuple[RowData, bool]:
+        """The rows of a pair already rectified with the stored calibration, and whether they
+        were matched in the wide band (:func:`calq_check.matching.match_rows_widening`)."""
+        matches, wide = match_rows_widening(left, right, self.settings)
+        return RowData.of(matches, self.rig), wide
 
     def rows_of_files(self, left: Path, right: Path) -> RowData:
         return self.rows(read_image(left), read_image(right))

@@ -16,10 +16,8 @@ first decision (valid or recalibrate), or as :class:`calq_check.aggregate.Stream
 - **Rows beyond the band.** The matcher's rows prior keeps matches within ``band_px`` rows
   (:class:`calq_check.matching.MatchSettings`, 8 px), but a rig far out of calibration offsets
   its rows by more: 0.05 rad about x is 50 px at 1392x512, 17 px at 464x172, and gives no match
-  at all within 8 px. When a frame gives fewer than ``MIN_MATCHES`` matches in the band, or more
-  than :data:`EDGE_SHARE` of them in its outer half, it is matched again within
-  :data:`WIDE_BAND_FRACTION` of the image height, and those rows are kept when there are at least
-  ``MIN_MATCHES`` of them and more than in the band.
+  at all within 8 px. Such a frame is matched again in a wider band
+  (:func:`calq_check.matching.match_rows_widening`, which :class:`RowReader` applies).
 
 Its text is :mod:`calq_check.rowtext`'s.
 """
@@ -37,7 +35,6 @@ import numpy as np
 from calq_check.aggregate import UNTIL_DECIDED, StreamOptions
 from calq_check.estimate import (
     DEFAULT_TOLERANCES,
-    MIN_MATCHES,
     RECALIBRATE,
     UNCERTAIN,
     VALID,
@@ -46,16 +43,13 @@ from calq_check.estimate import (
 )
 from calq_check.frames import FrameLoader, LiveFrame, StreamSource, open_frame_loaders
 from calq_check.geometric import RowData, RowField
-from calq_check.matching import DEFAULT_MATCHER, MatchSettings, match_rows
+from calq_check.matching import DEFAULT_MATCHER, MatchSettings
 from calq_check.reference import RowReader, calibration_hash, read_reference
 from calq_check.result import CheckResult, flag_of
 from calq_check.still import StillScene
 from calq_common.errors import ConfigError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
-
-WIDE_BAND_FRACTION = 0.2  # the band of the second matching, a fraction of the image height
-EDGE_SHARE = 0.25  # share of the band's matches in its outer half that sends a frame wide
 
 
 def estimator_labels(reference: bool) -> tuple[str, ...]:
@@ -157,16 +151,7 @@ class RowMethod:
     def rows(self, rig: RowRigOf, left: np.ndarray, right: np.ndarray) -> tuple[RowData, bool]:
         """The rows of a rectified pair, and whether they were matched again in the wide band
         (module docstring)."""
-        s = self.match_settings
-        found = match_rows(left, right, s)
-        dy = np.abs(found.right[:, 1] - found.left[:, 1])
-        near_edge = len(dy) > 0 and float(np.mean(dy > s.band_px / 2)) > EDGE_SHARE
-        if len(dy) < MIN_MATCHES or near_edge:
-            band = max(s.band_px, WIDE_BAND_FRACTION * left.shape[0])
-            wide = match_rows(left, right, dataclasses.replace(s, band_px=band))
-            if len(wide.left) >= MIN_MATCHES and len(wide.left) > len(found.left):
-                return RowData.of(wide, rig.reader.rig), True
-        return RowData.of(found, rig.reader.rig), False
+        return rig.reader.rows_and_band(left, right)
 
     def estimate(self, rows: list[RowData], rig: RowRigOf) -> Estimate:
         """The estimator over ``rows`` (one per frame) of ``rig``."""

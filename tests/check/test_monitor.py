@@ -78,12 +78,16 @@ def test_check_pairs_stops_at_the_decision_and_reports_the_frames_used(ckpt, pai
 
 
 def test_check_pairs_on_the_command_line(capsys, ckpt, pairs, tmp_path):
-    code, out, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
+    rows = ["--max-misalignment-px", "0.5"]
+    code, out, err = run_cli(
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE, *rows
+    )
     assert code == 0, err
     assert len(_frame_lines(out)) == 3 and _frame_lines(out)[0].startswith("f00  wode ")
     assert "median over 3 pairs (f00 .. f02), decided:" in out
     # the network decides valid at the third pair, but these right images are 0-2 px lower: the
-    # geometric estimator beside it measures that, and the verdict is not valid
+    # geometric estimator beside it measures that (about 0.8 px over the three, above the 0.5
+    # px asked for), and the verdict is not valid
     assert re.search(r"^WODE .*: valid$", out, re.MULTILINE), out
     assert "but the geometric estimator on the same frames measures vertical misalignment" in out
     assert out.strip().endswith("overall: uncertain (look at more frames)")
@@ -411,9 +415,11 @@ def test_the_text_names_the_method_the_calibration_and_what_would_decide(
 
 def test_check_with_a_checkpoint_runs_the_estimator_on_the_same_frames(capsys, ckpt, pairs):
     """These pairs' right images are 0, 1, 2 px lower: the network (forced to decide valid at
-    the third pair) is overruled to uncertain by the rows the estimator measures."""
+    the third pair) is overruled to uncertain by the rows the estimator measures (about 0.8 px
+    over the three, above the 0.5 px asked for)."""
+    rows = ["--max-misalignment-px", "0.5"]
     code, out, err = run_cli(
-        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", *TOLERANCE
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", *TOLERANCE, *rows
     )
     assert code == 0, err
     doc = json.loads(out)

@@ -105,8 +105,9 @@ def test_monitor_prints_one_line_per_frame_and_stops_at_the_decision(capsys, rig
 
 
 def test_monitor_max_frames_continuous_and_the_json_of_check(capsys, rig):
-    # the undrifted rig's frames stay uncertain at 1 px (their intervals hold it)
-    code, out, _ = run_cli(capsys, "monitor", rig["good"], "--max-frames", "2")
+    # against 0.05 px the undrifted rig's frames stay uncertain (their intervals hold it)
+    tight = ["--max-misalignment-px", "0.05"]
+    code, out, _ = run_cli(capsys, "monitor", rig["good"], "--max-frames", "2", *tight)
     assert code == 0 and len(_frame_lines(out)) == 2
     assert "not decided: " in out and "(0 .. 1: f00 .. f01)" in out
     code, out, _ = run_cli(capsys, "monitor", rig["drifted"], "--continuous")
@@ -130,7 +131,7 @@ def test_a_bad_frame_is_skipped_with_one_line_and_counted(capsys, rig, tmp_path)
     live = shutil.copytree(rig["good"], tmp_path / "live")
     (live / "left" / "f01.png").write_bytes(b"not a png")
     write_image(live / "right" / "f02.png", np.zeros((20, 30), np.uint8))  # another size
-    code, out, err = run_cli(capsys, "monitor", live)
+    code, out, err = run_cli(capsys, "monitor", live, "--continuous")
     assert code == 0, err
     lines = _frame_lines(out)
     assert len(lines) == FRAMES
@@ -156,7 +157,7 @@ def test_a_repeated_view_adds_no_rows(capsys, rig, tmp_path):
             (still / side).mkdir(parents=True, exist_ok=True)
             shutil.copy(rig["good"] / side / "f00.png", still / side / f"f{i:02d}.png")
     shutil.copy(rig["good"] / "calibration.json", still)
-    code, out, err = run_cli(capsys, "monitor", still)
+    code, out, err = run_cli(capsys, "monitor", still, "--max-misalignment-px", "0.05")
     assert code == 0, err
     lines = _frame_lines(out)
     assert "repeats the view: rows not added" in lines[1] and "repeats the view" in lines[2]
@@ -181,7 +182,7 @@ def test_ctrl_c_gives_the_summary_so_far(capsys, rig, monkeypatch):
         return rows(self, *args)
 
     monkeypatch.setattr(RowMethod, "rows", interrupted)
-    code, out, err = run_cli(capsys, "monitor", rig["good"])
+    code, out, err = run_cli(capsys, "monitor", rig["good"], "--continuous")
     assert code == 0, err
     assert len(_frame_lines(out)) == 1 and "summary: 1 frame read (interrupted)" in out
 
