@@ -34,7 +34,8 @@ def summary_lines(metrics: dict[str, Any], out: str) -> list[str]:
         f"px, Spearman {_ratio(metrics['spearman'])}, bias {_ratio(metrics['bias'])} px "
         "(full-size rectified pixels)",
         f"matches: median {m['median']:.0f}, min {m['min']}; {m['too_few']} samples with "
-        f"fewer than {m['needed']} (not estimated: uncertain)",
+        f"fewer than {m['needed']} (not estimated: uncertain); {m['wide_band']} matched in the "
+        "wide band",
         f"tolerance {rule['tolerance']:g} px: decided {_ratio(rule['decided_share'])}, "
         f"accuracy of decided {_ratio(rule['accuracy'])}, precision "
         f"{_ratio(rule['precision'])}, recall {_ratio(rule['recall'])} "
@@ -53,7 +54,8 @@ def summary_lines(metrics: dict[str, Any], out: str) -> list[str]:
     type=float,
     default=8.0,
     show_default=True,
-    help="Rows prior: |y_r - y_l| at most this, pixels of the shard's images.",
+    help="Rows prior: |y_r - y_l| at most this, pixels of the shard's images (matched again "
+    "in a wider band when it may have cut the rig's offsets).",
 )
 @click.option(
     "--max-misalignment-px",

@@ -8,10 +8,13 @@ geometry: the stored calibration's). Output pixel ``u`` covers full-size rectifi
 generator folds it), likewise in y. So the sample's rig (:func:`sample_rig`) is its ``P1, P2``
 shifted by the crop origin and scaled by ``(sx, sy) = (ow / w, oh / h)``: a point's row offset
 in full-size pixels is ``sy`` times smaller than in the sample's pixels, exactly. The estimator
-runs on the sample's pixels; its misalignment (the RMS over section 10's grid of the measured
-row field, no reference: a drifted synthetic rig has no static field) is divided by ``sy`` to
-come out in full-size rectified pixels like the label, and the tolerance is multiplied by
-``sy`` before the estimator judges.
+runs on the sample's pixels as ``calq-check estimate`` does (the matches of
+:func:`~calq_check.matching.match_rows_widening`: the rows prior, matched again in a wide band
+when it may have cut the rig's offsets; no reference: a drifted synthetic rig has no static
+field, so the measured row field is the drift's); its misalignment (the RMS of the measured row
+field, :func:`calq_check.estimate.estimate`) is divided by ``sy`` to come out in full-size
+rectified pixels like the label, and the tolerance is multiplied by ``sy`` before the
+estimator judges.
 
 Written to ``OUT`` (:func:`evaluate_shards`), as ``calq-train eval`` does:
 
@@ -20,13 +23,15 @@ Written to ``OUT`` (:func:`evaluate_shards`), as ``calq-train eval`` does:
   judge, at the top level and under ``labels``; ``tolerance_rule`` with the rule's metrics of
   the estimator's own verdicts (its 95 % interval against the tolerance) per label and overall
   (decided share, accuracy, precision, recall; positive = recalibrate); ``matches`` (median,
-  p10, min, max, and how many samples had too few); ``samples``, ``not_estimated``,
+  p10, min, max, how many samples had too few, how many were matched in the wide band);
+  ``samples``, ``not_estimated``,
   ``ms_per_sample``, ``method``, ``split``, ``scene``, ``shards``, ``input_size``.
 - ``metrics.csv`` and ``scatter.png`` as ``calq-train eval`` writes them.
 - ``predictions.csv``: the columns of :mod:`calq_train.predictions` (``index, frame_id,
   true_misalignment_px, pred_misalignment_px``, the sequence columns on the sequence split),
-  then ``low_misalignment_px, high_misalignment_px`` (the 95 % interval), ``matches`` and
-  ``verdict``. A sample without an estimate has ``nan`` as prediction.
+  then ``low_misalignment_px, high_misalignment_px`` (the 95 % interval), ``matches``,
+  ``wide_band`` (1: matched in the wide band) and ``verdict``. A sample without an estimate
+  has ``nan`` as prediction.
 
 The geometry (:func:`sample_rig`) and the metrics (:func:`shard_metrics`) are pure; only
 :func:`evaluate_shards` reads shards and writes files.
@@ -48,7 +53,7 @@ from numpy.typing import NDArray
 
 from calq_check.estimate import DEFAULT_TOLERANCES, MIN_MATCHES, estimate
 from calq_check.geometric import RowData, RowRig
-from calq_check.matching import DEFAULT_MATCHER, MatchSettings, match_rows
+from calq_check.matching import DEFAULT_MATCHER, MatchSettings, match_rows_widening
 from calq_check.verdict import overall_verdicts, rule_metrics
 from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalqError, ConfigError, ShardError
@@ -140,7 +145,8 @@ class ShardEvalOptions:
     Attributes:
         split: the split (``test``, ``seen``, ``train``, ``drift``, ``sequence``).
         matcher: ``lk`` or ``sift`` (:mod:`calq_check.matching`).
-        band_px: the rows prior, pixels of the shard's images (:class:`MatchSettings`).
+        band_px: the rows prior, pixels of the shard's images (:class:`MatchSettings`; the
+            wide band of :func:`~calq_check.matching.match_rows_widening` is at least this).
         tolerances: ``misalignment_px`` (full-size px) and ``depth_error`` (fraction).
         limit: the first N samples of the split only (None: all).
         verify: check the shards against the manifest first.
@@ -157,8 +163,9 @@ class ShardEvalOptions:
 @dataclass(frozen=True)
 class SampleEstimate:
     """The estimator's reading of one sample: ``misalignment_px`` and its 95 % interval in
-    full-size rectified pixels (NaN without an estimate), the verdict, the match count and the
-    time it took (matching and estimate), milliseconds."""
+    full-size rectified pixels (NaN without an estimate), the verdict, the match count, the
+    time it took (matching and estimate), milliseconds, and whether the matches come from the
+    wide band (:func:`~calq_check.matching.match_rows_widening`)."""
 
     value: float
     low: float
@@ -166,6 +173,7 @@ class SampleEstimate:
     verdict: str
     matches: int
     ms: float
+    wide: bool = False
 
 
 def estimate_sample(
@@ -180,7 +188,8 @@ def estimate_sample(
     to full-size pixels (module docstring). ``disparities_px`` are full-size (the shard's)."""
     t0 = time.perf_counter()
     settings = MatchSettings(matcher=options.matcher, band_px=options.band_px)
-    rows = RowData.of(match_rows(left, right, settings), geometry.rig)
+    matches, wide = match_rows_widening(left, right, settings)
+    rows = RowData.of(matches, geometry.rig)
     tol = {**DEFAULT_TOLERANCES, **options.tolerances}
     tol[LABEL] = tol[LABEL] * geometry.sy
     disp = tuple(float(d) * geometry.sx for d in disparities_px)
@@ -188,11 +197,10 @@ def estimate_sample(
     ms = 1000.0 * (time.perf_counter() - t0)
     label = est.labels.get(LABEL)
     if label is None:
-        return SampleEstimate(math.nan, math.nan, math.nan, est.verdict, est.matches, ms)
+        return SampleEstimate(math.nan, math.nan, math.nan, est.verdict, est.matches, ms, wide)
     s = geometry.sy
-    return SampleEstimate(
-        label.value / s, label.low / s, label.high / s, est.verdict, est.matches, ms
-    )
+    value, low, high = label.value / s, label.low / s, label.high / s
+    return SampleEstimate(value, low, high, est.verdict, est.matches, ms, wide)
 
 
 # -- metrics (pure) -----------------------------------------------------------------------------
@@ -232,7 +240,12 @@ def shard_metrics(
         },
         "samples": len(estimates),
         "not_estimated": int(np.sum(~ok)),
-        "matches": {**stats, "too_few": int(np.sum(counts < MIN_MATCHES)), "needed": MIN_MATCHES},
+        "matches": {
+            **stats,
+            "too_few": int(np.sum(counts < MIN_MATCHES)),
+            "needed": MIN_MATCHES,
+            "wide_band": int(sum(e.wide for e in estimates)),
+        },
         "ms_per_sample": float(np.mean([e.ms for e in estimates])) if estimates else math.nan,
     }
 
@@ -339,7 +352,7 @@ def write_estimates(
     names = ["index", "frame_id", f"true_{LABEL}", f"pred_{LABEL}"]
     if data.sequences is not None:
         names += list(SEQUENCE_DATASETS)
-    names += [f"low_{LABEL}", f"high_{LABEL}", "matches", "verdict"]
+    names += [f"low_{LABEL}", f"high_{LABEL}", "matches", "wide_band", "verdict"]
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(names)
@@ -347,7 +360,7 @@ def write_estimates(
         row: list[object] = [i, data.frame_id[i], float(data.truth[i]), e.value]
         if data.sequences is not None:
             row += [int(data.sequences[k][i]) for k in SEQUENCE_DATASETS]
-        writer.writerow([*row, e.low, e.high, e.matches, e.verdict])
+        writer.writerow([*row, e.low, e.high, e.matches, int(e.wide), e.verdict])
     atomic_write_text(path, buf.getvalue(), fsync=False)
 
 

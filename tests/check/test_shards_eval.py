@@ -205,6 +205,7 @@ def test_eval_writes_both_files_and_ranks_the_drift(capsys, drift_shards, tmp_pa
     assert np.all(np.isfinite(pred)) and np.median(np.abs(pred - truth)) < 0.3
     assert {r["verdict"] for r in rows} <= {"valid", "uncertain", "recalibrate"}
     assert all(int(r["matches"]) >= 40 for r in rows)
+    assert {r["wide_band"] for r in rows} <= {"0", "1"} and "wide band" in text
 
 
 def test_predictions_start_with_calq_train_evals_columns(drift_shards, tmp_path) -> None:
