@@ -141,7 +141,7 @@ class StereoCalibration:
         try:
             w, h = (int(v) for v in self.image_size)
             ok = [w, h] == [float(v) for v in self.image_size]
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             ok = False
         if not ok or w <= 0 or h <= 0:
             raise CalibrationError(

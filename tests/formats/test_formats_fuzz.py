@@ -23,6 +23,7 @@ from calq_datagen.geometry.calibration import StereoCalibration
 pytestmark = pytest.mark.usefixtures("shared_data")
 EXAMPLES = 150
 DEEP = Mutation("value", 0.5, VALUES.index(b"[" * 3000))  # a list nested 3000 deep
+HUGE = Mutation("value", 0.875, VALUES.index(b"-" + b"9" * 400))  # json: in image_size
 FILES = {
     "kitti": ("kitti",),
     "euroc": ("euroc", "euroc0"),
@@ -65,6 +66,7 @@ def test_a_mutated_calibration_loads_or_is_one_line(fmt, tmp_path):
     )
     @given(edits=mutations(), which=st.integers(0, len(files) - 1))
     @example(edits=[DEEP], which=0)  # found by this test: a RecursionError of the parsers
+    @example(edits=[HUGE], which=0)  # and a JSON image size too large for a float
     def check(edits: list[Mutation], which: int) -> None:
         for path, data in pristine.items():
             path.write_bytes(data)
