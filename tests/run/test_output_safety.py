@@ -238,10 +238,11 @@ def test_loky_workers_exit_when_the_parent_dies(tmp_path):
     script = (
         "import os, time\n"
         "from calq_datagen.run.backends import exit_with_parent\n"
+        "ready, done = os.pipe()\n"  # the parent is killed only once the child watches it
         "pid = os.fork()\n"
         "if pid == 0:\n"
-        "    exit_with_parent(os.getppid()); time.sleep(60); os._exit(0)\n"
-        "print(pid, flush=True); time.sleep(60)\n"
+        "    exit_with_parent(os.getppid()); os.write(done, b'1'); time.sleep(60); os._exit(0)\n"
+        "os.read(ready, 1); print(pid, flush=True); time.sleep(60)\n"
     )
     parent = subprocess.Popen(
         [sys.executable, "-c", script],
