@@ -37,6 +37,7 @@ from calq_common.commit import (
     sha256_file,
 )
 from calq_common.errors import CheckpointError, ConfigError
+from calq_common.lock import folder_lock
 from calq_train.config import DEFAULT_TOLERANCES, TrainConfig, config_from_dict
 from calq_train.data import Normalisation
 from calq_train.model import ModelSpec, PixelModel, build_from_spec
@@ -114,13 +115,15 @@ def verify_checksum(path: str | Path) -> None:
 
 
 def save_checkpoint(obj: Any, path: str | Path) -> None:
-    """Write the checkpoint ``obj`` to ``path`` and its checksum file, as one unit."""
+    """Write the checkpoint ``obj`` to ``path`` and its checksum file, as one unit, holding
+    the folder's lock (a fit running there: LockError; no other writer can be mid-commit)."""
     p = Path(path)
     data = checkpoint_bytes(obj)
     digest = sha256_bytes(data)
     files = [(p.name, data), (checksum_path(p).name, checksum_text(p.name, digest).encode())]
     try:
-        commit_files(p.parent, files)
+        with folder_lock(p.parent, "checkpoint folder"):
+            commit_files(p.parent, files)
     except OSError as exc:
         raise CheckpointError(f"{p}: cannot write checkpoint ({exc.strerror or exc})") from exc
 

@@ -274,3 +274,15 @@ def test_the_issue_state_resumes_through_fit_resume(tmp_path, capsys):
     losses = [float(r["test_loss"]) for r in rows]
     assert load_checkpoint(run / "best.pt")["epoch"] == 1 + losses.index(min(losses))
     assert load_checkpoint(run / "last.pt")["epoch"] == 3
+
+
+def test_a_checkpoint_is_not_rewritten_under_a_running_fit(tmp_path):
+    """eval --store-sigma into the folder of a fit that runs: refused at once, not a second
+    writer in the middle of the fit's commit."""
+    from calq_common.errors import LockError
+    from calq_common.lock import folder_lock
+
+    save_checkpoint(_state([_row(1)], 1), tmp_path / "best.pt")
+    with folder_lock(tmp_path, "run folder"), pytest.raises(LockError, match="in use"):
+        save_checkpoint(_state([_row(1), _row(2)], 2), tmp_path / "best.pt")
+    assert load_checkpoint(tmp_path / "best.pt")["epoch"] == 1
