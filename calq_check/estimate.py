@@ -7,10 +7,11 @@ calibration) and:
   subtracts it per match, fits the drift (method section 11) and derives ``misalignment_px``
   and ``depth_error`` over section 10's grid from the estimated drift (the harm labels of
   :mod:`calq_datagen.geometry.harm`, ``t_x = 0``: the rows do not see the baseline length);
-- without one: the measured row field is the rig's whole row error. ``misalignment_px`` is the
-  RMS of a smooth field fitted to the rows, read at the matches (where the scene is); the yaw
-  (``beta``) and the depth error are "needs a reference" (a static lens pattern shapes the
-  rows like a yaw).
+- without one: the measured rows are the rig's whole row error. The same fit gives
+  ``misalignment_px`` over section 10's grid (the drift model extrapolates as a drift does,
+  where a free polynomial invented rows outside the matches: BENCHMARKS 7b); the yaw
+  (``beta``) and the depth error are "needs a reference" (a static lens pattern shapes the rows
+  like a yaw, which the misalignment counts and the yaw must not).
 
 Intervals are 95 % (2.5 and 97.5 percentiles of the labels of ``DRAWS`` parameter draws from
 the fit's normal distribution); sigmas are 1 sigma. The tolerance rule: a label is *valid* when
@@ -162,7 +163,7 @@ def _drift_labels(ds: F64, rig: RowRig, disparities: tuple[float, ...]) -> tuple
 
 
 def _interval(values: F64, value: float) -> Interval:
-    lo, hi = np.percentile(values, [2.5, 97.5])
+    lo, hi = np.percentile(values, [2.5, 97.5], method="nearest")  # draws may be inf: no mixing
     return Interval(float(value), float(min(lo, value)), float(max(hi, value)))
 
 
@@ -171,26 +172,6 @@ def _draws(fit: RobustFit, n: int = DRAWS) -> F64:
     cov = 0.5 * (fit.cov + fit.cov.T)
     out: F64 = rng.multivariate_normal(fit.coef, cov, size=n, method="eigh")
     return out
-
-
-def _field_misalignment(data: RowData, rig: RowRig) -> Interval:
-    """The RMS of a smooth field fitted to the measured rows, over the matches (no reference).
-
-    Read where the scene gives matches, at its own depths: section 10's grid would have the
-    polynomial extrapolate into the sky, blank walls and disparities the scene does not show
-    (on the synthetic street 0.3 to 0.9 px of invented rows where the matches' field is
-    0.06 px). The mean square is corrected for the fit's noise, ``mean((D c)^2) -
-    mean(diag(D cov D^T))`` (a noisy field's RMS is biased upward), by twice that term for the
-    interval's draws, which add the same noise again."""
-    fitted = RowField.fit(data)
-    D = fitted.design(data.u, data.v, data.delta)
-    noise = float(np.mean(np.einsum("ij,jk,ik->i", D, fitted.cov, D)))
-
-    def rms(c: F64, times: float) -> float:
-        return float(np.sqrt(max(0.0, float(np.mean((D @ c) ** 2)) - times * noise))) * rig.f
-
-    draws = _draws(RobustFit(fitted.coef, fitted.cov, fitted.scale, np.ones(0)))
-    return _interval(np.array([rms(c, 2.0) for c in draws]), rms(fitted.coef, 1.0))
 
 
 def judge(
@@ -271,16 +252,13 @@ def estimate(
     )
     missing: dict[str, str] = {}
     labels: dict[str, Interval | None] = {}
+    draws = np.stack([d, *(as_drift(c) for c in _draws(fit))])
+    mis, dep = _drift_labels(draws, rig, disparities)
+    labels["misalignment_px"] = _interval(mis[1:], float(mis[0]))
+    labels["depth_error"] = None if reference is None else _interval(dep[1:], float(dep[0]))
     if reference is None:
         drift["beta"] = sigma["beta"] = None
         missing["beta"] = missing["depth_error"] = NEEDS_REFERENCE
-        labels["misalignment_px"] = _field_misalignment(rows, rig)
-        labels["depth_error"] = None
-    else:
-        draws = np.stack([d, *(as_drift(c) for c in _draws(fit))])
-        mis, dep = _drift_labels(draws, rig, disparities)
-        labels["misalignment_px"] = _interval(mis[1:], float(mis[0]))
-        labels["depth_error"] = _interval(dep[1:], float(dep[0]))
     verdict, reasons = judge(labels, tol)
     return Estimate(
         frames=len(data),
