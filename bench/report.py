@@ -263,9 +263,28 @@ def _long_runs() -> list[str]:
 
 
 def estimator_markdown(res: dict[str, Any] | None) -> list[str]:
+    """Section 7 from ``results``; 7b, the comparison against the networks, from the stored
+    results of ``python -m bench.exp_estimator`` (not rerun by ``make bench``: hours of CPU
+    training)."""
     from bench.estimator import markdown
+    from bench.exp_estimator import RESULTS
 
-    return markdown(res)
+    lines = markdown(res)
+    if RESULTS.is_file():
+        stored = json.loads(RESULTS.read_text())
+        lines += [
+            "## 7b. The estimator against the networks (issue [2/7], "
+            "`python -m bench.exp_estimator`)",
+            "",
+            "The protocol, decided before the run, is the docstring of `bench/exp_estimator.py`; "
+            "the findings and the estimator's variants: "
+            "[docs/experiments/estimator_vs_networks.md](docs/experiments/"
+            "estimator_vs_networks.md). Run on " + str(stored.get("date", "?")) + ".",
+            "",
+            *stored.get("markdown", []),
+            "",
+        ]
+    return lines
 
 
 def render(results: dict[str, Any], command: str) -> str:
