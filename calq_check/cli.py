@@ -39,11 +39,12 @@ F = TypeVar("F", bound=Callable[..., Any])
 GROUP_HELP = (
     "Is this rig's stored calibration still good enough? check: one raw pair, or many; "
     "monitor: a stream, frame by frame; judged by the geometric estimator (the rows of the "
-    "pairs), or by a network's checkpoint."
+    "pairs), or by a network's checkpoint; estimate / reference: the estimator on given pairs; "
+    "eval: the estimator on a shard split."
 )
 
 # Modules whose import adds verbs to ``cli`` (each does ``@cli.command()``); main imports them.
-VERB_MODULES: tuple[str, ...] = ("calq_check.cli_geometric",)
+VERB_MODULES: tuple[str, ...] = ("calq_check.cli_geometric", "calq_check.cli_eval")
 
 PATH = click.Path(path_type=Path)
 DEVICE = click.Choice(["auto", "cpu", "cuda"])
