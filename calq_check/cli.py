@@ -44,6 +44,7 @@ GROUP_HELP = (
 )
 
 # Modules whose import adds verbs to ``cli`` (each does ``@cli.command()``); main imports them.
+INTERRUPTED = 130  # the exit code of a verb stopped by Ctrl-C (calq_common.cli.run_cli)
 VERB_MODULES: tuple[str, ...] = ("calq_check.cli_geometric", "calq_check.cli_eval")
 
 PATH = click.Path(path_type=Path)
@@ -394,6 +395,8 @@ def _monitor_network(checkpoint, src, cal, device: str, how: Rule, options, plot
 
         plot_running(plot, network_series(steps), f"calq-check monitor: {p.description}")
         click.echo(f"plot: {plot}")
+    if interrupted:  # the summary so far is printed; Ctrl-C's exit code, as every verb
+        raise SystemExit(INTERRUPTED)
 
 
 def _monitor_rows(method: RowMethod, src, cal, options, plot: Path | None) -> None:
@@ -429,6 +432,8 @@ def _monitor_rows(method: RowMethod, src, cal, options, plot: Path | None) -> No
         series = row_series(steps, method.labels, method.tolerances)
         plot_running(plot, series, f"calq-check monitor: {method.description}")
         click.echo(f"plot: {plot}")
+    if interrupted:
+        raise SystemExit(INTERRUPTED)
 
 
 def register() -> None:

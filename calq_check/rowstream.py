@@ -12,7 +12,8 @@ first decision (valid or recalibrate), or as :class:`calq_check.aggregate.Stream
   (:class:`calq_check.still.StillScene`, on the rectified left image) would shrink the interval
   for nothing, so its rows are not added (the frame is counted as a repeat).
 - **A bad frame is skipped.** A frame whose image is unreadable or of another size than its
-  calibration is skipped (the step says why) and counted; the stream goes on.
+  calibration, or whose view is blank (fewer than ``BLANK_MATCHES`` matches), is skipped (the
+  step says why) and counted; the stream goes on.
 - **Rows beyond the band.** The matcher's rows prior keeps matches within ``band_px`` rows
   (:class:`calq_check.matching.MatchSettings`, 8 px), but a rig far out of calibration offsets
   its rows by more: 0.05 rad about x is 50 px at 1392x512, 17 px at 464x172, and gives no match
@@ -158,6 +159,9 @@ class RowMethod:
         return estimate(rows, rig.calibration, rig.reader.rig, rig.reference, dict(self.tolerances))
 
 
+BLANK_MATCHES = 10  # fewer matches: a blank, dark or textureless frame, skipped in a stream
+
+
 class Added(NamedTuple):
     """What a frame gave a window: its matches (0 for a repeat), whether it was a new view
     (False: a repeat, its rows not added), and whether it was matched in the wide band."""
@@ -189,11 +193,16 @@ class RowWindow:
         self.skipped += 1
 
     def add(
-        self, frame: LiveFrame, still: StillScene | None = None, new_view: bool = True
+        self,
+        frame: LiveFrame,
+        still: StillScene | None = None,
+        new_view: bool = True,
+        skip_blank: bool = True,
     ) -> Added:
         """Add ``frame``: a new view (``still`` tells, on the rectified left image; without
         it, ``new_view``) adds its rows and re-estimates. SourceError when its calibration is
-        not the window's; ImageError when an image does not fit it."""
+        not the window's; ImageError when an image does not fit it, or (``skip_blank``) when
+        it gives fewer than ``BLANK_MATCHES`` matches (a blank, dark or textureless view)."""
         rig = self.method.rig(frame.calibration)
         if self.rig is not None and rig is not self.rig:
             raise SourceError(
@@ -203,11 +212,17 @@ class RowWindow:
         left, right = rig.reader.rectify(frame.left, frame.right)
         if still is not None:
             new_view = still.is_new_view(left)
-        self.frames += 1
         if not new_view and self.rows:
+            self.frames += 1
             self.repeats += 1
             return Added(0, False)
         data, wide = self.method.rows(rig, left, right)
+        if skip_blank and len(data) < BLANK_MATCHES:  # _step counts it as skipped
+            raise ImageError(
+                f"{frame.name}: a blank or textureless view ({len(data)} matches; a frame "
+                f"needs {BLANK_MATCHES})"
+            )
+        self.frames += 1
         self.rig = rig
         self.rows.append(data)
         self.estimate = self.method.estimate(self.rows, rig)
@@ -216,7 +231,7 @@ class RowWindow:
     def observe(self, frame: LiveFrame, new_view: bool) -> None:
         """Add a frame another method has read and judged (``new_view``: its own still-scene
         test): the estimator beside a network, on the same frames."""
-        self.add(frame, new_view=new_view)
+        self.add(frame, new_view=new_view, skip_blank=False)
 
     @property
     def labels(self) -> tuple[str, ...]:

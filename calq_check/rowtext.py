@@ -160,7 +160,7 @@ def read_text(frames: int, skipped: int, repeats: int, interrupted: bool = False
     how = " (interrupted)" if interrupted else ""
     extra = []
     if skipped:
-        extra.append(f"{skipped} skipped: unreadable or of another size")
+        extra.append(f"{skipped} skipped: unreadable, of another size or blank")
     if repeats:
         extra.append(f"{repeats} repeated a still view: their rows not added")
     return f"{_count(frames, 'frame')} read{how}" + (f" ({'; '.join(extra)})" if extra else "")

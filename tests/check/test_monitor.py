@@ -151,7 +151,7 @@ def test_monitor_ctrl_c_gives_the_summary_so_far(capsys, ckpt, pairs, monkeypatc
 
     monkeypatch.setattr(Predictor, "predict_labels", interrupted)
     code, out, err = run_cli(capsys, "monitor", pairs, "--checkpoint", ckpt, *TOLERANCE)
-    assert code == 0, err
+    assert code == 130, err  # Ctrl-C: the summary so far, then exit 130
     assert len(_frame_lines(out)) == 1 and "summary: 1 frame read (interrupted)" in out
 
 

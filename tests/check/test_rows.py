@@ -140,12 +140,23 @@ def test_a_bad_frame_is_skipped_with_one_line_and_counted(capsys, rig, tmp_path)
     )
     assert lines[2].startswith("f02  skipped: ") and "image is 30x20" in lines[2]
     assert "(2 skipped)" in lines[3], lines[3]
-    assert f"summary: {FRAMES} frames read (2 skipped: unreadable or of another size)" in out
+    assert f"summary: {FRAMES} frames read (2 skipped: unreadable, of another size or blank)" in out
     doc = json.loads(run_cli(capsys, "check", "--pairs", live, "--json", "--all")[1])
     assert doc["skipped"] == 2 and doc["frames_used"] == FRAMES - 2
     assert doc["frames"][1]["skipped"].endswith(
         "not a readable image (corrupt or unsupported format)"
     )
+
+
+def test_a_blank_frame_is_skipped_with_one_line_and_counted(capsys, rig, tmp_path):
+    live = shutil.copytree(rig["good"], tmp_path / "blank")
+    for side in ("left", "right"):
+        write_image(live / side / "f01.png", np.full((SIZE[1], SIZE[0]), 90, np.uint8))
+    code, out, err = run_cli(capsys, "monitor", live, "--continuous")
+    assert code == 0, err
+    lines = _frame_lines(out)
+    assert lines[1].startswith("f01  skipped: f01") and "a blank or textureless view" in lines[1]
+    assert f"summary: {FRAMES} frames read (1 skipped: unreadable, of another size or blank)" in out
 
 
 def test_a_repeated_view_adds_no_rows(capsys, rig, tmp_path):
@@ -183,7 +194,7 @@ def test_ctrl_c_gives_the_summary_so_far(capsys, rig, monkeypatch):
 
     monkeypatch.setattr(RowMethod, "rows", interrupted)
     code, out, err = run_cli(capsys, "monitor", rig["good"], "--continuous")
-    assert code == 0, err
+    assert code == 130, err  # Ctrl-C: the summary so far, then exit 130
     assert len(_frame_lines(out)) == 1 and "summary: 1 frame read (interrupted)" in out
 
 
