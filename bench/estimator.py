@@ -271,6 +271,7 @@ def bench_estimator(quick: bool, tmp: Path) -> dict:
             out["runs"].append(
                 {"matcher": matcher, "reference": reference, "sequence": name, **res}
             )
+    out["synthetic"] = synthetic_drifts(seed=0, draws=10 if quick else 50)
     return out
 
 
