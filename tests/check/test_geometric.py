@@ -390,3 +390,26 @@ def test_a_reference_measures_its_rigs_sigma_scale(street: tuple) -> None:
     assert field.sigma_scale is not None and 1.0 <= field.sigma_scale < 5.0
     assert RowField.from_dict(field.to_dict()).sigma_scale == field.sigma_scale
     assert reference_field(frames[:3], reader.rig).sigma_scale is None  # too few to measure
+
+
+@pytest.mark.parametrize("verb", ["estimate", "reference"])
+def test_ctrl_c_in_estimate_and_reference_is_exit_130_and_writes_nothing(
+    verb: str, tmp_path: Path, capsys, monkeypatch, street: tuple
+) -> None:
+    import calq_check.reference as ref_mod
+
+    calib, renderer, _, _ = street
+    write_json(tmp_path / "calib.json", calib)
+    left, right = renderer.render_pair(0)
+    write_image(tmp_path / "l.png", left)
+    write_image(tmp_path / "r.png", right)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ref_mod, "match_rows_widening", interrupted)
+    out = ["--out", str(tmp_path / "ref.json")] if verb == "reference" else []
+    args = ["--calib", str(tmp_path / "calib.json"), "--left", str(tmp_path / "l.png")]
+    code, _, err = _run(capsys, verb, *args, "--right", str(tmp_path / "r.png"), *out)
+    assert code == 130 and err.strip() == "calq-check: interrupted"
+    assert not (tmp_path / "ref.json").exists()

@@ -1,10 +1,11 @@
 """Issue 28, inputs tried by the thousand, frame sources: a small copy of each shipped layout
-(KITTI drive 0048 raw, EuRoC V1_01_easy, a folder of the EuRoC pairs with a calq JSON; two
-frames each) in which hypothesis mutates one file (a calibration, a timestamps file, a
-``data.csv``, an image: see tests/fuzz_support.py), deletes it, or puts a damaged copy beside
-it under another frame's name. Listing the frames, and loading those whose images were touched,
-either works or raises a CalqError (one line and exit 2 through the CLI); nothing else. Each
-test prints how many cases it tried (``pytest -s``)."""
+(KITTI drive 0048 raw, EuRoC V1_01_easy, a folder of the EuRoC pairs with a calq JSON, KITTI
+odometry sequence 1 with its calib.txt and a times.txt; two frames each) in which hypothesis
+mutates one file (a calibration, a timestamps file, a ``data.csv``, an image: see
+tests/fuzz_support.py), deletes it, or puts a damaged copy beside it under another frame's
+name. Listing the frames, and loading those whose images were touched, either works or raises
+a CalqError (one line and exit 2 through the CLI); nothing else. Each test prints how many
+cases it tried (``pytest -s``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import warnings
 from pathlib import Path
 
 import pytest
-from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT
+from conftest import EUROC_V101, KITTI_CALIB, KITTI_EXTRACT, SHARED_DATA
 from fuzz_support import Mutation, Tally, apply, mutations
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -74,7 +75,18 @@ def _folder(root: Path) -> Path:
     return rig
 
 
-LAYOUTS = {"kitti": _kitti, "euroc": _euroc, "folder": _folder}
+def _kitti_odometry(root: Path) -> Path:
+    src = SHARED_DATA / "kitti_odometry" / "KITTI_sequence_1"
+    seq = root / src.name
+    for side in ("image_l", "image_r"):
+        for stem in ("000000", "000001"):
+            _link(src / side / f"{stem}.png", seq / side / f"{stem}.png")
+    shutil.copy(src / "calib.txt", seq / "calib.txt")
+    (seq / "times.txt").write_text("0.0\n0.1\n")
+    return root
+
+
+LAYOUTS = {"kitti": _kitti, "euroc": _euroc, "folder": _folder, "kitti_odometry": _kitti_odometry}
 
 
 def _try(kind: str, root: Path, touched: set[Path], tally: Tally) -> None:
