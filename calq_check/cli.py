@@ -361,6 +361,34 @@ def monitor(
     _monitor_network(checkpoint, src, cal, device, rule_of(rule, tolerances), options, plot)
 
 
+def _echo_stream(
+    stream: Iterable[Any],
+    log: Any,
+    header: Callable[[], None],
+    step_text: Callable[[Any], str],
+    decision_text: Callable[[Any], str],
+    continuous: bool,
+    keep: bool,
+) -> tuple[list[Any], bool]:
+    """Run a monitor's stream (network or rows alike): ``header()`` before the first step, one
+    line per step (and the decision's when ``continuous``), each step added to ``log``; Ctrl-C
+    ends it. Returns the steps (when ``keep``, for the plot) and whether it was interrupted."""
+    steps: list[Any] = []
+    try:
+        for step in stream:
+            if not log.frames:
+                header()
+            decision = log.add(step)
+            if keep:
+                steps.append(step)
+            click.echo(step_text(step))
+            if decision is not None and continuous:
+                click.echo(decision_text(decision))
+    except KeyboardInterrupt:
+        return steps, True
+    return steps, False
+
+
 def _monitor_network(checkpoint, src, cal, device: str, how: Rule, options, plot) -> None:
     """``monitor --method network``: a checkpoint's running median, frame by frame."""
     from calq_check.check import Predictor
@@ -370,23 +398,22 @@ def _monitor_network(checkpoint, src, cal, device: str, how: Rule, options, plot
     p = Predictor.load(checkpoint, device)
     with kind_option("--kind"):
         stream = Stream(p, src, cal, how, options)
-    log, interrupted, steps = StreamLog(), False, []
-    try:
-        for step in stream:
-            if not log.frames:
-                for line in header_lines(
-                    p.description, stream.calibration, stream.calibration_from
-                ):
-                    click.echo(line)
-                echo_warnings(stream.warnings())
-            decision = log.add(step)
-            if plot is not None:
-                steps.append(step)
-            click.echo(step_line(step, p.labels))
-            if decision is not None and options.continuous:
-                click.echo(decision_line(decision))
-    except KeyboardInterrupt:
-        interrupted = True
+
+    def header() -> None:
+        for line in header_lines(p.description, stream.calibration, stream.calibration_from):
+            click.echo(line)
+        echo_warnings(stream.warnings())
+
+    log = StreamLog()
+    steps, interrupted = _echo_stream(
+        stream,
+        log,
+        header,
+        lambda step: step_line(step, p.labels),
+        decision_line,
+        options.continuous,
+        plot is not None,
+    )
     decide = stream.to_decide(log.last.estimate) if log.last is not None else ()
     for line in summary_lines(log, stream.sigma_basis, interrupted, decide):
         click.echo(line)
@@ -407,23 +434,22 @@ def _monitor_rows(method: RowMethod, src, cal, options, plot: Path | None) -> No
 
     with kind_option("--kind"):
         stream = RowStream(method, src, cal, options)
-    log, interrupted, steps = RowLog(), False, []
-    try:
-        for step in stream:
-            if not log.frames:
-                for line in header_lines(
-                    method.description, stream.calibration, stream.calibration_from
-                ):
-                    click.echo(line)
-                echo_warnings(method.ignored())
-            decision = log.add(step)
-            if plot is not None:
-                steps.append(step)
-            click.echo(step_line(step, method.tolerances))
-            if decision is not None and options.continuous:
-                click.echo(decision_line(decision))
-    except KeyboardInterrupt:
-        interrupted = True
+
+    def header() -> None:
+        for line in header_lines(method.description, stream.calibration, stream.calibration_from):
+            click.echo(line)
+        echo_warnings(method.ignored())
+
+    log = RowLog()
+    steps, interrupted = _echo_stream(
+        stream,
+        log,
+        header,
+        lambda step: step_line(step, method.tolerances),
+        decision_line,
+        options.continuous,
+        plot is not None,
+    )
     for line in summary_lines(log, method.tolerances, interrupted):
         click.echo(line)
     if plot is not None:
