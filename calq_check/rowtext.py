@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from calq_check.estimate import DEFAULT_TOLERANCES, UNCERTAIN, Estimate, Interval, judge
 from calq_check.result import CALIBRATION_FROM, CheckResult
-from calq_check.text import KEPT_DECISIONS, header_lines
+from calq_check.text import KEPT_DECISIONS, decisions_lines, header_lines
 from calq_check.verdict import QUANTITIES, Quantity
 
 if TYPE_CHECKING:
@@ -214,16 +214,7 @@ def summary_lines(
     if last is None or first is None:
         return [f"no frame judged{' (interrupted)' if interrupted else ''}"]
     lines = [f"summary: {read_text(log.frames, log.skipped, log.repeats, interrupted)}"]
-    total = sum(log.counts.values())
-    if total > len(log.decisions):
-        counts = ", ".join(f"{v} {n}" for v, n in sorted(log.counts.items()))
-        lines.append(f"  {total} decisions ({counts}); the last {len(log.decisions)}:")
-    lines += [f"  {decision_line(d)}" for d in log.decisions]
-    if not log.decisions or first.index > log.decisions[-1].first:
-        lines.append(
-            f"  not decided: {last.verdict} over {_count(last.frames, 'frame')} "
-            f"({first.index} .. {last.index}: {first.name} .. {last.name})"
-        )
+    lines += decisions_lines(log, decision_line, last.verdict, _count(last.frames, "frame"))
     lines += [f"  {line}" for line in judged_lines(last.estimate, tolerances)]
     more = " (look at more frames)" if last.verdict == UNCERTAIN else ""
     lines.append(f"  overall: {last.verdict}{more}")

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from calq_check.aggregate import Estimate, Step, ToDecide
 from calq_check.result import CALIBRATION_FROM, CheckResult
@@ -134,6 +135,28 @@ def decision_line(d: Decision) -> str:
     )
 
 
+def decisions_lines(
+    log: Any, line_of: Callable[[Any], str], verdict: str, frames: str
+) -> list[str]:
+    """The decisions part of a stream's summary (network or rows alike; ``log`` a
+    :class:`StreamLog` or a ``RowLog``): how many were taken, by verdict, when more than the
+    kept ones; each kept decision (``line_of``); and the open window, ``verdict`` over
+    ``frames``, when it is not decided."""
+    last, first = log.last, log.window_first
+    lines = []
+    total = sum(log.counts.values())
+    if total > len(log.decisions):
+        counts = ", ".join(f"{v} {n}" for v, n in sorted(log.counts.items()))
+        lines.append(f"  {total} decisions ({counts}); the last {len(log.decisions)}:")
+    lines += [f"  {line_of(d)}" for d in log.decisions]
+    if not log.decisions or first.index > log.decisions[-1].first:
+        lines.append(
+            f"  not decided: {verdict} over {frames} "
+            f"({first.index} .. {last.index}: {first.name} .. {last.name})"
+        )
+    return lines
+
+
 def summary_lines(
     log: StreamLog, basis: str, interrupted: bool = False, decide: Sequence[ToDecide] = ()
 ) -> list[str]:
@@ -145,16 +168,7 @@ def summary_lines(
     if last is None or first is None:
         return [f"no frame judged{how}"]
     lines = [f"summary: {_frames(log.frames)} read{how}"]
-    total = sum(log.counts.values())
-    if total > len(log.decisions):
-        counts = ", ".join(f"{v} {n}" for v, n in sorted(log.counts.items()))
-        lines.append(f"  {total} decisions ({counts}); the last {len(log.decisions)}:")
-    lines += [f"  {decision_line(d)}" for d in log.decisions]
-    if not log.decisions or first.index > log.decisions[-1].first:
-        lines.append(
-            f"  not decided: {last.estimate.verdict} over {frames_of(last.estimate)} "
-            f"({first.index} .. {last.index}: {first.name} .. {last.name})"
-        )
+    lines += decisions_lines(log, decision_line, last.estimate.verdict, frames_of(last.estimate))
     for j in last.estimate.judgements:
         if j.tolerance is None:
             lines.append(
