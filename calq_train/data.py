@@ -1,4 +1,7 @@
-"""Training data: a torch ``Dataset`` over one split of a calq shard folder, and its loader.
+"""Training data: a torch ``Dataset`` over one split of a calq shard folder, and its
+normalisation statistics. Batching and loading (the sampler, ``make_loader``, ``to_device``)
+live in :mod:`calq_train.loader` (re-exported here); a union of several folders in
+:mod:`calq_train.datasets`.
 
 Shards are read through :class:`calq_datagen.shards.ShardReader` only (the one owner of the
 HDF5 schema). The design keeps a GPU fed from two CPU cores:
@@ -33,10 +36,15 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_worker_info
+from torch.utils.data import Dataset, get_worker_info
 
 from calq_common.errors import ImageError, ShardError
 from calq_datagen.shards import SPLITS, ShardReader, read_manifest
+from calq_train.loader import EpochShuffleSampler as EpochShuffleSampler
+from calq_train.loader import LoaderSpec as LoaderSpec
+from calq_train.loader import collate_batch as collate_batch
+from calq_train.loader import make_loader as make_loader
+from calq_train.loader import to_device as to_device
 from calq_train.targets import label_thresholds
 
 _MAX_OPEN_READERS = 32
@@ -294,16 +302,8 @@ class ShardDataset(Dataset):
         shape = (b, *self.image_shape)
         left, right = _uint8_buffer(shape), _uint8_buffer(shape)
         left_np, right_np = left.numpy(), right.numpy()
-        transform = self.needs_transform()
         for p, i in enumerate(idx):
-            k, j = int(self._shard_of[i]), int(self._local[i])
-            reader = self._reader(k)
-            if transform:
-                img_left, img_right = reader.pair(j)
-                left_np[p] = to_network_input(img_left, self.input_size, self.channels)
-                right_np[p] = to_network_input(img_right, self.input_size, self.channels)
-            else:  # straight from the file into the batch
-                reader.read_pair_into(j, left_np[p], right_np[p])
+            self.read_into(int(i), left_np[p], right_np[p])
         return {
             "left": left,
             "right": right,
@@ -311,14 +311,20 @@ class ShardDataset(Dataset):
             "position": torch.from_numpy(self.positions[idx]),
         }
 
+    def read_into(self, i: int, left: np.ndarray, right: np.ndarray) -> None:
+        """Item ``i``'s images, as network input, into ``left`` and ``right`` (h, w, C) uint8."""
+        k, j = int(self._shard_of[i]), int(self._local[i])
+        reader = self._reader(k)
+        if self.needs_transform():
+            img_left, img_right = reader.pair(j)
+            left[...] = to_network_input(img_left, self.input_size, self.channels)
+            right[...] = to_network_input(img_right, self.input_size, self.channels)
+        else:  # straight from the file into the batch
+            reader.read_pair_into(j, left, right)
+
     def labels(self) -> np.ndarray:
         """The target of every item, (len, L) float32 in label units."""
         return self.targets.copy()
-
-
-def collate_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """``collate_fn`` for :class:`ShardDataset`: its ``__getitems__`` already built the batch."""
-    return batch
 
 
 def spaced_positions(n: int, limit: int | None) -> np.ndarray:
@@ -372,129 +378,3 @@ def compute_normalisation(
     std = np.sqrt(np.maximum(total_sq / count - np.square(mean), 0.0))
     std = np.maximum(std, 1.0)  # a flat channel must not blow up the input
     return Normalisation(tuple(mean.tolist()), tuple(std.tolist()))
-
-
-# -- loading --------------------------------------------------------------------------------
-
-
-class EpochShuffleSampler(Sampler[int]):
-    """Item order for one process of ``world_size``, reshuffled per epoch from ``seed``.
-
-    With ``shuffle`` the order is ``torch.randperm(n)`` seeded with ``seed + epoch``; process
-    ``rank`` takes every ``world_size``-th item starting at ``rank``. With ``pad`` the order is
-    padded (by wrapping) to a multiple of ``world_size`` so that every process runs the same
-    number of steps, as DDP needs; without it the items are split exactly (evaluation).
-    The order depends on nothing but (seed, epoch, rank, world size), so a resumed run sees
-    the same batches as an uninterrupted one.
-    """
-
-    def __init__(
-        self,
-        n: int,
-        *,
-        shuffle: bool,
-        seed: int = 0,
-        rank: int = 0,
-        world_size: int = 1,
-        pad: bool = True,
-    ):
-        self.n, self.shuffle, self.seed = int(n), bool(shuffle), int(seed)
-        self.rank, self.world_size, self.pad = int(rank), int(world_size), bool(pad)
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def _order(self) -> list[int]:
-        if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed + self.epoch)
-            order = torch.randperm(self.n, generator=g).tolist()
-        else:
-            order = list(range(self.n))
-        if self.pad and self.world_size > 1 and self.n % self.world_size:
-            extra = self.world_size - self.n % self.world_size
-            order += (order * (extra // max(self.n, 1) + 1))[:extra]
-        return order[self.rank :: self.world_size]
-
-    def __iter__(self):
-        return iter(self._order())
-
-    def __len__(self) -> int:
-        if self.pad and self.world_size > 1:
-            return math.ceil(self.n / self.world_size)
-        return len(range(self.rank, self.n, self.world_size))
-
-
-@dataclass(frozen=True)
-class LoaderSpec:
-    """How a split is batched and read: pairs per batch, worker processes (0: in this
-    process), shuffled (by ``seed`` and the epoch) or in order, padded to a multiple of the
-    world size (every process gets as many items), pinned host memory, the last short batch
-    dropped, and batches prefetched per worker."""
-
-    batch_size: int
-    workers: int = 2
-    shuffle: bool = False
-    seed: int = 0
-    pad: bool = True
-    pin_memory: bool = False
-    drop_last: bool = False
-    prefetch_factor: int = 2
-
-
-def make_loader(
-    source: ShardDataset | str | Path,
-    spec: LoaderSpec,
-    split: str | None = None,
-    *,
-    rank: int = 0,
-    world_size: int = 1,
-) -> DataLoader:
-    """A ``DataLoader`` of whole batches (dicts of tensors, see :class:`ShardDataset`) of
-    every ``world_size``-th item from ``rank`` on.
-
-    ``source`` is a :class:`ShardDataset`, or a dataset folder whose ``split`` is read at the
-    shards' own size and channels. Workers are persistent; the loader's own generator seeds
-    them, so iterating it never consumes the global torch RNG. Call
-    ``loader.batch_sampler.sampler.set_epoch(e)`` before each epoch to reshuffle.
-    """
-    if isinstance(source, ShardDataset):
-        dataset = source
-    else:
-        if split is None:
-            raise ShardError(f"{source}: make_loader needs a split for a dataset folder")
-        dataset = ShardDataset(source, split)
-    sampler = EpochShuffleSampler(
-        len(dataset),
-        shuffle=spec.shuffle,
-        seed=spec.seed,
-        rank=rank,
-        world_size=world_size,
-        pad=spec.pad,
-    )
-    kwargs: dict[str, Any] = {}
-    if spec.workers > 0:
-        kwargs = {"persistent_workers": True, "prefetch_factor": spec.prefetch_factor}
-    return DataLoader(
-        dataset,
-        batch_sampler=BatchSampler(sampler, batch_size=spec.batch_size, drop_last=spec.drop_last),
-        num_workers=spec.workers,
-        collate_fn=collate_batch,  # type: ignore[arg-type]  # batches, not lists of items
-        pin_memory=spec.pin_memory,
-        generator=torch.Generator().manual_seed(spec.seed),
-        **kwargs,
-    )
-
-
-def to_device(
-    batch: dict[str, torch.Tensor], device: torch.device, channels_last: bool = True
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A loader batch on ``device``: left, right float32 (B, C, h, w) in pixel units 0..255
-    (channels-last memory, as stored, unless ``channels_last`` is False), target (B, L) float32
-    in label units."""
-    out = []
-    for key in ("left", "right"):
-        x = batch[key].to(device, non_blocking=True).permute(0, 3, 1, 2).float()
-        out.append(x if channels_last else x.contiguous())
-    y = batch["target"].to(device, non_blocking=True).float()
-    return out[0], out[1], y

@@ -64,8 +64,9 @@ from calq_train.checkpoint import (
     tolerances_of,
     update_checkpoint,
 )
-from calq_train.data import LoaderSpec, ShardDataset, make_loader, split_index
+from calq_train.data import ShardDataset, split_index
 from calq_train.distributed import resolve_device
+from calq_train.loader import LoaderSpec, make_loader
 from calq_train.loop import predict
 from calq_train.predictions import SplitColumns, read_split_columns, write_predictions
 

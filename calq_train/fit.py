@@ -42,13 +42,7 @@ from calq_train.checkpoint import (
     rectify_settings,
 )
 from calq_train.config import TrainConfig, config_diff, config_from_dict
-from calq_train.data import (
-    LoaderSpec,
-    Normalisation,
-    ShardDataset,
-    compute_normalisation,
-    make_loader,
-)
+from calq_train.data import Normalisation, ShardDataset, compute_normalisation
 from calq_train.distributed import (
     Runtime,
     barrier,
@@ -56,6 +50,7 @@ from calq_train.distributed import (
     gather_predictions,
     runtime,
 )
+from calq_train.loader import LoaderSpec, make_loader
 from calq_train.loop import TrainStep, predict, train_epoch
 from calq_train.model import ModelSpec, PixelModel, build_from_spec, describe, parameter_count
 from calq_train.rundir import (

@@ -21,8 +21,8 @@ from torch import nn
 
 from calq_common.progress import Progress
 from calq_train.config import AugmentConfig
-from calq_train.data import to_device
 from calq_train.distributed import Runtime, all_reduce_sum, resolve_device
+from calq_train.loader import to_device
 from calq_train.model import DEFAULT_INPUT_SIZE, build_model
 from calq_train.targets import Targets
 
