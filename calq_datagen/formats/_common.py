@@ -348,3 +348,16 @@ def stereo_fields(
         "image_size": left["size"],
         "distortion_model": left["model"],
     }
+
+
+def yaml_with_note(data: Mapping[str, Any], note: str, original: str = "") -> str:
+    """``data`` as YAML text (block mappings, flow lists of numbers, floats in the shortest text
+    that round-trips float64, keys in their order) under one ``#`` comment line carrying
+    ``note``; a ``%YAML`` directive that opens ``original`` opens the result too (OpenCV-based
+    readers need it). A corrected file's note is a comment, not a key: readers that walk all
+    top-level keys (Kalibr's ``camN``) meet none they do not know."""
+    head = original.lstrip().splitlines()[0] if original.strip() else ""
+    lines = [head] if head.startswith("%YAML") else []
+    lines.append("# " + " ".join(note.split()))
+    body = yaml.safe_dump(dict(data), sort_keys=False, default_flow_style=None, width=100)
+    return "\n".join(lines) + "\n" + body

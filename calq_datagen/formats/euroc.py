@@ -19,6 +19,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     as_float_array,
@@ -28,9 +31,11 @@ from calq_datagen.formats._common import (
     image_size_from,
     intrinsic_matrix,
     load_yaml,
+    read_text,
     require,
     rigid_inverse,
     stereo_fields,
+    yaml_with_note,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
 
@@ -122,3 +127,54 @@ def read_euroc(path: str | Path) -> StereoCalibration:
         "T_right_left": "T_BS",
     }
     return build_calibration(fields, right_path, f"{mav0} (EuRoC cam0,cam1)", keys)
+
+
+def write_euroc_corrected(
+    folder: str | Path, source: str | Path, calib: StereoCalibration, note: str
+) -> list[Path]:
+    """A copy of the EuRoC calibration ``source`` (anything :func:`read_euroc` takes) as
+    ``folder/cam0/sensor.yaml`` and ``folder/cam1/sensor.yaml`` (``folder`` reads like a
+    ``mav0``) whose pair reads as ``calib``'s extrinsics; each file atomic.
+
+    cam0 is the reference: its file is copied as it is, under a comment line with the note.
+    cam1's ``T_BS`` becomes ``[R1 t1]`` with ``R1 = R0^-T R'^T`` (``R0 R'^T`` for an orthonormal
+    ``R0``) and ``t1 = t0 - R1^-T T'``, solved against the inverse the reader takes, so that
+    :func:`read_euroc` reads ``R', T'`` back exactly. Its other keys keep their values, the
+    file re-written as YAML (its comments give way to the note, a ``#`` line).
+    """
+    folder, mav0 = Path(folder), find_mav0(source)
+    paths = [mav0 / cam / "sensor.yaml" for cam in ("cam0", "cam1")]
+    texts = [read_text(p, _WHAT, "T_BS") for p in paths]
+    T0 = read_sensor_yaml(paths[0])["T_BS"]
+    read_sensor_yaml(paths[1])  # the right camera is valid too
+    R1 = np.linalg.solve(T0[:3, :3].T, np.asarray(calib.R_right_left, np.float64).T)
+    t1 = T0[:3, 3] - np.linalg.solve(R1.T, np.asarray(calib.T_right_left, np.float64).reshape(3))
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R1, t1
+    doc = load_yaml(paths[1], _WHAT, "T_BS")
+    old = doc["T_BS"]
+    flat = [float(v) for v in M.reshape(-1)]
+    if isinstance(old, dict):
+        doc["T_BS"] = {**old, "data": flat}
+    else:
+        doc["T_BS"] = M.tolist() if isinstance(old, list) and isinstance(old[0], list) else flat
+    note = " ".join(note.split())
+    texts[0] = _with_comment(texts[0], f"{note}; this file: unchanged (cam0, the reference)")
+    texts[1] = yaml_with_note(doc, f"{note}; this file: T_BS changed (cam1 moved)", texts[1])
+    written = []
+    for cam, text in zip(("cam0", "cam1"), texts, strict=True):
+        target = folder / cam / "sensor.yaml"
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            written.append(atomic_write_text(target, text))
+        except OSError as exc:
+            raise CalibrationError(f"cannot write {_WHAT} ({exc.strerror or exc})", target) from exc
+    return written
+
+
+def _with_comment(text: str, comment: str) -> str:
+    """``text`` with a ``# comment`` line first (after a ``%YAML`` directive, which must open)."""
+    lines = text.splitlines(keepends=True)
+    at = 1 if lines and lines[0].lstrip().startswith("%YAML") else 0
+    lines.insert(at, f"# {comment}\n")
+    return "".join(lines)

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from calq_common.atomic import atomic_write_text
 from calq_common.errors import CalibrationError
 from calq_datagen.formats._common import (
     CalibrationWarning,
@@ -49,9 +50,11 @@ from calq_datagen.formats._common import (
     image_size_from,
     intrinsic_matrix,
     load_yaml,
+    read_text,
     require,
     rigid_inverse,
     stereo_fields,
+    yaml_with_note,
 )
 from calq_datagen.geometry.calibration import StereoCalibration, rotation_angle_rad
 
@@ -240,3 +243,64 @@ def read_kalibr(path: str | Path, cameras: tuple[str, str] | None = None) -> Ste
     }
     source = f"{path} (Kalibr {a},{b}; T_right_left from {ext.used})"
     return build_calibration(fields, path, source, keys)
+
+
+_INTO = ("T_cn_cnm1", "T_cam_imu")  # map points into the camera's frame
+_OUT_OF = ("T_imu_cam",)  # map the camera's points out of its frame
+
+
+def write_kalibr_corrected(
+    path: str | Path,
+    source: str | Path,
+    calib: StereoCalibration,
+    note: str,
+    cameras: tuple[str, str] | None = None,
+) -> Path:
+    """A copy of the Kalibr chain ``source`` whose pair ``cameras`` (default cam0, cam1) reads
+    as ``calib``'s extrinsics; atomic.
+
+    The right camera ``b`` moves by ``D = [R' T'] inv(T_b_a)``, ``T_b_a`` the extrinsics the
+    reader takes (:func:`pair_extrinsics`): every transform of the file into ``b``'s frame
+    (``b.T_cn_cnm1``, ``b.T_cam_imu``) becomes ``D @ T``, every one out of it
+    (``b.T_imu_cam``, the next camera's ``T_cn_cnm1``) ``T @ inv(D)``, so that the other
+    cameras and the IMU keep their places and chain and IMU transforms still agree. For
+    cam0, cam1, ``cam1.T_cn_cnm1`` is ``[R' T']``. All other keys keep their values; the file is
+    re-written as YAML under a ``#`` comment line with the note and the keys changed.
+    """
+    path, source = Path(path), Path(source)
+    original = read_text(source, _WHAT, "cam0")
+    chain = load_yaml(source, _WHAT, "cam0")
+    names = camera_names(chain)
+    if not names:
+        require(chain, "cam0", source)
+    a, b = _pair(cameras, names, source)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)  # the reader said it already
+        old = pair_extrinsics(chain, a, b, source).T
+    X = np.eye(4)
+    X[:3, :3] = calib.R_right_left
+    X[:3, 3] = np.asarray(calib.T_right_left, np.float64).reshape(3)
+    D = X @ np.linalg.inv(old)
+    after = f"cam{int(b[3:]) + 1}"
+    moves = [(b, f, lambda T: D @ T) for f in _INTO]
+    moves += [(b, f, lambda T: T @ np.linalg.inv(D)) for f in _OUT_OF]
+    moves.append((after, "T_cn_cnm1", lambda T: T @ np.linalg.inv(D)))
+    changed = []
+    for name, field, move in moves:
+        T = _transform(chain, name, field, source)
+        if T is None:
+            continue
+        new = X if (name, field) == (b, "T_cn_cnm1") and _is_link(a, b) else move(T)
+        nested = isinstance(chain[name][field][0], list)
+        chain[name][field] = new.tolist() if nested else [float(v) for v in new.reshape(-1)]
+        changed.append(f"{name}.{field}")
+    what = f"{note}; this file: {', '.join(changed)} changed ({b} moved, the others kept)"
+    try:
+        return atomic_write_text(path, yaml_with_note(chain, what, original))
+    except OSError as exc:
+        raise CalibrationError(f"cannot write {_WHAT} ({exc.strerror or exc})", path) from exc
+
+
+def _is_link(a: str, b: str) -> bool:
+    """Whether ``b`` is the camera after ``a``: the pair's extrinsics are ``b.T_cn_cnm1``."""
+    return int(b[3:]) == int(a[3:]) + 1

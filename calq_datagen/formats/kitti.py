@@ -267,3 +267,64 @@ def write_kitti_cam_to_cam(
             f.write(_line(f"P_rect_{cam}", P_rect))
 
     return atomic_write(path, write, _WHAT)
+
+
+NOTE_KEY = "calq_note"
+"""The line a corrected file carries its note on (``calq_note: text``): the reader, like KITTI's
+devkit and pykitti, skips a line whose value is not numbers (as it does ``calib_time``)."""
+
+
+def write_kitti_corrected(
+    path: str | Path,
+    source: str | Path,
+    calib: StereoCalibration,
+    note: str,
+    cameras: tuple[str, str] = DEFAULT_CAMERAS,
+) -> Path:
+    """A copy of the KITTI ``calib_cam_to_cam.txt`` ``source`` whose pair ``cameras`` reads
+    (raw mode) as ``calib``'s extrinsics; atomic.
+
+    Only the right camera's ``R_b``, ``T_b`` lines change: ``R_b = R' R_a^-T`` (``R' R_a`` for an
+    orthonormal ``R_a``), ``T_b = T' + (R_b R_a^T) T_a`` (the reader's own product, so that it
+    reads ``R', T'`` back exactly), ``a`` the left camera as the file has it. Every other line
+    (the other cameras' and the rectified lines ``S_rect``, ``R_rect``, ``P_rect``, which
+    describe the rectified images as published) is copied as it is. ``note`` (one line) and
+    what this file changed go on a ``calq_note:`` line after ``calib_time`` (one in ``source``
+    is replaced).
+    """
+    path, source = Path(path), Path(source)
+    if source.is_dir():
+        source = source / FILE_NAME
+    left, right = check_cameras(cameras, source)
+    text = read_text(source, _WHAT, f"K_{left}")
+    entries = parse_cam_to_cam(text, source)
+    R_a = check_rotation(
+        _numbers(entries, f"R_{left}", 9, source).reshape(3, 3), source, f"R_{left}"
+    )
+    T_a = _numbers(entries, f"T_{left}", 3, source)
+    R_b = np.linalg.solve(R_a, np.asarray(calib.R_right_left, np.float64).T).T  # R' R_a^-T
+    T_b = np.asarray(calib.T_right_left, np.float64).reshape(3) + (R_b @ R_a.T) @ T_a
+    changed = {f"R_{right}": _line(f"R_{right}", R_b), f"T_{right}": _line(f"T_{right}", T_b)}
+    for key in changed:
+        _numbers(entries, key, 9 if key.startswith("R") else 3, source)  # present and valid
+    what = (
+        f"{note}; this file: R_{right}, T_{right} changed (camera {right} moved, the others "
+        "kept), the S_rect/R_rect/P_rect lines unchanged (they describe the published "
+        "rectified images)"
+    )
+    note_line = f"{NOTE_KEY}: {' '.join(what.split())}\n"
+    out: list[str] = []
+    for line in text.splitlines(keepends=True):
+        key = line.partition(":")[0].strip()
+        if key == NOTE_KEY:
+            continue
+        out.append(changed.get(key, line if line.endswith("\n") else line + "\n"))
+        if key == "calib_time":
+            out.append(note_line)
+    if note_line not in out:
+        out.insert(0, note_line)
+
+    def write(f: IO[str]) -> None:
+        f.writelines(out)
+
+    return atomic_write(path, write, _WHAT)

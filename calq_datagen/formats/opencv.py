@@ -345,8 +345,8 @@ def _file_image_size(find: _Finder) -> tuple[Path, tuple[int, int], str] | None:
 
 def write_opencv(path: str | Path, calib: StereoCalibration, note: str = "") -> Path:
     """Write ``calib`` as an OpenCV FileStorage stereo file (``image_width``, ``image_height``,
-    ``M1 D1 M2 D2 R T``, the layout this module reads), with ``note`` as a ``calq_note`` key;
-    atomic (a temporary sibling, then a rename)."""
+    ``M1 D1 M2 D2 R T``, the layout this module reads), with ``note`` as a ``calq_note`` key (one
+    line, ``'`` as ``\u2019``); atomic (a temporary sibling, then a rename)."""
     from calq_common.atomic import atomic_path
 
     path = Path(path)
@@ -366,8 +366,8 @@ def write_opencv(path: str | Path, calib: StereoCalibration, note: str = "") -> 
                 ("T", np.asarray(calib.T_right_left).reshape(3, 1)),
             ):
                 fs.write(key, np.asarray(value, np.float64))
-            if note:
-                fs.write("calq_note", note)
+            if note:  # FileStorage writes ' as \', which YAML readers refuse
+                fs.write("calq_note", " ".join(note.split()).replace("'", "\u2019"))
         finally:
             fs.release()
         Path(str(tmp) + ".yml").replace(tmp)
