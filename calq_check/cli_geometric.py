@@ -125,7 +125,18 @@ def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, 
 @click.option("--reference", "ref_path", type=PATH, help="A reference of `calq-check reference`.")
 @click.option("--max-misalignment-px", type=float, default=1.0, show_default=True)
 @click.option("--max-depth-error", type=float, default=0.02, show_default=True)
-@click.option("--out-calib", type=PATH, help="Write the corrected calibration (calq JSON).")
+@click.option(
+    "--out-calib",
+    type=PATH,
+    help=(
+        "Write the corrected calibration (R' = dR R, T' = T + (0, t_y, t_z)) as calq JSON, and "
+        "beside it in the input's format with a note of what changed: OpenCV <stem>.yml, KITTI "
+        "<stem>.calib_cam_to_cam.txt (R_03, T_03), Kalibr <stem>.camchain.yaml "
+        "(cam1.T_cn_cnm1), EuRoC <stem>.mav0/cam0|cam1/sensor.yaml (cam1 T_BS). A KITTI "
+        "odometry calib.txt (a rectified rig, R = I in its P rows) gets the JSON alone: use it "
+        "without --rectified."
+    ),
+)
 @click.option("--plot", "plot_path", type=PATH, help="Write the matches and fields as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def estimate(
@@ -160,7 +171,8 @@ def estimate(
         from calq_datagen.formats import detect_format
 
         fixed = corrected_calibration(cal, est)
-        written = write_corrected(out_calib, fixed, detect_format(calib) if fmt == "auto" else fmt)
+        in_fmt = detect_format(calib) if fmt == "auto" else fmt
+        written = write_corrected(out_calib, fixed, in_fmt, calib)
         doc["out_calib"] = [str(p) for p in written]
     if plot_path is not None:
         from calq_check.fieldplot import plot_rows

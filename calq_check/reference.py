@@ -7,7 +7,8 @@
   declares good, the calibration's hash, the frames and the match count;
   :func:`read_reference` refuses one made for another calibration.
 - :func:`write_corrected` writes the stored calibration with the estimated drift applied, in
-  calq JSON (with a note saying what was changed and from how many frames).
+  calq JSON and in the input's format where calq can say it there (with a note saying what was
+  changed, by how much and from how many frames).
 """
 
 from __future__ import annotations
@@ -156,30 +157,51 @@ def read_reference(path: Path, calib: StereoCalibration) -> RowField:
 # -- corrected calibration ----------------------------------------------------------------------
 
 
+def correction_note(source: str, est: Estimate) -> str:
+    """One line: what :func:`corrected_calibration` changed (the rotation ``dR`` as angles in
+    degrees, the translation components seen), by what and from how many frames and matches."""
+    d = np.asarray(est.d, np.float64)
+    alpha, beta, gamma = np.degrees(d[3:6])
+    beta_text = f"{beta:+.6f} deg" if est.reference else "0 (needs a reference)"
+    seen = "alpha, beta, gamma, t_y, t_z" if est.reference else "alpha, gamma, t_y, t_z"
+    return (
+        f"{source} corrected by calq-check estimate ({seen} from {est.frames} "
+        f"frame{'' if est.frames == 1 else 's'}, {est.matches} matches): R_new = dR R with "
+        f"dR = Rz(gamma) Ry(beta) Rx(alpha), alpha "
+        f"{alpha:+.6f} deg, beta {beta_text}, gamma {gamma:+.6f} deg; T_new = T + (0, t_y, t_z), "
+        f"t_y {d[1]:+.6g} m, t_z {d[2]:+.6g} m; t_x unchanged: not seen by the rows"
+    )
+
+
 def corrected_calibration(calib: StereoCalibration, est: Estimate) -> StereoCalibration:
-    """``calib`` with the estimated drift applied (``R' = dR R``, ``T' = T + t``)."""
+    """``calib`` with the estimated drift applied (``R' = dR R``, ``T' = T + t``); its source is
+    :func:`correction_note`."""
     if est.d is None:
         raise CalqError(f"no corrected calibration: {'; '.join(est.reasons)}")
     R, T = corrected_extrinsics(calib, est.d)
-    what = "alpha, beta, gamma, t_y, t_z" if est.reference else "alpha, gamma, t_y, t_z"
-    note = (
-        f"{calib.source} corrected by calq-check estimate ({what} from {est.frames} frames, "
-        f"{est.matches} matches; t_x unchanged: not seen by the rows)"
-    )
+    note = correction_note(calib.source, est)
     return dataclasses.replace(calib.with_extrinsics(R, T), source=note)
 
 
-def write_corrected(path: Path, calib: StereoCalibration, input_format: str) -> list[Path]:
-    """The corrected calibration in calq JSON at ``path`` (the note is its ``source``) and, for
-    an OpenCV FileStorage input, also beside it in that format (``<stem>.yml``, the note as
-    ``calq_note``); the other formats calq reads (KITTI, EuRoC, Kalibr) get the JSON only."""
-    from calq_datagen.formats.opencv import write_opencv
+def write_corrected(
+    path: Path,
+    calib: StereoCalibration,
+    input_format: str,
+    input_path: Path | None = None,
+) -> list[Path]:
+    """The corrected calibration in calq JSON at ``path`` (the note is its ``source``) and,
+    beside it, in the input's format where calq can say the correction in it
+    (:mod:`calq_datagen.formats.corrected`: ``<stem>.yml`` for OpenCV,
+    ``<stem>.calib_cam_to_cam.txt`` for KITTI, ``<stem>.camchain.yaml`` for Kalibr,
+    ``<stem>.mav0/cam0|cam1/sensor.yaml`` for EuRoC, each a copy of ``input_path`` with the
+    right camera's extrinsics changed and the note as a comment or key); a KITTI odometry,
+    bag or JSON input gets the JSON alone. Returns the files written, the JSON first."""
+    from calq_datagen.formats.corrected import write_in_input_format
 
     text = json.dumps({**calib.to_dict(include_source=True)}, indent=2)
     try:
         written = [atomic_write_text(path, text + "\n")]
-        if input_format == "opencv":
-            written.append(write_opencv(Path(path).with_suffix(".yml"), calib, calib.source))
+        written += write_in_input_format(path, calib, calib.source, input_format, input_path)
     except OSError as exc:
         raise _writing(path, "the corrected calibration") from exc
     return written
