@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import EUROC_V101, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_DATE, OPENCV_STEREO
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from calq_common.errors import CalibrationError
@@ -21,6 +21,7 @@ from calq_datagen.formats import (
     write_kitti_cam_to_cam,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.transforms import stereo_rectify
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 
@@ -420,7 +421,7 @@ def _calibrations(draw) -> StereoCalibration:
     baseline = draw(st.floats(0.05, 1.0, **finite))  # a horizontal rig, right camera on the right
     off_axis = draw(st.lists(st.floats(-0.05, 0.05, **finite), min_size=2, max_size=2))
     T = baseline * np.array([-1.0, *off_axis])
-    return StereoCalibration(
+    calib = StereoCalibration(
         K_left=intrinsics(),
         D_left=distortion(),
         K_right=intrinsics(),
@@ -430,6 +431,12 @@ def _calibrations(draw) -> StereoCalibration:
         image_size=(width, height),
         source="synthetic",
     )
+    # a wide lens with strong barrel distortion may not rectify at all (the KITTI writer refuses
+    # it, tested below): such rigs are not round-trip examples. Which draws come up depends on
+    # the constants of the modules imported before (hypothesis samples them), so filter here.
+    rect = stereo_rectify(calib, 0.0)
+    assume(all(bool(np.all(np.isfinite(m))) for m in (rect.R1, rect.R2, rect.P1, rect.P2)))
+    return calib
 
 
 @settings(
