@@ -168,6 +168,10 @@ class ShardWriter:
         fsync: sync the file to disk before the rename (default). A shard is a few hundred MB
             at full size and syncing it costs more than making its samples; the generator
             turns it off and relies on its checksums instead.
+        defer_commit: on a clean exit only close the temporary file; the caller then calls
+            :meth:`commit` (sync, checksum, rename), possibly from another thread so that it
+            overlaps the next shard's work, or :meth:`abort`. Nothing appears under ``path``
+            before :meth:`commit` returns.
     """
 
     def __init__(
@@ -179,6 +183,7 @@ class ShardWriter:
         attrs: Mapping[str, Any],
         batch_size: int = 16,
         fsync: bool = True,
+        defer_commit: bool = False,
     ) -> None:
         self.path = Path(path)
         image_shape, compression = layout.image_shape, layout.compression
@@ -206,6 +211,7 @@ class ShardWriter:
         self.sequence = bool(layout.sequence)
         self.batch_size = max(1, int(batch_size))
         self.fsync = bool(fsync)
+        self.defer_commit = bool(defer_commit)
         self.tmp_path = temp_sibling(self.path)
         self.count = 0
         self.sha256: str | None = None
@@ -248,14 +254,17 @@ class ShardWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             try:
-                self._finalise()
+                self._close()
+                if not self.defer_commit:
+                    self.commit()
             except BaseException:
-                self._abort()
+                self.abort()
                 raise
         else:
-            self._abort()
+            self.abort()
 
-    def _abort(self) -> None:
+    def abort(self) -> None:
+        """Close and remove the temporary file (idempotent); nothing appears under ``path``."""
         if self._file is not None:
             with contextlib.suppress(Exception):
                 self._file.close()
@@ -362,7 +371,8 @@ class ShardWriter:
             dset[start : self.count] = self._buffer[name][: self._buffered]
         self._buffered = 0
 
-    def _finalise(self) -> None:
+    def _close(self) -> None:
+        """Write the buffered images and the label datasets, close the temporary file."""
         assert self._file is not None
         self._flush()
         f, n = self._file, self.count
@@ -385,16 +395,31 @@ class ShardWriter:
         f.flush()
         f.close()
         self._file = None
+
+    def commit(self) -> str:
+        """Sync (with ``fsync``), checksum and rename the closed temporary file into place;
+        its SHA-256. On an error the temporary file is removed and :class:`ShardError` raised."""
+        if self._file is not None or self.sha256 is not None:
+            raise ShardError(f"{self.path}: commit before the writer's 'with' block ended")
+        try:
+            self._commit()
+        except BaseException:
+            self.abort()
+            raise
+        return str(self.sha256)
+
+    def _commit(self) -> None:
         if self.fsync:
             try:
                 fsync_path(self.tmp_path)
             except OSError as exc:
                 raise ShardError(f"{self.tmp_path}: cannot sync ({exc.strerror})") from exc
-        self.sha256 = sha256_file(self.tmp_path)
+        digest = sha256_file(self.tmp_path)
         try:
             os.replace(self.tmp_path, self.path)
         except OSError as exc:
             raise ShardError(f"{self.path}: cannot rename into place ({exc.strerror})") from exc
+        self.sha256 = digest
         if self.fsync:
             with contextlib.suppress(OSError):
                 fsync_path(self.path.parent)
