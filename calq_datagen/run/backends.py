@@ -8,7 +8,9 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TypeVar
 
 import cv2
 
@@ -16,7 +18,15 @@ from calq_common.errors import ConfigError, ShardError
 from calq_common.workers import exit_with_parent, init_worker
 from calq_datagen.run.output import ShardResult
 from calq_datagen.run.plan import ShardJob
-from calq_datagen.run.worker import RunSpec, run_shard
+from calq_datagen.run.worker import (
+    RunSpec,
+    WrittenShard,
+    forget_frames,
+    run_shard,
+    write_shard,
+)
+
+T = TypeVar("T")
 
 BACKENDS = ("loky", "dask")
 __all__ = ["BACKENDS", "execute", "exit_with_parent", "run_task"]
@@ -38,10 +48,10 @@ def execute(
     if workers == 1:
         threads = cv2.getNumThreads()
         try:
-            for job in pending:
-                yield run_task(job, spec)
+            yield from _execute_here(pending, spec)
         finally:
             cv2.setNumThreads(threads)
+            forget_frames()
         return
     from joblib import Parallel, delayed
 
@@ -53,6 +63,40 @@ def execute(
         initargs=(os.getpid(),),
     )
     yield from parallel(delayed(run_task)(job, spec) for job in pending)
+
+
+def _execute_here(pending: Sequence[ShardJob], spec: RunSpec) -> Iterator[ShardResult]:
+    """The shards one after another in this process, each one's commit (checksum, rename,
+    sidecar) in a second thread while the next one's samples are made: the checksum re-reads
+    the whole file, a sixth of a shard's time at half size, and the samples are made mostly
+    outside the GIL (OpenCV, hashlib release it). A result is yielded once its shard is in
+    place; on an error or an interrupt the commit under way is waited for (so its shard is
+    whole and recorded, or gone) before the exception goes on."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="calq-commit") as committer:
+        running: Future[ShardResult] | None = None
+        try:
+            for job in pending:
+                written = _guarded(job, spec, write_shard)
+                try:
+                    if running is not None:
+                        done, running = running, None
+                        yield done.result()
+                except BaseException:
+                    written.abort()  # the run stops: the shard just written is not committed
+                    raise
+                running = committer.submit(_commit, written, spec)
+            if running is not None:
+                done, running = running, None
+                yield done.result()
+        finally:
+            if running is not None:
+                with contextlib.suppress(BaseException):
+                    running.result()  # the commit under way ends before the error goes on
+
+
+def _commit(written: WrittenShard, spec: RunSpec) -> ShardResult:
+    """:meth:`WrittenShard.finish`, a full disk reported as :func:`run_task` says."""
+    return _guarded(written.job, spec, lambda _job, _spec: written.finish())
 
 
 def _disk_full(exc: BaseException) -> bool:
@@ -70,8 +114,13 @@ def _disk_full(exc: BaseException) -> bool:
 def run_task(job: ShardJob, spec: RunSpec) -> ShardResult:
     """:func:`run_shard`, with a full disk reported as one line naming the shard and about
     how much space it needs (both images of every sample, uncompressed)."""
+    return _guarded(job, spec, run_shard)
+
+
+def _guarded(job: ShardJob, spec: RunSpec, step: Callable[[ShardJob, RunSpec], T]) -> T:
+    """``step(job, spec)``, a full disk reported as :func:`run_task` says."""
     try:
-        return run_shard(job, spec)
+        return step(job, spec)
     except (OSError, ShardError, RuntimeError) as exc:
         if not _disk_full(exc):
             raise

@@ -158,6 +158,30 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+_last_frame: list[tuple[Any, tuple[Any, Any]]] = []
+"""The last frame this process loaded and its images (one entry at most)."""
+
+
+def load_frame(frame: Any) -> tuple[Any, Any]:
+    """``frame.load()``, the images of the frame loaded last reused when ``frame`` is the same
+    object: a frame whose samples span two consecutive shards of one process is decoded once.
+    :func:`forget_frames` drops the entry (the in-process runner, at the end of a run)."""
+    if _last_frame and _last_frame[0][0] is frame:
+        return _last_frame[0][1]
+    _last_frame.clear()
+    images = frame.load()
+    for img in images:  # shared by the samples of two shards: nothing may write into them
+        if isinstance(img, np.ndarray):
+            img.flags.writeable = False
+    _last_frame.append((frame, images))
+    return images
+
+
+def forget_frames() -> None:
+    """Drop the images :func:`load_frame` keeps."""
+    _last_frame.clear()
+
+
 def _make(
     left: np.ndarray,
     right: np.ndarray,
@@ -231,7 +255,7 @@ def _load_drift_frame(frame: Any, spec: RunSpec, split: str) -> tuple[Any, Any, 
     """The raw pair of a drift-path frame and its context; a ``sequence`` frame lies past the
     rendered sequence, so its left image and depth are rendered (its right one is anyway)."""
     if split != SEQUENCE_SPLIT:
-        left, right = frame.load()
+        left, right = load_frame(frame)
         check_channels(frame, left, right, spec.image_shape[2])
         return left, right, _frame_context(frame, spec.labels)
     left, inv_left = render_left(frame, spec.drift)
@@ -279,7 +303,7 @@ def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split:
     """Write the samples of one frame; False when its images are bad and ``spec.skip_bad``."""
     frame, (k0, *rest) = group.frame, group.sample_indices
     try:
-        left, right = frame.load()
+        left, right = load_frame(frame)
         check_channels(frame, left, right, spec.image_shape[2])
         ctx = _frame_context(frame, spec.labels)  # shared by the frame's samples
         first = _make(left, right, frame, k0, spec, split, ctx)  # checks the image sizes
@@ -295,13 +319,52 @@ def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split:
     return True
 
 
-def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
-    """Make and write one shard, record its sidecar, return its record.
+@dataclass
+class WrittenShard:
+    """A shard whose samples are written and whose temporary file is closed, not yet committed:
+    :meth:`finish` syncs nothing (see :func:`write_shard`), checksums it, renames it into place
+    and records its sidecar. It may run in another thread, overlapping the next shard's work."""
+
+    job: ShardJob
+    out: Path
+    writer: ShardWriter
+    skipped: tuple[str, ...]
+    seconds: float
+    peak_rss_mb: float
+
+    def finish(self) -> ShardResult:
+        """Commit the shard (checksum, rename) and write its sidecar; its record."""
+        t0 = time.perf_counter()
+        sha256 = self.writer.commit()
+        job = self.job
+        result = ShardResult(
+            path=job.path,
+            split=job.split,
+            start=job.start,
+            stop=job.stop,
+            count=self.writer.count,
+            sha256=sha256,
+            fingerprint=job.fingerprint,
+            skipped_frames=self.skipped,
+            seconds=self.seconds + time.perf_counter() - t0,
+            peak_rss_mb=self.peak_rss_mb,
+        )
+        write_sidecar(self.out, job, result)
+        return result
+
+    def abort(self) -> None:
+        """Remove the temporary shard (a run that stops before :meth:`finish`)."""
+        self.writer.abort()
+
+
+def write_shard(job: ShardJob, spec: RunSpec) -> WrittenShard:
+    """Make the samples of one shard and write them under the shard's temporary name.
 
     Reads each frame's images once and makes its samples in order. An unreadable frame (or one
     whose size does not match its calibration) raises :class:`ImageError` naming the file, and
     the temporary shard is removed; with ``spec.skip_bad`` the frame is skipped and listed in
-    the result instead.
+    the result instead. Nothing appears under the shard's name before
+    :meth:`WrittenShard.finish`.
     """
     cv2.setNumThreads(1)
     _reset_peak_rss()  # so that peak_rss_mb is this task's, not the worker's earlier work
@@ -321,6 +384,7 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
         capacity=job.capacity,
         attrs={**spec.attrs, "split": job.split},
         fsync=False,  # resume re-verifies each kept shard's sha256 instead (see ShardWriter)
+        defer_commit=True,
     )
     with writer:
         skipped = [
@@ -332,17 +396,10 @@ def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
                 else _write_group(writer, g, spec, job.split)
             )
         ]
-    result = ShardResult(
-        path=job.path,
-        split=job.split,
-        start=job.start,
-        stop=job.stop,
-        count=writer.count,
-        sha256=str(writer.sha256),
-        fingerprint=job.fingerprint,
-        skipped_frames=tuple(skipped),
-        seconds=time.perf_counter() - t0,
-        peak_rss_mb=_peak_rss_mb(),
-    )
-    write_sidecar(out, job, result)
-    return result
+    return WrittenShard(job, out, writer, tuple(skipped), time.perf_counter() - t0, _peak_rss_mb())
+
+
+def run_shard(job: ShardJob, spec: RunSpec) -> ShardResult:
+    """Make and write one shard, commit it, record its sidecar, return its record
+    (:func:`write_shard`, then :meth:`WrittenShard.finish`)."""
+    return write_shard(job, spec).finish()
