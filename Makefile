@@ -10,6 +10,7 @@ DATA_ROOT ?=
 OUT ?= data/shards/$(SEQ)
 WORKERS ?= 2
 RUN ?= runs/$(SEQ)
+TRAIN_CONFIG ?= pipelines/train_small.yaml
 SLOW ?= 0
 
 DATA_ROOT_OPT := $(if $(DATA_ROOT),--data-root $(DATA_ROOT),)
@@ -47,7 +48,7 @@ dataset: $(STAMP)
 	$(BIN)/calq-datagen stats $(OUT) --plot $(OUT)/stats.png
 
 train: $(STAMP)
-	$(BIN)/calq-train fit --shards $(OUT) --config pipelines/train_small.yaml --out $(RUN)
+	$(BIN)/calq-train fit --shards $(OUT) --config $(TRAIN_CONFIG) --out $(RUN)
 	$(BIN)/calq-train eval --checkpoint $(RUN)/best.pt --shards $(OUT) --split test --out $(RUN)/eval
 
 bench: $(STAMP)

@@ -4,9 +4,9 @@ Each subcommand runs calq's own command-line verbs, times them, and stores what 
 ``bench/long_results.json``; ``make bench`` copies the markdown kept there into BENCHMARKS.md.
 
 - ``python -m bench.long train [--pipeline P] [--samples-per-frame K]``: generate a larger
-  synthetic dataset (default ``pipelines/synthetic.yaml`` with more samples per frame), fit
-  CalQNet with ``pipelines/train_long.yaml`` and evaluate it on the new-scene (``test``) and
-  seen-scene (``seen``) splits: sigma, Spearman, the 2 sigma rule.
+  synthetic dataset (default ``pipelines/synthetic_paper.yaml``, the paper geometry on WODE,
+  with more samples per frame), fit CalQNet with ``pipelines/train_long.yaml`` and evaluate it
+  on the new-scene (``test``) and seen-scene (``seen``) splits: sigma, Spearman, the 2 sigma rule.
 - ``python -m bench.long odometry``: ``calq-datagen odometry pipelines/synthetic_odometry.yaml``
   with N trials (default 100) on the 300-frame synthetic drive, optionally with the trained
   checkpoint: the Spearman table of ATE RMSE against WODE and ``e_epi`` (method section 8).
@@ -449,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="what", required=True)
     t = sub.add_parser("train", help="generate, fit and evaluate on the synthetic default")
     t.add_argument("--name", default="synthetic_long")
-    t.add_argument("--pipeline", default="pipelines/synthetic.yaml")
+    t.add_argument("--pipeline", default="pipelines/synthetic_paper.yaml")
     t.add_argument("--samples-per-frame", type=int, default=24)
     t.add_argument("--frames", type=int, default=None, help="--max-frames for generate")
     t.add_argument("--config", default="pipelines/train_long.yaml")

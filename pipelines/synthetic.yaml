@@ -1,12 +1,17 @@
 # The embedded default: a procedural street scene rendered through the KITTI 2011_09_26
 # camera 02/03 calibration (raw 1392x512 with its lens distortion) into data/synthetic/ the
 # first time it is needed, then reused. `make dataset` runs this pipeline.
+# The drift geometry (docs/drift.md): the right camera truly drifted while the stored
+# calibration stays, as on a deployed rig; its labels are what a drift shows (method section 10:
+# misalignment_px, depth_error; wode too), and `make train` learns misalignment_px (BENCHMARKS
+# section 6). The paper's reproduction (paper geometry, WODE) is pipelines/synthetic_paper.yaml.
 name: synthetic
 source:
   kind: synthetic
   root: data/synthetic
   frames: 80
   seed: 0
+geometry: drift
 d_thr: 0.05                 # metres / radians, as for the KITTI rig it imitates
 # A per-DoF d_thr from what stereo can tolerate (drift geometry; 1 px rows, 2 % depth):
 #   calq-datagen threshold --calib data/synthetic/2011_09_26/calib_cam_to_cam.txt \

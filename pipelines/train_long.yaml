@@ -1,5 +1,5 @@
 # `python -m bench.long train`: the longer documented CPU run of CalQNet on a larger synthetic
-# set (pipelines/synthetic.yaml with 16 samples per frame: 1024 train / 256 test pairs at
+# set (pipelines/synthetic_paper.yaml with 16 samples per frame: 1024 train / 256 test pairs at
 # 696x256), at a quarter of KITTI's raw size. See BENCHMARKS.md for what it reached.
 epochs: 20
 batch_size: 16

@@ -1,18 +1,22 @@
 # `make train`: a short CPU run of CalQNet on data/shards/$(SEQ) (the synthetic default: 504
-# train / 136 test pairs at 696x256), shrunk to a quarter of KITTI's raw size so that fitting
-# and evaluation finish within 10 minutes on two CPU cores. For the real thing use the shards'
-# size (input_size: null), more epochs and a GPU (see the README).
+# train / 136 test pairs at 696x256, drift geometry), shrunk to a quarter of KITTI's raw size so
+# that fitting and evaluation finish within 10 minutes on two CPU cores. It learns
+# misalignment_px, a label a drift shows (BENCHMARKS section 6: WODE is not learnt on the drift
+# geometry); pipelines/train_paper.yaml is the paper's WODE recipe. For the real thing use the
+# shards' size (input_size: null), more epochs and a GPU (see the README). Near the tolerance
+# judge with the geometric estimator (calq-check without --checkpoint): at 348x128 a network's
+# sigma is several pixels.
 epochs: 8
 batch_size: 16
 lr: 3.0e-4                  # 3x the method's 1e-4: few epochs to get somewhere
 lr_step_epochs: 20          # halved every 20 epochs (the method)
 lr_gamma: 0.5
 dropout: 0.5
+labels: [misalignment_px]   # one output each, out of wode, misalignment_px, depth_error;
+                            # the shards must hold them (pipeline key labels)
 # The network and its labels, at their defaults (calq_train/config.py):
 # arch: calqnet             # calqnet | left-only | correlation | correlation-centred |
 #                           # early-fusion (or --arch)
-# labels: [wode]            # one output each, out of wode, misalignment_px, depth_error;
-#                           # the shards must hold them (pipeline key labels)
 # label_weights: {}         # {label: weight} of its loss term; a missing label weighs 1.0
 # tolerances: {}            # {label: limit} that check and eval judge against; missing: wode 1.0,
 #                           # misalignment_px 1.0 (px), depth_error 0.02; keys must be in labels

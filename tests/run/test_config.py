@@ -194,6 +194,23 @@ def test_config_hash_is_canonical_and_overrides_enter_it(tmp_path):
     assert load_config(path, data_root="/elsewhere").config_hash() != a.config_hash()
 
 
+def test_the_shipped_default_learns_a_label_a_drift_shows():
+    """``make dataset`` / ``make train``: the drift geometry and ``misalignment_px`` (BENCHMARKS
+    6: WODE is not learnt there); the paper's WODE recipe is its own pair of files."""
+    import yaml
+
+    from calq_train.config import config_from_dict
+
+    synthetic = load_config(find_pipeline("synthetic"))
+    assert synthetic.geometry == "drift" and "misalignment_px" in synthetic.labels
+    paper = load_config(find_pipeline("synthetic_paper"))
+    assert paper.geometry == "paper" and tuple(paper.labels) == ("wode",)
+    assert paper.source == synthetic.source  # the same rendered frames
+    for name, labels in (("train_small", ("misalignment_px",)), ("train_paper", ("wode",))):
+        data = yaml.safe_load((PIPELINES_DIR / f"{name}.yaml").read_text())
+        assert config_from_dict(data, name).labels == labels
+
+
 def test_shipped_pipelines_all_load(monkeypatch):
     monkeypatch.setenv("DATA_ROOT", "/data")
     files = sorted(PIPELINES_DIR.glob("*.yaml"))
