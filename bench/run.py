@@ -41,12 +41,14 @@ from bench.drift import bench_drift
 from bench.estimator import bench_estimator
 from bench.figures import bench_misc
 from bench.generation import bench_generation, bench_memory
+from bench.generator_speed import bench_generator_speed, with_section
 from bench.reading import bench_reading
 from bench.report import render
 from bench.training import bench_training
 
 SECTIONS: dict[str, Section] = {
     "generation": bench_generation,
+    "generator": bench_generator_speed,  # section 1b (issue 27), whole processes
     "reading": bench_reading,
     "memory": bench_memory,
     "training": bench_training,
@@ -103,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     command = "make bench" if not args.quick else "python -m bench.run --quick"
     if args.render:
         stored = json.loads(LAST_RESULTS.read_text())
-        _write_report(Path(args.out), render(stored, stored.get("command", command)))
+        text = render(stored, stored.get("command", command))
+        _write_report(Path(args.out), with_section(text, stored.get("generator")))
         return 0
     results: dict[str, Any] = {}
     if args.only:
@@ -120,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name} ...", file=sys.stderr)
             results[name] = bench(args.quick, tmp)
     results["command"] = command
-    text = render(results, command)
+    text = with_section(render(results, command), results.get("generator"))
     _write_report(Path(args.out), text)
     LAST_RESULTS.write_text(json.dumps(results, indent=1, default=str))
     print(text)
