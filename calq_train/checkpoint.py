@@ -247,3 +247,14 @@ def rectify_settings(attrs: Mapping[str, Any]) -> dict[str, Any]:
         "crop": None if attrs.get("drift_crop") is None else list(attrs["drift_crop"]),
         "source_kind": (pipeline.get("source") or {}).get("kind"),
     }
+
+
+def datasets_of(ckpt: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The datasets a checkpoint was trained on (:mod:`calq_train.datasets`): its
+    ``data["datasets"]``, or, for a checkpoint of before it (one dataset), ``data`` itself
+    with weight 1."""
+    data = ckpt.get("data") or {}
+    stored = data.get("datasets")
+    if stored:
+        return [dict(d) for d in stored]
+    return [{**{k: v for k, v in data.items() if k != "datasets"}, "weight": 1.0}]

@@ -37,6 +37,31 @@ class _Size(click.ParamType):
             self.fail(str(exc).split(": ", 1)[-1], param, ctx)
 
 
+class _Dataset(click.ParamType):
+    """``PATH`` or ``PATH:WEIGHT`` -> :class:`~calq_train.config.DatasetSource`."""
+
+    name = "PATH[:WEIGHT]"
+
+    def convert(self, value, param, ctx):  # type: ignore[override]
+        from calq_train.config import DatasetSource, parse_dataset
+
+        if isinstance(value, DatasetSource):
+            return value
+        try:
+            return parse_dataset(str(value))
+        except ConfigError as exc:
+            self.fail(str(exc).removeprefix("--shards: "), param, ctx)
+
+
+_SHARDS_HELP = (
+    "Dataset folder (manifest.json), PATH or PATH:WEIGHT; repeat it to train on the union of "
+    "several (same output size, channels, geometry and labels, checked first). WEIGHT (default "
+    "1) is a sampling weight of the train split: each sample of the dataset is drawn WEIGHT "
+    "times as often as one of a weight-1 dataset (not a loss weight); the test split is every "
+    "dataset's, unweighted. Replaces the config's datasets:. A folder named x:3 is x:3:1."
+)
+
+
 @contextmanager
 def _batch_bar(enabled: bool) -> Iterator[Progress]:
     """A bar of training batches that appears with the first batch, so that an error found
@@ -66,7 +91,7 @@ def cli() -> None:
 
 
 @cli.command()
-@click.option("--shards", required=True, type=_PATH, help="Dataset folder (manifest.json).")
+@click.option("--shards", "shards", type=_Dataset(), multiple=True, help=_SHARDS_HELP)
 @click.option("--config", "config_path", type=_PATH, help="Training config YAML.")
 @click.option("--epochs", type=int, help="Epochs to train (default 60).")
 @click.option("--batch-size", type=int, help="Samples per step and process (default 16).")
@@ -78,8 +103,12 @@ def cli() -> None:
 )
 @click.option("--workers", type=int, help="DataLoader worker processes (default 2).")
 @click.option("--device", type=_DEVICE, help="auto (CUDA when available), cpu or cuda.")
-@click.option("--out", type=_PATH, help="Run folder (default runs/<shards folder name>).")
-@click.option("--resume", is_flag=True, help="Continue from RUN_DIR/last.pt.")
+@click.option(
+    "--out", type=_PATH, help="Run folder (default runs/<shards folder name>, names joined by +)."
+)
+@click.option(
+    "--resume", is_flag=True, help="Continue from RUN_DIR/last.pt (its datasets by default)."
+)
 @click.option("--overwrite", is_flag=True, help="Replace an existing run in --out.")
 @click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -99,13 +128,19 @@ def fit(
     no_verify,
     no_progress,
 ) -> None:
-    """Train CalQNet on the train split; test loss and sigma on the test split each epoch."""
+    """Train CalQNet on the train split; test loss and sigma on the test split each epoch.
+    Several --shards (or the config's datasets:) train one network on their union."""
     from calq_train.checkpoint import resume_config
     from calq_train.config import load_config
+    from calq_train.datasets import NO_DATA
     from calq_train.fit import FitSafety
     from calq_train.fit import fit as fit_run
 
-    out = out or Path("runs") / Path(shards).resolve().name
+    if out is None:
+        named = shards or (load_config(config_path).datasets if config_path else ())
+        if not named:
+            raise ConfigError(NO_DATA)
+        out = Path("runs") / "+".join(Path(s.shards).resolve().name for s in named)
     overrides = {
         "epochs": epochs,
         "batch_size": batch_size,
@@ -118,14 +153,16 @@ def fit(
     base = resume_config(out) if resume else None
     if base is not None:
         if config_path is not None:
-            base = load_config(config_path)
+            stored, base = base, load_config(config_path)
+            base = base if base.datasets else base.replace(datasets=stored.datasets)
         config = base.replace(**overrides)
     else:
         config = load_config(config_path, overrides)
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with _batch_bar(enabled=main_rank and not no_progress) as progress:
         safety = FitSafety(overwrite=overwrite, verify=not no_verify)
-        result = fit_run(shards, out, config, resume=resume, progress=progress, safety=safety)
+        sources = shards or None  # none on the command line: the config's (or the run's)
+        result = fit_run(sources, out, config, resume=resume, progress=progress, safety=safety)
     if not main_rank:
         return
     sigmas = ", ".join(f"{k} {v:.4f}" for k, v in result.best_sigma.items())

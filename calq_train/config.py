@@ -43,6 +43,20 @@ class AugmentConfig:
 
 
 @dataclass(frozen=True)
+class DatasetSource:
+    """One dataset of a fit: its folder (``manifest.json``) and its sampling weight. A sample of
+    a dataset of weight ``w`` is drawn ``w`` times as often as one of a dataset of weight 1 (the
+    expected share of the train split's draws is ``w n / sum(w_j n_j)``, ``n`` its train
+    samples); the test split is every dataset's, unweighted."""
+
+    shards: str
+    weight: float = 1.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"shards": self.shards, "weight": self.weight}
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything that determines a training run (see ``pipelines/train_small.yaml``).
 
@@ -53,7 +67,9 @@ class TrainConfig:
     ``labels``: the regressed labels (one network output each, in this order); ``label_weights``
     ({label: weight}, missing: 1) weigh their terms of the MSE over normalised targets;
     ``tolerances`` ({label: value}, missing: :data:`DEFAULT_TOLERANCES`) are the user's limits
-    that ``check`` judges against, in label units.
+    that ``check`` judges against, in label units. ``datasets``: the folders to train on, each
+    with its weight (:class:`DatasetSource`; ``--shards`` on the command line replaces them);
+    ``max_*_samples`` apply to each of them.
     """
 
     epochs: int = 60
@@ -80,6 +96,7 @@ class TrainConfig:
     labels: tuple[str, ...] = ("wode",)
     label_weights: Mapping[str, float] = field(default_factory=dict)
     tolerances: Mapping[str, float] = field(default_factory=dict)
+    datasets: tuple[DatasetSource, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -88,6 +105,7 @@ class TrainConfig:
         d["labels"] = list(self.labels)
         d["label_weights"] = dict(self.label_weights)
         d["tolerances"] = dict(self.tolerances)
+        d["datasets"] = [source.to_dict() for source in self.datasets]
         return d
 
     def weights(self) -> tuple[float, ...]:
@@ -220,8 +238,45 @@ def config_from_dict(data: Mapping[str, Any], where: str = "config") -> TrainCon
         labels=labels,
         label_weights=_per_label(where, "label_weights", data.get("label_weights"), labels),
         tolerances=_per_label(where, "tolerances", data.get("tolerances"), labels),
+        datasets=_datasets(where, data.get("datasets")),
         **values,
     )
+
+
+def _datasets(where: str, value: Any) -> tuple[DatasetSource, ...]:
+    """``datasets``: a list of ``{shards: PATH, weight: W}`` (weight optional, 1.0)."""
+    if value is None:
+        return ()
+    if not isinstance(value, list | tuple):
+        raise ConfigError(f"{where}: datasets: expected a list of {{shards: PATH, weight: W}}")
+    out = []
+    for i, entry in enumerate(value):
+        if isinstance(entry, DatasetSource):
+            entry = entry.to_dict()
+        key = f"datasets[{i}]"
+        _known_keys(where, entry, ["shards", "weight"], f"{key}.")
+        shards = entry.get("shards")
+        if not isinstance(shards, str | Path) or not str(shards):
+            raise ConfigError(f"{where}: {key}.shards: expected a folder, got {shards!r}")
+        weight = _checked(where, f"{key}.weight", entry.get("weight", 1.0), _POSITIVE)
+        out.append(DatasetSource(str(shards), weight))
+    return tuple(out)
+
+
+def parse_dataset(text: str, key: str = "--shards") -> DatasetSource:
+    """``PATH`` or ``PATH:WEIGHT`` -> :class:`DatasetSource`. The text after the last colon is
+    the weight when it reads as a number (a positive one, or a ConfigError naming ``key``);
+    otherwise the whole text is the folder (a folder named ``x:3`` is written ``x:3:1``)."""
+    path, sep, tail = text.rpartition(":")
+    try:
+        weight = float(tail) if sep and path else None
+    except ValueError:
+        weight = None
+    if weight is None:
+        return DatasetSource(text)
+    if not (math.isfinite(weight) and weight > 0):
+        raise ConfigError(f"{key}: {text}: expected a positive weight after the colon, got {tail}")
+    return DatasetSource(path, weight)
 
 
 def _labels(where: str, value: Any) -> tuple[str, ...]:
@@ -269,6 +324,8 @@ def load_config(path: str | Path | None, overrides: Mapping[str, Any] | None = N
 
 
 def config_diff(stored: TrainConfig, new: TrainConfig) -> list[str]:
-    """The options in which ``new`` differs from ``stored``, other than the resumable ones."""
+    """The options in which ``new`` differs from ``stored``, other than the resumable ones and
+    ``datasets`` (a resumed fit checks its data by the manifests, wherever the folders are)."""
     da, db = stored.to_dict(), new.to_dict()
-    return [k for k in da if k not in RESUMABLE_OVERRIDES and da[k] != db[k]]
+    skip = (*RESUMABLE_OVERRIDES, "datasets")
+    return [k for k in da if k not in skip and da.get(k) != db.get(k)]

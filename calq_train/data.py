@@ -31,7 +31,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -46,6 +46,9 @@ from calq_train.loader import collate_batch as collate_batch
 from calq_train.loader import make_loader as make_loader
 from calq_train.loader import to_device as to_device
 from calq_train.targets import label_thresholds
+
+if TYPE_CHECKING:
+    from calq_train.datasets import UnionDataset
 
 _MAX_OPEN_READERS = 32
 
@@ -355,7 +358,7 @@ class Normalisation:
 
 
 def compute_normalisation(
-    dataset: ShardDataset, max_samples: int = 256, batch_size: int = 32
+    dataset: ShardDataset | UnionDataset, max_samples: int = 256, batch_size: int = 32
 ) -> Normalisation:
     """Per-channel mean and standard deviation over both images of up to ``max_samples``
     evenly spaced items of ``dataset`` (read here, in the calling process, then closed)."""

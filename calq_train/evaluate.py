@@ -56,6 +56,7 @@ from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
 from calq_datagen.shards.reader import verify_splits
 from calq_train.checkpoint import (
+    datasets_of,
     labels_of,
     load_checkpoint,
     model_from_checkpoint,
@@ -382,8 +383,7 @@ def evaluate(
             "checkpoint": str(checkpoint),
             "checkpoint_epoch": int(ckpt["epoch"]),
             "shards": str(shards),
-            "same_data_as_training": dataset.index.manifest_sha256
-            == ckpt["data"].get("manifest_sha256"),
+            "same_data_as_training": _trained_on(ckpt, dataset.index.manifest_sha256),
             "input_size": list(ckpt["model_spec"]["input_size"]),
         }
     )
@@ -452,7 +452,7 @@ def _check_store_sigma(
     options: EvalOptions, manifest_sha256: str, ckpt: dict[str, Any], checkpoint: str | Path
 ) -> None:
     """Refuse ``store_sigma`` unless the data is the test split (or, with ``frames``, the
-    sequence split) of the training data."""
+    sequence split) of the training data (of one of its datasets, for a fit on several)."""
     if not options.store_sigma:
         return
     if options.split == "sequence" and not options.frames:
@@ -464,8 +464,13 @@ def _check_store_sigma(
         raise ConfigError(
             f"--store-sigma: the decision sigma comes from the test split, not {options.split!r}"
         )
-    if manifest_sha256 != ckpt["data"].get("manifest_sha256"):
+    if not _trained_on(ckpt, manifest_sha256):
         raise ConfigError(
             f"--store-sigma: {checkpoint} was not trained on these shards; its sigma is kept "
             "(sigma is measured on the training data's own test split)"
         )
+
+
+def _trained_on(ckpt: dict[str, Any], manifest_sha256: str) -> bool:
+    """Whether the data of ``manifest_sha256`` is one of the checkpoint's training datasets."""
+    return any(d.get("manifest_sha256") == manifest_sha256 for d in datasets_of(ckpt))

@@ -1,4 +1,7 @@
-"""Fitting CalQNet on a shard folder: restore, build, then one step per epoch.
+"""Fitting CalQNet on shard folders: restore, build, then one step per epoch.
+
+One folder, or several (:mod:`calq_train.datasets`): the union of their train splits, drawn by
+each dataset's weight, and of their test splits; they must share what one network needs.
 
 Method section 7: mean squared error on ``wode``, Adam (lr 1e-4), the learning rate halved
 every 20 epochs, dropout, Xavier initialisation, everything seeded. Each epoch commits, as one
@@ -19,7 +22,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,10 +42,18 @@ from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
     per_label,
-    rectify_settings,
 )
-from calq_train.config import TrainConfig, config_diff, config_from_dict
-from calq_train.data import Normalisation, ShardDataset, compute_normalisation
+from calq_train.config import DatasetSource, TrainConfig, config_diff, config_from_dict
+from calq_train.data import Normalisation, compute_normalisation
+from calq_train.datasets import (
+    Probe,
+    TrainingData,
+    check_resume_data,
+    datasets_line,
+    open_training_data,
+    probe_datasets,
+    resolve_sources,
+)
 from calq_train.distributed import (
     Runtime,
     barrier,
@@ -52,7 +63,7 @@ from calq_train.distributed import (
 )
 from calq_train.loader import LoaderSpec, make_loader
 from calq_train.loop import TrainStep, predict, train_epoch
-from calq_train.model import ModelSpec, PixelModel, build_from_spec, describe, parameter_count
+from calq_train.model import PixelModel, build_from_spec, describe, parameter_count
 from calq_train.rundir import (
     claim_run_folder,
     commit_epoch,
@@ -62,7 +73,6 @@ from calq_train.rundir import (
     repair_run,
     write_metrics,
 )
-from calq_train.targets import Targets
 
 
 @dataclass(frozen=True)
@@ -96,7 +106,7 @@ class FitResult:
 
 
 def fit(
-    shards: str | Path,
+    shards: str | Path | Sequence[str | Path | DatasetSource] | None,
     out: str | Path,
     config: TrainConfig | None = None,
     *,
@@ -107,24 +117,33 @@ def fit(
 ) -> FitResult:
     """Train CalQNet on ``shards`` (train split; test split for test loss and sigma) into ``out``.
 
+    ``shards``: a dataset folder, or several (folders or :class:`DatasetSource` with their
+    weights: the union is trained on, see :mod:`calq_train.datasets`); None: the config's
+    ``datasets``. Once verified, the datasets are checked to fit together before anything is
+    opened or trained, and are recorded in the config and the checkpoint.
+
     Writes ``out/metrics.csv``, ``out/last.pt`` and ``out/best.pt``. With ``resume``,
-    continues from ``out/last.pt`` (the shards must be the same, and the config may differ
-    only in ``epochs``, ``workers`` and ``device``). Under ``torchrun`` (``WORLD_SIZE > 1``)
+    continues from ``out/last.pt`` (the shards and weights must be the same, and the config may
+    differ only in ``epochs``, ``workers`` and ``device``). Under ``torchrun`` (``WORLD_SIZE > 1``)
     this runs one process of a DistributedDataParallel job. ``progress`` gets 1 per training
     batch of rank 0; ``log`` (default: stdout) one line per epoch of rank 0. ``safety``: an
     existing run is refused unless ``resume`` or ``safety.overwrite``; rank 0 locks the run
     folder for the fit's life; the shards are verified first (see :class:`FitSafety`).
     """
     config = config or TrainConfig()
+    sources = resolve_sources(shards, config)
+    config = config.replace(datasets=sources)
     with runtime(config) as rt:
         if not rt.is_main:
             progress, log = None, _silent
-        run = _Run(Path(shards), Path(out), config, rt, progress, log or _stdout)
+        run = _Run(sources, Path(out), config, rt, progress, log or _stdout)
         if rt.is_main:
             refuse_existing_run(run.out, resume=resume, overwrite=safety.overwrite)
         if safety.verify:
-            verify_splits(run.shards, ("train", "test"))
-        return _fit(run, resume, safety.overwrite)
+            for source in sources:
+                verify_splits(source.shards, ("train", "test"))
+        probes = probe_datasets(sources, config.labels)
+        return _fit(run, probes, resume, safety.overwrite)
 
 
 def _silent(line: str) -> None:
@@ -139,7 +158,7 @@ def _stdout(line: str) -> None:
 class _Run:
     """One process's view of a fit: where from and to, how, and where it reports."""
 
-    shards: Path
+    sources: tuple[DatasetSource, ...]
     out: Path
     config: TrainConfig
     rt: Runtime
@@ -153,24 +172,6 @@ class _Run:
     @property
     def best_path(self) -> Path:
         return self.out / "best.pt"
-
-
-@dataclass(frozen=True)
-class _Data:
-    """The two splits at the network's input size, the network's spec, the checkpoint's
-    ``data`` entry (which shards, how their pairs were rectified), the labels and how they
-    become targets."""
-
-    train: ShardDataset
-    test: ShardDataset
-    spec: ModelSpec
-    meta: dict[str, Any]
-    labels: tuple[str, ...]
-    targets: Targets
-
-    def close(self) -> None:
-        self.train.close()
-        self.test.close()
 
 
 @dataclass(frozen=True)
@@ -200,8 +201,8 @@ class _Record:
     best_sigma: dict[str, float] = field(default_factory=dict)
 
 
-def _fit(run: _Run, resume: bool, overwrite: bool) -> FitResult:
-    data = _open_data(run.shards, run.config)
+def _fit(run: _Run, probes: list[Probe], resume: bool, overwrite: bool) -> FitResult:
+    data = open_training_data(probes, run.config)
     lock = None
     if run.rt.is_main:  # the data is fine: now take the run folder, for the fit's life
         lock = claim_run_folder(run.out, resume=resume, overwrite=overwrite)
@@ -233,49 +234,14 @@ def _fit(run: _Run, resume: bool, overwrite: bool) -> FitResult:
     )
 
 
-def _open_data(shards: Path, config: TrainConfig) -> _Data:
-    """Both splits, read at ``config.input_size`` (default: the shards' size) and channels,
-    with the labels of ``config.labels``."""
-    labels = tuple(config.labels)
-    train_set = ShardDataset(shards, "train", max_samples=config.max_train_samples, labels=labels)
-    H, W, C = train_set.shard_image_shape
-    size, channels = config.input_size or (W, H), 1 if config.grayscale else C
-    spec = ModelSpec(size, channels, config.dropout, config.arch, n_outputs=len(labels))
-    train_set = ShardDataset(
-        shards, "train", spec.input_size, spec.in_channels, train_set.positions, labels=labels
-    )
-    test_set = ShardDataset(
-        shards,
-        "test",
-        spec.input_size,
-        spec.in_channels,
-        max_samples=config.max_test_samples,
-        labels=labels,
-    )
-    thresholds = train_set.thresholds
-    meta = {
-        "shards": str(shards),
-        "manifest_sha256": train_set.index.manifest_sha256,
-        "config_hash": train_set.index.config_hash,
-        "train_samples": len(train_set),
-        "test_samples": len(test_set),
-        **rectify_settings(train_set.attrs),
-    }
-    targets = Targets(tuple(thresholds[k] for k in labels), config.weights())
-    return _Data(train_set, test_set, spec, meta, labels, targets)
-
-
-def _restore(run: _Run, data: _Data) -> dict[str, Any]:
-    """``last.pt`` of ``run.out``, checked to continue this run: same shards, same config up
-    to the resumable options, same number of processes."""
+def _restore(run: _Run, data: TrainingData) -> dict[str, Any]:
+    """``last.pt`` of ``run.out``, checked to continue this run: same shards and weights, same
+    config up to the resumable options, same number of processes."""
     last_path = run.last_path
     if not last_path.is_file():
         raise CheckpointError(f"{last_path}: nothing to resume (no last.pt in {run.out})")
     ckpt = load_checkpoint(last_path)
-    if ckpt["data"].get("manifest_sha256") != data.meta["manifest_sha256"]:
-        raise CheckpointError(
-            f"{last_path}: trained on other shards (manifest hash differs from {run.shards})"
-        )
+    check_resume_data(ckpt, data.meta, last_path)
     stored = config_from_dict(ckpt["config"], str(last_path))
     diff = config_diff(stored, run.config)
     if diff:
@@ -290,7 +256,7 @@ def _restore(run: _Run, data: _Data) -> dict[str, Any]:
     return ckpt
 
 
-def _build(run: _Run, data: _Data, ckpt: dict[str, Any] | None) -> _Training:
+def _build(run: _Run, data: TrainingData, ckpt: dict[str, Any] | None) -> _Training:
     """The model (from ``config.seed``, or the checkpoint's weights), optimiser, schedule and
     scaler; then the per-process seeds for dropout and augmentation."""
     config, rt = run.config, run.rt
@@ -309,6 +275,8 @@ def _build(run: _Run, data: _Data, ckpt: dict[str, Any] | None) -> _Training:
     run.log(
         f"{describe(model)}; {len(data.train)} train / {len(data.test)} test samples on {rt.device}"
     )
+    if len(data.train.parts) > 1:
+        run.log(datasets_line(data.meta["datasets"]))
     net: nn.Module = model
     if rt.distributed:
         ids = [rt.device.index] if rt.device.type == "cuda" else None
@@ -348,7 +316,7 @@ class _Loaders:
     test: DataLoader
 
 
-def _loaders(run: _Run, data: _Data) -> _Loaders:
+def _loaders(run: _Run, data: TrainingData) -> _Loaders:
     """The shuffled train loader and the ordered test loader of this process."""
     config, rt = run.config, run.rt
     train = LoaderSpec(
@@ -363,7 +331,9 @@ def _loaders(run: _Run, data: _Data) -> _Loaders:
     )
 
 
-def _epoch(run: _Run, data: _Data, training: _Training, loaders: _Loaders, record: _Record) -> None:
+def _epoch(
+    run: _Run, data: TrainingData, training: _Training, loaders: _Loaders, record: _Record
+) -> None:
     """Train one epoch, measure the test split, append the row to ``record``; rank 0 writes
     ``last.pt`` (and ``best.pt`` when the test loss improved) and ``metrics.csv``."""
     config, rt = run.config, run.rt
@@ -417,7 +387,7 @@ def _epoch(run: _Run, data: _Data, training: _Training, loaders: _Loaders, recor
 
 
 def _test_row(
-    data: _Data, pred: np.ndarray, truth: np.ndarray
+    data: TrainingData, pred: np.ndarray, truth: np.ndarray
 ) -> tuple[float, dict[str, float], dict[str, float]]:
     """The test split's weighted MSE over normalised targets, sigma per label (label units),
     and the test columns of a ``metrics.csv`` row; ``pred``, ``truth`` (n, L) label units."""
@@ -441,7 +411,7 @@ def _test_row(
 
 
 def _checkpoint(
-    run: _Run, data: _Data, training: _Training, record: _Record, rngs: list[Any]
+    run: _Run, data: TrainingData, training: _Training, record: _Record, rngs: list[Any]
 ) -> dict[str, Any]:
     """The stored fields of a checkpoint after the last epoch of ``record``."""
     epoch = record.epochs_done
