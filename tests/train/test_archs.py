@@ -111,9 +111,13 @@ def test_centred_correlation_features_ignore_a_channel_offset():
     with torch.no_grad():
         before = centred.features(x)
         plain_before = plain.features(x)
+        offset = 5.0 * torch.arange(last.out_channels, dtype=torch.float32)
         for net in (centred, plain):
-            net.backbone[-1].bias += 5.0 * torch.arange(last.out_channels, dtype=torch.float32)
-        torch.testing.assert_close(centred.features(x), before, atol=1e-5, rtol=1e-4)
+            net.backbone[-1].bias += offset
+        # the offset cancels to float32 rounding of its own size (the order of the mean's sums
+        # differs by CPU): a few units in the last place of the largest offset, not of 0
+        atol = 8 * torch.finfo(torch.float32).eps * float(offset.max())
+        torch.testing.assert_close(centred.features(x), before, atol=atol, rtol=1e-4)
         assert (plain.features(x) - plain_before).abs().max() > 0.1
     assert before.shape == (2, 32, 16, 24)
 
