@@ -260,13 +260,18 @@ def test_an_unreadable_image_or_reference_is_one_line_exit_2(tmp_path: Path, cap
 # -- the reported sigmas, over many draws -------------------------------------------------------
 
 
+_LEFT: dict[int, np.ndarray] = {}  # the street's left images by frame (the fixture is seed 0)
+
+
 def _z_scores(street: tuple, drifts: list[np.ndarray], first_frame: int) -> np.ndarray:
     """|estimate - truth| / sigma of (alpha, beta, gamma, t_y, t_z), one row per drift."""
     calib, renderer, reader, field = street
     z = []
     for j, d in enumerate(drifts):
         i = first_frame + 2 * j
-        rows = reader.rows(renderer.render(i), renderer.drifted(d).render(i, "right"))
+        if i not in _LEFT:
+            _LEFT[i] = renderer.render(i)
+        rows = reader.rows(_LEFT[i], renderer.drifted(d).render(i, "right"))
         e = estimate([rows], calib, reader.rig, reference=field)
         truth = d[[3, 4, 5, 1, 2]]
         z.append([abs(e.drift[k] - t) / e.sigma[k] for k, t in zip(PARAMETERS, truth, strict=True)])
@@ -287,6 +292,21 @@ def test_the_sigmas_cover_the_error_of_rendered_drifts(street: tuple) -> None:
         drifts.append(d)
     z = _z_scores(street, drifts, first_frame=40)
     assert np.all(np.mean(z <= 2.0, axis=0) >= 0.9)
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 4, 5])
+def test_the_sigmas_cover_the_error_of_each_single_drift(street: tuple, dof: int) -> None:
+    """50 drifts of one degree of freedom (t_y, t_z, alpha, yaw, gamma), uniform within 1.5 d_thr
+    on the frames of the test above (seed 20 + dof): every parameter, the drifted one and the
+    four at zero, within its reported 2 sigma in at least 90 % of the draws."""
+    rng = np.random.default_rng(20 + dof)
+    drifts = []
+    for _ in range(50):
+        d = np.zeros(6)
+        d[dof] = rng.uniform(-1.5, 1.5) * D_THR[dof]
+        drifts.append(d)
+    z = _z_scores(street, drifts, first_frame=40)
+    assert np.all(np.mean(z <= 2.0, axis=0) >= 0.9), np.mean(z <= 2.0, axis=0)
 
 
 def test_zero_drift_is_within_two_sigma_of_zero(street: tuple) -> None:
