@@ -105,17 +105,25 @@ def _track(
 
 
 def _refined(gl: U8, gr: U8, left: F32, right: F32, s: MatchSettings) -> RowMatches:
-    """Tracks ``left -> right`` from ``right``, checked back, filtered by the rows prior."""
+    """Tracks ``left -> right`` from ``right``, checked back, filtered by the rows prior.
+
+    LK tracks each point on its own (a point's result does not depend on the others), so the
+    track back is run only for the forward tracks that converged and pass the rows prior (the
+    others are dropped whatever it gives): the same matches for about two thirds of the work
+    when a third fail forward."""
     if len(left) == 0:
         return RowMatches(np.zeros((0, 2)), np.zeros((0, 2)))
     fwd, ok_f = _track(gl, gr, left, right, s)
-    back, ok_b = _track(gr, gl, fwd, left, s)
-    fb = np.hypot(*(back - left).T)
     dy = fwd[:, 1] - left[:, 1]
     disp = left[:, 0] - fwd[:, 0]
     h, w = gr.shape
     inside = (fwd[:, 0] >= 0) & (fwd[:, 0] <= w - 1) & (fwd[:, 1] >= 0) & (fwd[:, 1] <= h - 1)
-    keep = ok_f & ok_b & (fb < s.fb_px) & (np.abs(dy) <= s.band_px) & (disp >= 0) & inside
+    keep = ok_f & (np.abs(dy) <= s.band_px) & (disp >= 0) & inside
+    i = np.flatnonzero(keep)
+    if len(i):
+        back, ok_b = _track(gr, gl, fwd[i], left[i], s)
+        fb = np.hypot(*(back - left[i]).T)
+        keep[i] = ok_b & (fb < s.fb_px)
     return RowMatches(left[keep].astype(np.float64), fwd[keep].astype(np.float64))
 
 
