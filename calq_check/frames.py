@@ -19,11 +19,13 @@ This module is where calq_check meets calq_datagen's frame sources and calibrati
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -299,3 +301,44 @@ def _source_frames(
 ) -> Iterator[FrameLoader]:
     for frame in frames:
         yield FrameLoader(frame.frame_id, partial(_source_frame, p, frame, calib))
+
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def prefetched(
+    items: Iterable[T], work: Callable[[T], R], ahead: int = 1
+) -> Generator[tuple[T, Future[R]], None, None]:
+    """Each of ``items`` in order with ``work(item)`` as a future, whose ``result()`` gives its
+    value or raises its exception in the caller's turn; ``work`` runs in a worker thread up to
+    ``ahead`` items before the one the caller is at (0: no thread, each is run when yielded).
+
+    A stream's next frame is read and matched while the caller fits the current one: OpenCV's
+    decoding and tracking and numpy's larger operations release the GIL, so on two cores the
+    two overlap. At most ``ahead`` items are read beyond the last one asked for; when the caller
+    stops early (a decision, Ctrl-C) they are dropped, and a pending one is cancelled.
+    """
+    source = iter(items)
+    if ahead < 1:
+        for item in source:
+            done: Future[R] = Future()
+            try:
+                done.set_result(work(item))
+            except Exception as exc:  # re-raised by result(), in the caller's turn
+                done.set_exception(exc)
+            yield item, done
+        return
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calq-prefetch")
+    queue: deque[tuple[T, Future[R]]] = deque()
+    try:
+        for item in source:
+            queue.append((item, pool.submit(work, item)))
+            if len(queue) > ahead:
+                yield queue.popleft()
+        while queue:
+            yield queue.popleft()
+    finally:
+        for _, pending in queue:
+            pending.cancel()
+        pool.shutdown(wait=False, cancel_futures=True)

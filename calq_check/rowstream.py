@@ -26,7 +26,10 @@ Its text is :mod:`calq_check.rowtext`'s.
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import threading
 from collections.abc import Iterator, Mapping
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -42,7 +45,13 @@ from calq_check.estimate import (
     Estimate,
     estimate,
 )
-from calq_check.frames import FrameLoader, LiveFrame, StreamSource, open_frame_loaders
+from calq_check.frames import (
+    FrameLoader,
+    LiveFrame,
+    StreamSource,
+    open_frame_loaders,
+    prefetched,
+)
 from calq_check.geometric import RowData, RowField
 from calq_check.matching import DEFAULT_MATCHER, MatchSettings
 from calq_check.reference import RowReader, calibration_hash, read_reference
@@ -97,6 +106,7 @@ class RowMethod:
         given = {k: v for k, v in self.settings.tolerances.items() if v is not None}
         self.tolerances = {k: float(given.get(k, v)) for k, v in DEFAULT_TOLERANCES.items()}
         self._rigs: list[tuple[str, RowRigOf]] = []
+        self._lock = threading.Lock()  # a stream's worker thread asks for rigs too
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -135,6 +145,10 @@ class RowMethod:
     def rig(self, calib: StereoCalibration) -> RowRigOf:
         """The reader and reference of ``calib`` (made once per calibration; CalqError when
         the reference was recorded for another calibration)."""
+        with self._lock:
+            return self._rig(calib)
+
+    def _rig(self, calib: StereoCalibration) -> RowRigOf:
         for _, r in self._rigs:
             if r.calibration is calib:
                 return r
@@ -159,6 +173,7 @@ class RowMethod:
         return estimate(rows, rig.calibration, rig.reader.rig, rig.reference, dict(self.tolerances))
 
 
+PREFETCH = 1  # frames a stream reads and matches ahead in a worker thread (0: none)
 BLANK_MATCHES = 10  # fewer matches: a blank, dark or textureless frame, skipped in a stream
 
 
@@ -169,6 +184,41 @@ class Added(NamedTuple):
     matches: int
     new_view: bool
     wide: bool = False
+
+
+class Prepared(NamedTuple):
+    """A frame made ready for a window, which needs nothing of the window: its rig, its
+    rectified images, and (when matched ahead) its rows and whether they come from the wide
+    band, or the ImageError of matching it; ``error``: the ImageError of rectifying it. Each
+    error is raised when the frame is added, where the sequential order would raise it."""
+
+    frame: LiveFrame
+    rig: RowRigOf
+    pair: tuple[np.ndarray, np.ndarray]
+    rows: tuple[RowData, bool] | ImageError | None = None
+    error: ImageError | None = None
+
+    @property
+    def left(self) -> np.ndarray:
+        return self.pair[0]
+
+
+def prepare(method: RowMethod, frame: LiveFrame, match: bool = True) -> Prepared:
+    """``frame`` rectified with its rig and (``match``) matched: the window-free part of
+    :meth:`RowWindow.add`, which a stream runs a frame ahead in a worker thread. A frame that
+    turns out to repeat the view has been matched for nothing (its rows are not added)."""
+    rig = method.rig(frame.calibration)
+    try:
+        pair = rig.reader.rectify(frame.left, frame.right)
+    except ImageError as exc:
+        return Prepared(frame, rig, (frame.left, frame.right), None, exc)
+    rows: tuple[RowData, bool] | ImageError | None = None
+    if match:
+        try:
+            rows = method.rows(rig, *pair)
+        except ImageError as exc:
+            rows = exc
+    return Prepared(frame, rig, pair, rows)
 
 
 class RowWindow:
@@ -194,29 +244,35 @@ class RowWindow:
 
     def add(
         self,
-        frame: LiveFrame,
+        frame: LiveFrame | Prepared,
         still: StillScene | None = None,
         new_view: bool = True,
         skip_blank: bool = True,
     ) -> Added:
-        """Add ``frame``: a new view (``still`` tells, on the rectified left image; without
-        it, ``new_view``) adds its rows and re-estimates. SourceError when its calibration is
-        not the window's; ImageError when an image does not fit it, or (``skip_blank``) when
-        it gives fewer than ``BLANK_MATCHES`` matches (a blank, dark or textureless view)."""
-        rig = self.method.rig(frame.calibration)
+        """Add ``frame`` (or a frame already rectified and matched, :func:`prepare`): a new
+        view (``still`` tells, on the rectified left image; without it, ``new_view``) adds its
+        rows and re-estimates. SourceError when its calibration is not the window's;
+        ImageError when an image does not fit it, or (``skip_blank``) when it gives fewer than
+        ``BLANK_MATCHES`` matches (a blank, dark or textureless view)."""
+        ready = frame if isinstance(frame, Prepared) else prepare(self.method, frame, False)
+        frame, rig = ready.frame, ready.rig
         if self.rig is not None and rig is not self.rig:
             raise SourceError(
                 f"{frame.name}: another stored calibration ({frame.calibration.source}) than "
                 f"the frames before it ({self.rig.calibration.source}): judge one rig at a time"
             )
-        left, right = rig.reader.rectify(frame.left, frame.right)
+        if ready.error is not None:
+            raise ready.error
         if still is not None:
-            new_view = still.is_new_view(left)
+            new_view = still.is_new_view(ready.left)
         if not new_view and self.rows:
             self.frames += 1
             self.repeats += 1
             return Added(0, False)
-        data, wide = self.method.rows(rig, left, right)
+        got = ready.rows if ready.rows is not None else self.method.rows(rig, *ready.pair)
+        if isinstance(got, ImageError):
+            raise got
+        data, wide = got
         if skip_blank and len(data) < BLANK_MATCHES:  # _step counts it as skipped
             raise ImageError(
                 f"{frame.name}: a blank or textureless view ({len(data)} matches; a frame "
@@ -281,9 +337,11 @@ class RowStream:
         src: StreamSource,
         calib: StereoCalibration | None = None,
         options: StreamOptions = UNTIL_DECIDED,
+        ahead: int = PREFETCH,
     ) -> None:
         self.method = method
         self.options = options
+        self.ahead = ahead
         self.window = RowWindow(method)
         self.still = StillScene()
         self.used: list[StereoCalibration] = []
@@ -294,13 +352,18 @@ class RowStream:
         """The source of the calibration of the last frame read ("" before the first)."""
         return self.used[-1].source if self.used else ""
 
-    def _step(self, i: int, loader: FrameLoader, start: int) -> RowStep:
+    def _prepare(self, loader: FrameLoader) -> Prepared:
+        """A frame read and rectified, and matched when read ahead (:func:`prepare`); in the
+        worker thread when ``ahead`` is positive."""
+        return prepare(self.method, loader.load(), match=self.ahead > 0)
+
+    def _step(self, i: int, loader: FrameLoader, ready: Future[Prepared], start: int) -> RowStep:
         w = self.window
         try:
-            frame = loader.load()
-            if not any(c is frame.calibration for c in self.used):
-                self.used.append(frame.calibration)
-            added: Added | None = w.add(frame, self.still)
+            got = ready.result()
+            if not any(c is got.frame.calibration for c in self.used):
+                self.used.append(got.frame.calibration)
+            added: Added | None = w.add(got, self.still)
             why = ""
         except ImageError as exc:
             w.skip()
@@ -312,17 +375,23 @@ class RowStream:
         )
 
     def __iter__(self) -> Iterator[RowStep]:
+        """The steps in frame order. With ``ahead`` > 0 the next ``ahead`` frames are read and
+        matched in a worker thread while the window's estimate of this one is fitted (the
+        same steps as without: matching needs nothing of the window)."""
         start = 0
-        for i, loader in enumerate(self._loaders):
-            step = self._step(i, loader, start)
-            yield step
-            if step.decided and self.options.continuous:
-                self.window.reset()
-                start = i + 1
-            elif step.decided and self.options.stop_at_decision:
-                return
-            if self.options.max_frames is not None and i + 1 >= self.options.max_frames:
-                return
+        loaders = itertools.islice(self._loaders, self.options.max_frames)
+        frames = prefetched(loaders, self._prepare, self.ahead)
+        try:
+            for i, (loader, ready) in enumerate(frames):
+                step = self._step(i, loader, ready, start)
+                yield step
+                if step.decided and self.options.continuous:
+                    self.window.reset()
+                    start = i + 1
+                elif step.decided and self.options.stop_at_decision:
+                    return
+        finally:
+            frames.close()
 
 
 @dataclass(frozen=True)
