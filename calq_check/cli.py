@@ -19,6 +19,8 @@ named in :data:`VERB_MODULES`, which :func:`main` imports before it runs the gro
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -49,7 +51,7 @@ VERB_MODULES: tuple[str, ...] = ("calq_check.cli_geometric", "calq_check.cli_eva
 
 PATH = click.Path(path_type=Path)
 DEVICE = click.Choice(["auto", "cpu", "cuda"])
-KINDS = click.Choice(["kitti", "euroc", "folder", "synthetic", "rosbag"])
+KINDS = click.Choice(["kitti", "kitti_odometry", "euroc", "folder", "synthetic", "rosbag"])
 RULE = click.Choice(["tolerance", "paper"])
 METHODS = click.Choice(["network", "geometric"])
 MATCHERS = click.Choice(["lk", "sift"])
@@ -226,7 +228,7 @@ def check(
     frames: the network's valid becomes uncertain when the estimator measures more than the
     tolerance."""
     from calq_check.aggregate import StreamOptions
-    from calq_check.monitor import StreamSource
+    from calq_check.frames import StreamSource  # not calq_check.monitor's: it imports torch
 
     single = left is not None or right is not None
     if single and (left is None or right is None):
@@ -336,7 +338,7 @@ def monitor(
     the running misalignment (95 % interval) against the tolerance and the verdict so far;
     --method network: its prediction, the running median +- 1 sigma and the verdict so far."""
     from calq_check.aggregate import StreamOptions
-    from calq_check.monitor import StreamSource
+    from calq_check.frames import StreamSource  # not calq_check.monitor's: it imports torch
 
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
@@ -468,8 +470,26 @@ def register() -> None:
         importlib.import_module(name)
 
 
+# numpy's OpenBLAS threads: one unless the user says otherwise. The estimator's matrices are
+# tall and thin (n x 5, n x 19), where a second BLAS thread gains little alone and, on a loaded
+# machine or beside the stream's matching thread, oversubscribes the cores: a 77k-match fit took
+# 0.99 s with two threads against 0.47 s with one on the 2-core machine under load
+# (docs/experiments/estimator_speed.md). Set before numpy is first imported (OpenBLAS reads it
+# once); torch's own intra-op threads are not OpenBLAS's and are left alone.
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1"}
+
+
+def limit_blas_threads() -> None:
+    """:data:`BLAS_THREADS` in the environment where not set, while numpy is not imported."""
+    if "numpy" in sys.modules:
+        return
+    for name, value in BLAS_THREADS.items():
+        os.environ.setdefault(name, value)
+
+
 def main(args: list[str] | None = None) -> None:
     """The ``calq-check`` console script."""
+    limit_blas_threads()
     register()
     run_cli(cli, args)
 
