@@ -129,7 +129,11 @@ class LoaderSpec:
     """How a split is batched and read: pairs per batch, worker processes (0: in this
     process), shuffled (by ``seed`` and the epoch) or in order, padded to a multiple of the
     world size (every process gets as many items), pinned host memory, the last short batch
-    dropped, and batches prefetched per worker."""
+    dropped, batches prefetched per worker, and how worker batches reach this process:
+    ``buffers`` ``"recycled"`` (a pool of shared buffers the workers fill in place,
+    :mod:`calq_train.ringloader`; its batches' images stay valid while referred to) or
+    ``"torch"`` (torch's ``DataLoader``, a fresh shared segment per batch). Without workers,
+    with pinned memory, or for a dataset without ``image_shape`` the loader is torch's."""
 
     batch_size: int
     workers: int = 2
@@ -139,6 +143,10 @@ class LoaderSpec:
     pin_memory: bool = False
     drop_last: bool = False
     prefetch_factor: int = 2
+    buffers: str = "recycled"
+
+
+BUFFERS = ("recycled", "torch")
 
 
 def make_loader(
@@ -167,6 +175,8 @@ def make_loader(
             raise ShardError(f"{source}: make_loader needs a split for a dataset folder")
         source = ShardDataset(source, split)
     dataset: Any = source
+    if spec.buffers not in BUFFERS:
+        raise ValueError(f"buffers: expected one of {', '.join(BUFFERS)}, got {spec.buffers!r}")
     sampler = EpochShuffleSampler(
         len(dataset),
         shuffle=spec.shuffle,
@@ -176,12 +186,19 @@ def make_loader(
         pad=spec.pad,
         mix=getattr(dataset, "mix", None),
     )
+    batches = BatchSampler(sampler, batch_size=spec.batch_size, drop_last=spec.drop_last)
+    recycled = spec.buffers == "recycled" and not spec.pin_memory
+    if spec.workers > 0 and recycled and hasattr(dataset, "image_shape"):
+        from calq_train.ringloader import RingLoader
+
+        args = (spec.batch_size, spec.workers, spec.prefetch_factor, spec.seed)
+        return RingLoader(dataset, batches, *args)
     kwargs: dict[str, Any] = {}
     if spec.workers > 0:
         kwargs = {"persistent_workers": True, "prefetch_factor": spec.prefetch_factor}
     return DataLoader(
         dataset,
-        batch_sampler=BatchSampler(sampler, batch_size=spec.batch_size, drop_last=spec.drop_last),
+        batch_sampler=batches,
         num_workers=spec.workers,
         collate_fn=collate_batch,  # type: ignore[arg-type]  # batches, not lists of items
         pin_memory=spec.pin_memory,
