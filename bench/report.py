@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 from bench.common import LONG_RESULTS
@@ -287,6 +288,23 @@ def estimator_markdown(res: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+def experiments_markdown(folder: Path | None = None) -> list[str]:
+    """Section 8: every experiment written up in ``docs/experiments/`` (its protocol, decided
+    before the run, and its result), one line each with its title."""
+    folder = folder or Path(__file__).resolve().parents[1] / "docs" / "experiments"
+    lines = [
+        "## 8. Experiments written up in docs/experiments",
+        "",
+        "Each file states its protocol (decided before the run), the command and the result.",
+        "",
+    ]
+    for path in sorted(folder.glob("*.md")):
+        heads = [t.lstrip("#").strip() for t in path.read_text().splitlines() if t.startswith("#")]
+        title = heads[0] if heads else path.stem
+        lines.append(f"- [{title}](docs/experiments/{path.name})")
+    return [*lines, ""]
+
+
 def render(results: dict[str, Any], command: str) -> str:
     """The whole report: the machine, sections 1 to 5 from ``results``, the long runs."""
     parts = [
@@ -299,5 +317,6 @@ def render(results: dict[str, Any], command: str) -> str:
         *_drift(results.get("drift")),
         *_long_runs(),
         *estimator_markdown(results.get("estimator")),
+        *experiments_markdown(),
     ]
     return "\n".join(parts) + "\n"
