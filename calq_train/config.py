@@ -19,7 +19,7 @@ from calq_common.errors import ConfigError
 from calq_train.model import ARCHS, feature_map_size
 
 # Options that may change when a run is resumed; anything else must match the stored config.
-RESUMABLE_OVERRIDES = ("epochs", "workers", "device")
+RESUMABLE_OVERRIDES = ("epochs", "workers", "device", "threads")
 # The labels a network can regress (method sections 5 and 10); e_epi is the baseline, not a
 # target (it has NaN where too few features match).
 TRAINABLE_LABELS = ("wode", "misalignment_px", "depth_error")
@@ -62,7 +62,9 @@ class TrainConfig:
 
     ``input_size`` ``(w, h)``: ``None`` trains at the shards' output size. ``grayscale``:
     convert RGB shards to one channel. ``amp`` / ``pin_memory``: ``None`` means on for CUDA.
-    ``max_train_samples`` / ``max_test_samples``: use an evenly spaced subset of the split.
+    ``threads``: torch's intra-op threads in the training process (``None``: torch's
+    default, one per core). ``max_train_samples`` / ``max_test_samples``: use an evenly
+    spaced subset of the split.
     ``norm_samples``: how many train items the normalisation statistics are taken from.
     ``labels``: the regressed labels (one network output each, in this order); ``label_weights``
     ({label: weight}, missing: 1) weigh their terms of the MSE over normalised targets;
@@ -85,6 +87,7 @@ class TrainConfig:
     seed: int = 0
     workers: int = 2
     device: str = "auto"
+    threads: int | None = None
     amp: bool | None = None
     pin_memory: bool | None = None
     channels_last: bool = True
@@ -174,6 +177,7 @@ _RULES: dict[str, tuple[type, Callable[[Any], bool], str, bool]] = {
         "auto, cpu, cuda or cuda:N",
         False,
     ),
+    "threads": (int, _POS_INT[0], "an integer >= 1 or null", True),
     "amp": (bool, _ANY[0], "true, false or null", True),
     "pin_memory": (bool, _ANY[0], "true, false or null", True),
     "channels_last": (bool, _ANY[0], "true or false", False),

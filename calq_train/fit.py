@@ -19,10 +19,11 @@ precision (float16 with a gradient scaler) and pinned host memory are on by defa
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -133,7 +134,7 @@ def fit(
     config = config or TrainConfig()
     sources = resolve_sources(shards, config)
     config = config.replace(datasets=sources)
-    with runtime(config) as rt:
+    with intra_op_threads(config.threads), runtime(config) as rt:
         if not rt.is_main:
             progress, log = None, _silent
         run = _Run(sources, Path(out), config, rt, progress, log or _stdout)
@@ -144,6 +145,19 @@ def fit(
                 verify_splits(source.shards, ("train", "test"))
         probes = probe_datasets(sources, config.labels)
         return _fit(run, probes, resume, safety.overwrite)
+
+
+@contextlib.contextmanager
+def intra_op_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to ``threads`` for the block (``None``: left as they are),
+    restored after it. The loader's workers run one torch thread each (torch sets it)."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _silent(line: str) -> None:

@@ -69,6 +69,14 @@ class TrainStep:
     targets: Targets = field(default_factory=Targets)
 
 
+def make_optimizer(
+    params: Any, lr: float, weight_decay: float = 0.0, fused: bool | None = None
+) -> torch.optim.Adam:
+    """The Adam of the method over ``params``; ``fused`` (one kernel over all parameters,
+    the same update) as torch's ``fused`` flag, ``None`` its default (foreach)."""
+    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=fused)
+
+
 def train_step(
     step: TrainStep, left: torch.Tensor, right: torch.Tensor, y: torch.Tensor
 ) -> torch.Tensor:
@@ -114,7 +122,7 @@ def train_epoch(
     return float(total / count.clamp(min=1)), int(count.item())
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict(
     model: nn.Module,
     loader: Any,
@@ -182,7 +190,7 @@ def benchmark_steps(
     model = build_model(workload.arch, workload.input_size, in_channels=workload.channels).to(dev)
     fmt = torch.channels_last if workload.channels_last else torch.contiguous_format
     model = model.to(memory_format=fmt)  # type: ignore[call-overload]  # torch's stub lacks it
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    optimizer = make_optimizer(model.parameters(), 1e-4)
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     w, h = workload.input_size
     batch_size = workload.batch_size
