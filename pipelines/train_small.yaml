@@ -24,6 +24,9 @@ input_size: [348, 128]      # (w, h); area-downscaled from the shards in the loa
 grayscale: false
 seed: 0
 workers: 2
+threads: null               # torch's intra-op threads (null: one per core). 1 was 1.37x faster
+                            # end to end on this 2-core machine while other work held a core, and
+                            # slower when it was quiet (docs/experiments/training_speed.md)
 device: auto
 norm_samples: 256
 max_train_samples: null     # e.g. 2000 to cap an epoch on a large dataset
