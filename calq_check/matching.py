@@ -104,8 +104,22 @@ def _track(
     return np.asarray(out, np.float32).reshape(-1, 2), np.asarray(status).ravel().astype(bool)
 
 
+def exposure_matched(gr: U8, gl: U8) -> U8:
+    """``gr`` brought to the mean and standard deviation of ``gl`` (a global gain and offset,
+    rounded to uint8): LK assumes a point equally bright in both images, and two cameras of a
+    rig expose on their own (EuRoC V1_01: mean grey 133 against 150;
+    docs/experiments/lk_gain.md). A flat image is returned as it is."""
+    sr = float(gr.std())
+    if sr < 1e-6:
+        return gr
+    r = gr.astype(np.float32)
+    out = (r - np.float32(gr.mean())) * np.float32(float(gl.std()) / sr) + np.float32(gl.mean())
+    return np.asarray(np.clip(np.rint(out), 0, 255), np.uint8)
+
+
 def _refined(gl: U8, gr: U8, left: F32, right: F32, s: MatchSettings) -> RowMatches:
-    """Tracks ``left -> right`` from ``right``, checked back, filtered by the rows prior.
+    """Tracks ``left -> right`` from ``right``, checked back, filtered by the rows prior (the
+    right image's exposure matched to the left's first: :func:`exposure_matched`).
 
     LK tracks each point on its own (a point's result does not depend on the others), so the
     track back is run only for the forward tracks that converged and pass the rows prior (the
@@ -113,6 +127,7 @@ def _refined(gl: U8, gr: U8, left: F32, right: F32, s: MatchSettings) -> RowMatc
     when a third fail forward."""
     if len(left) == 0:
         return RowMatches(np.zeros((0, 2)), np.zeros((0, 2)))
+    gr = exposure_matched(gr, gl)
     fwd, ok_f = _track(gl, gr, left, right, s)
     dy = fwd[:, 1] - left[:, 1]
     disp = left[:, 0] - fwd[:, 0]

@@ -433,3 +433,34 @@ def test_ctrl_c_in_estimate_and_reference_is_exit_130_and_writes_nothing(
     code, _, err = _run(capsys, verb, *args, "--right", str(tmp_path / "r.png"), *out)
     assert code == 130 and err.strip() == "calq-check: interrupted"
     assert not (tmp_path / "ref.json").exists()
+
+
+def test_a_darker_right_camera_keeps_its_matches_and_its_drift(street, monkeypatch) -> None:
+    """The right camera exposed darker (gain 0.7, offset -30 grey levels, as two cameras that
+    expose on their own): matched after :func:`exposure_matched`, it keeps nearly all of the
+    equally exposed pair's matches and reads the same drift; without it, LK loses many."""
+    from calq_check import matching
+
+    calib, renderer, reader, field = street
+    d = np.zeros(6)
+    d[3] = 1.5 * D_THR[3]
+    left, right = renderer.render(60), renderer.drifted(d).render(60, "right")
+    dark = np.clip(right.astype(np.float64) * 0.7 - 30, 0, 255).astype(np.uint8)
+    same, darker = reader.rows(left, right), reader.rows(left, dark)
+    assert len(darker) >= 0.9 * len(same)
+    a, b = (estimate([r], calib, reader.rig, reference=field) for r in (same, darker))
+    assert abs(a.drift["alpha"] - b.drift["alpha"]) < a.sigma["alpha"]
+    monkeypatch.setattr(matching, "exposure_matched", lambda gr, gl: gr)
+    assert len(reader.rows(left, dark)) < 0.9 * len(darker)
+
+
+def test_exposure_matching_maps_the_right_image_to_the_left_s_mean_and_spread() -> None:
+    from calq_check.matching import exposure_matched
+
+    rng = np.random.default_rng(0)
+    gl = rng.integers(40, 220, (64, 96)).astype(np.uint8)
+    gr = (gl * 0.6 + 10).astype(np.uint8)
+    out = exposure_matched(gr, gl)
+    assert abs(out.mean() - gl.mean()) < 0.5 and abs(out.std() - gl.std()) < 0.5
+    flat = np.full((8, 8), 7, np.uint8)
+    assert exposure_matched(flat, gl) is flat
