@@ -102,6 +102,7 @@ def test_the_threaded_stream_stops_at_the_same_decision(live):
 
 def _refined_both_ways(gl, gr, left, s: MatchSettings) -> RowMatches:
     """The matches of tracking every point back (the code before the survivors-only track)."""
+    gr = matching.exposure_matched(gr, gl)
     fwd, ok_f = matching._track(gl, gr, left, left.copy(), s)
     back, ok_b = matching._track(gr, gl, fwd, left, s)
     fb = np.hypot(*(back - left).T)
