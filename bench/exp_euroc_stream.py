@@ -65,6 +65,8 @@ def _unit_px(dof: str, names: list[str]) -> float:
 
 def _subset(src: Path, dst: Path, names: list[str]) -> Path:
     """A folder source of ``names`` of ``src`` (links) with its calibration.json."""
+    if dst.exists():
+        shutil.rmtree(dst)
     for side in ("left", "right"):
         (dst / side).mkdir(parents=True, exist_ok=True)
         for n in names:
