@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 from conftest import KITTI_CALIB, KITTI_DATE, KITTI_EXTRACT, KITTI_ROOT, KITTI_SYNC, REPO_ROOT
+from interrupt_support import interruptible
 from train_support import write_shards
 
 from calq_common import commit
@@ -35,22 +36,16 @@ def _lines(err: str) -> list[str]:
 def _interrupt_when(cmd: list[str], ready, timeout_s: float = 120) -> subprocess.CompletedProcess:
     """Run ``cmd`` in its own session; once ``ready()`` holds, send SIGINT to its process
     group (a terminal's Ctrl-C); the finished process."""
-    p = subprocess.Popen(
-        cmd,
-        env=ENV,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    end = time.monotonic() + timeout_s
-    while not ready():
-        assert p.poll() is None, f"finished before it was interrupted: {p.communicate()}"
-        assert time.monotonic() < end, "never got to work"
-        time.sleep(0.05)
-    os.killpg(p.pid, signal.SIGINT)
-    out, err = p.communicate(timeout=120)
-    return subprocess.CompletedProcess(cmd, p.returncode, out, err)
+    kw: dict = {"env": ENV, "stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    with interruptible(cmd, **kw) as p:
+        end = time.monotonic() + timeout_s
+        while not ready():
+            assert p.poll() is None, f"finished before it was interrupted: {p.communicate()}"
+            assert time.monotonic() < end, "never got to work"
+            time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+        return subprocess.CompletedProcess(cmd, p.returncode, out, err)
 
 
 def _leftovers(root: Path) -> list[str]:

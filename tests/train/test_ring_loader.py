@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import REPO_ROOT
+from interrupt_support import interruptible
 from torch.utils.data import DataLoader
 from train_support import write_shards
 
@@ -244,18 +245,13 @@ except KeyboardInterrupt:
 
 def test_ctrl_c_to_the_process_group_leaves_no_worker(root):
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
-    p = subprocess.Popen(
-        [sys.executable, "-c", _CTRL_C_SCRIPT, str(root)],
-        stdout=subprocess.PIPE,
-        env=env,
-        text=True,
-        start_new_session=True,
-    )
-    assert p.stdout is not None
-    pids = [int(v) for v in p.stdout.readline().split()]
-    time.sleep(0.5)
-    os.killpg(p.pid, signal.SIGINT)
-    assert p.wait(timeout=60) == 130
+    cmd = [sys.executable, "-c", _CTRL_C_SCRIPT, str(root)]
+    with interruptible(cmd, stdout=subprocess.PIPE, env=env, text=True) as p:
+        assert p.stdout is not None
+        pids = [int(v) for v in p.stdout.readline().split()]
+        time.sleep(0.5)
+        os.killpg(p.pid, signal.SIGINT)
+        assert p.wait(timeout=60) == 130
     deadline = time.monotonic() + 10
     while any(_alive(q) for q in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
