@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 from conftest import REPO_ROOT, SHARED_DATA
+from test_cli_train import run_cli
 from train_support import pinhole_calibration, write_shards
 
 from calq_common.errors import ConfigError
@@ -27,14 +28,6 @@ from calq_train.datasets import UnionDataset
 from calq_train.loader import EpochShuffleSampler, LoaderSpec, Mix, make_loader
 
 FAST = ["--epochs", 1, "--batch-size", 4, "--workers", 0, "--no-progress"]
-
-
-def run_cli(capsys, *args) -> tuple[int, str, str]:
-    """``calq-train args`` in this process: (exit code, stdout, stderr)."""
-    with pytest.raises(SystemExit) as info:
-        main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return int(info.value.code or 0), out, err
 
 
 def assert_one_line_error(code: int, err: str, *needles: str) -> str:
