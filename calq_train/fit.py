@@ -63,7 +63,7 @@ from calq_train.distributed import (
     runtime,
 )
 from calq_train.loader import LoaderSpec, make_loader
-from calq_train.loop import TrainStep, predict, train_epoch
+from calq_train.loop import TrainStep, make_optimizer, predict, train_epoch
 from calq_train.model import PixelModel, build_from_spec, describe, parameter_count
 from calq_train.rundir import (
     claim_run_folder,
@@ -295,7 +295,7 @@ def _build(run: _Run, data: TrainingData, ckpt: dict[str, Any] | None) -> _Train
     if rt.distributed:
         ids = [rt.device.index] if rt.device.type == "cuda" else None
         net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = make_optimizer(model.parameters(), config.lr, config.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, config.lr_step_epochs, config.lr_gamma)
     scaler = torch.amp.GradScaler("cuda", enabled=rt.amp)
     generator = torch.Generator(device=rt.device)
