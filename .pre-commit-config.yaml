@@ -9,13 +9,13 @@ repos:
         entry: .venv/bin/ruff check --force-exclude
         language: system
         types: [python]
-        files: ^(calq_common|calq_datagen|calq_train|tests|bench)/
+        files: ^(calq_common|calq_datagen|calq_train|calq_check|tests|bench|experiments)/
       - id: ruff-format
         name: ruff format
         entry: .venv/bin/ruff format --check --force-exclude
         language: system
         types: [python]
-        files: ^(calq_common|calq_datagen|calq_train|tests|bench)/
+        files: ^(calq_common|calq_datagen|calq_train|calq_check|tests|bench|experiments)/
       - id: mypy
         name: mypy
         # The whole configured tree ([tool.mypy] in pyproject.toml), not the staged files alone,

@@ -17,7 +17,7 @@ DATA_ROOT_OPT := $(if $(DATA_ROOT),--data-root $(DATA_ROOT),)
 WORKERS_OPT := $(if $(WORKERS),--workers $(WORKERS),)
 PYTEST_MARK := $(if $(filter 1,$(SLOW)),,-m "not slow")
 # What the lint covers; mypy's files and strictness are in pyproject.toml ([tool.mypy]).
-CHECKED := calq_common calq_datagen calq_train calq_check tests bench
+CHECKED := calq_common calq_datagen calq_train calq_check tests bench experiments
 
 .PHONY: install test lint typecheck dataset train bench clean
 

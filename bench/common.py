@@ -13,7 +13,7 @@ if TYPE_CHECKING:
 REPO = Path(__file__).resolve().parents[1]
 SHARED = (REPO / ".." / "shared" / "data").resolve()
 KITTI_ROOT = SHARED / "kitti"
-LONG_RESULTS = REPO / "bench" / "long_results.json"
+COMPARE_RESULTS = REPO / "bench" / "compare_results.json"
 LAST_RESULTS = REPO / "bench" / "last_results.json"
 FULL = (1392, 512)
 SIZES = {"full": FULL, "half": (696, 256), "quarter": (348, 128)}

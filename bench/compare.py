@@ -4,13 +4,15 @@
 times ``calq-datagen generate pipelines/kitti_0926.yaml`` (the shared KITTI excerpt, one worker,
 64 samples per frame, 320 samples) with each tree's code in turn, ``reps`` times each,
 alternating so that both see the same machine. It reports user + system CPU seconds (less
-sensitive than wall time to the other load of a shared machine) and stores the table in
-``bench/long_results.json`` (``make bench`` copies it into BENCHMARKS.md, section 6).
+sensitive than wall time to the other load of a shared machine) and stores the run in
+``bench/compare_results.json`` (``make bench`` renders it into BENCHMARKS.md, section 6).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
+import json
 import os
 import resource
 import subprocess
@@ -19,10 +21,22 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from bench.common import KITTI_ROOT
-from bench.long import REPO, _now, _store
+from bench.common import COMPARE_RESULTS, KITTI_ROOT, REPO
 
 PIPELINE = ["pipelines/kitti_0926.yaml", "--workers", "1", "--samples-per-frame", "64"]
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+
+
+def _store(name: str, record: dict[str, Any]) -> None:
+    """Add or replace the run ``name`` in ``bench/compare_results.json``."""
+    stored = json.loads(COMPARE_RESULTS.read_text()) if COMPARE_RESULTS.is_file() else {}
+    stored[name] = record
+    tmp = COMPARE_RESULTS.with_name(COMPARE_RESULTS.name + ".tmp")
+    tmp.write_text(json.dumps(stored, indent=1) + "\n")
+    tmp.replace(COMPARE_RESULTS)
 
 
 def _cpu_seconds(tree: Path, out: Path) -> float:

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bench.common import LONG_RESULTS
+from bench.common import COMPARE_RESULTS
 
 # A table column: (row key, header, format spec; "" prints the value as it is).
 Column = tuple[str, str, str]
@@ -256,36 +256,55 @@ def _drift(drift: dict[str, Any] | None) -> list[str]:
     return parts
 
 
-def _long_runs() -> list[str]:
-    if not LONG_RESULTS.is_file():
-        return []
-    long = json.loads(LONG_RESULTS.read_text())
-    return ["## 6. Long documented runs (`python -m bench.long`)", "", *long.get("markdown", [])]
+# Where the long runs and comparisons that section 6 held until issue 29 are written up now,
+# each page's tables rendered from experiments/long_results.json by ``python -m experiments.pages``.
+MOVED = (
+    ("CalQNet trained on CPU (`synthetic_long`, `synthetic300_long`)", "calqnet_cpu.md"),
+    ("the ORB-SLAM3 trials and the harm labels against ATE", "odometry.md"),
+    ("three labels on the drift geometry (`labels`)", "three_labels.md"),
+    ("training geometry, paper against drift (`geometry`)", "training_geometry.md"),
+    ("networks, label sampling, many frames (`exp_archs`)", "networks.md"),
+)
+
+
+def _comparisons() -> list[str]:
+    """Section 6: the generation CPU time of an earlier commit against the working tree
+    (``python -m bench.compare``), and where the experiments it held went."""
+    from bench.compare import markdown
+
+    lines = [
+        "## 6. Generation CPU time against an earlier commit",
+        "",
+        "The long documented runs and the comparison experiments this section held are in "
+        "docs/experiments, each with its protocol, commands and tables: "
+        + "; ".join(f"{what}: [{page}](docs/experiments/{page})" for what, page in MOVED)
+        + ".",
+        "",
+    ]
+    if COMPARE_RESULTS.is_file():
+        for record in json.loads(COMPARE_RESULTS.read_text()).values():
+            lines += markdown(record)
+    return lines
 
 
 def estimator_markdown(res: dict[str, Any] | None) -> list[str]:
-    """Section 7 from ``results``; 7b, the comparison against the networks, from the stored
-    results of ``python -m bench.exp_estimator`` (not rerun by ``make bench``: hours of CPU
-    training)."""
+    """Section 7 from ``results``; 7b, the comparison against the networks, is a page of
+    docs/experiments (``python -m experiments.estimator_vs_networks``, not rerun by ``make
+    bench``: hours of CPU training)."""
     from bench.estimator import markdown
-    from bench.exp_estimator import RESULTS
 
-    lines = markdown(res)
-    if RESULTS.is_file():
-        stored = json.loads(RESULTS.read_text())
-        lines += [
-            "## 7b. The estimator against the networks (issue [2/7], "
-            "`python -m bench.exp_estimator`)",
-            "",
-            "The protocol, decided before the run, is the docstring of `bench/exp_estimator.py`; "
-            "the findings and the estimator's variants: "
-            "[docs/experiments/estimator_vs_networks.md](docs/experiments/"
-            "estimator_vs_networks.md). Run on " + str(stored.get("date", "?")) + ".",
-            "",
-            *stored.get("markdown", []),
-            "",
-        ]
-    return lines
+    return [
+        *markdown(res),
+        "## 7b. The estimator against the networks (issue [2/7])",
+        "",
+        "Protocol, table and findings: [docs/experiments/estimator_vs_networks.md]"
+        "(docs/experiments/estimator_vs_networks.md) (`python -m "
+        "experiments.estimator_vs_networks`). At the tolerance scale (1 px of rows) the "
+        "estimator reads `misalignment_px` with sigma 0.021 px and Spearman 0.999 and judges "
+        "95.6 % of the 272 drift samples right; CalQNet and correlation-centred stay at the "
+        "label's spread (0.558 and 0.564 px) and decide none.",
+        "",
+    ]
 
 
 def experiments_markdown(folder: Path | None = None) -> list[str]:
@@ -306,7 +325,8 @@ def experiments_markdown(folder: Path | None = None) -> list[str]:
 
 
 def render(results: dict[str, Any], command: str) -> str:
-    """The whole report: the machine, sections 1 to 5 from ``results``, the long runs."""
+    """The whole report: the machine, sections 1 to 5 from ``results``, the comparison of
+    section 6, the estimator (7) and the list of experiments (8)."""
     parts = [
         *_header(results, command),
         *_generation(results["generation"]),
@@ -315,7 +335,7 @@ def render(results: dict[str, Any], command: str) -> str:
         *_training(results["training"]),
         *_figures(results["misc"]),
         *_drift(results.get("drift")),
-        *_long_runs(),
+        *_comparisons(),
         *estimator_markdown(results.get("estimator")),
         *experiments_markdown(),
     ]

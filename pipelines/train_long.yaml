@@ -1,4 +1,4 @@
-# `python -m bench.long train`: the longer documented CPU run of CalQNet on a larger synthetic
+# `python -m experiments.long train`: the longer documented CPU run of CalQNet on a larger synthetic
 # set (pipelines/synthetic_paper.yaml with 16 samples per frame: 1024 train / 256 test pairs at
 # 696x256), at a quarter of KITTI's raw size. See BENCHMARKS.md for what it reached.
 epochs: 20

@@ -38,7 +38,7 @@ TRAIN_FORBIDDEN = [RUN_PACKAGE, "calq_datagen.sources", "calq_datagen.formats"]
 # ``calq-train check`` and ``calq-train monitor``.
 TRAIN_MAY_USE_OF_CHECK = ["calq_check.verdict", "calq_check.aggregate", "calq_check.cli"]
 CYCLE_FREE = ["calq_train", "calq_check"]
-LIMITED = ["calq_common", "calq_datagen", "calq_train", "calq_check", "bench"]
+LIMITED = ["calq_common", "calq_datagen", "calq_train", "calq_check", "bench", "experiments"]
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
 MAX_PARAMETERS = 7

@@ -2,18 +2,18 @@
 
 Decided before any of it ran (this docstring was committed before the first command):
 
-- **Data.** BENCHMARKS section 6's datasets, made by :mod:`bench.exp_archs`'s own code
-  (``_pipeline``, ``_shards``): the synthetic default's frames (``pipelines/synthetic.yaml``: 80
-  frames, seed 0, 696x256 shards) in the drift geometry, labels ``[wode, misalignment_px,
-  depth_error]``, 8 samples per frame for ``train`` / ``test`` (504 / 136), a ``drift`` split
-  of 16 truly drifted renders per test frame (272), uniform sampling; at the paper's ``d_thr``
-  0.05 (``a16_paper_uniform``) and at the tolerance-derived per-DoF ``d_thr``
-  (``a16_tolerance_uniform``, 1 px rows, 2 % depth).
+- **Data.** the datasets of ``docs/experiments/networks.md``, made by :mod:`experiments.archs`'s
+  own code (``_pipeline``, ``_shards``): the synthetic default's frames
+  (``pipelines/synthetic.yaml``: 80 frames, seed 0, 696x256 shards) in the drift geometry,
+  labels ``[wode, misalignment_px, depth_error]``, 8 samples per frame for ``train`` / ``test``
+  (504 / 136), a ``drift`` split of 16 truly drifted renders per test frame (272), uniform
+  sampling; at the paper's ``d_thr`` 0.05 (``a16_paper_uniform``) and at the tolerance-derived
+  per-DoF ``d_thr`` (``a16_tolerance_uniform``, 1 px rows, 2 % depth).
 - **Networks.** CalQNet and correlation-centred, each trained on ``misalignment_px`` alone at
-  both scales with section 6's budget (``bench.exp_archs._config(label="misalignment_px")``:
+  both scales with that page's budget (``experiments.archs._config(label="misalignment_px")``:
   ``pipelines/train_small.yaml``, 8 epochs, 348x128 input, batch 16, lr 3e-4, seed 0, loader
-  workers 0) by ``bench.exp_archs._fit`` (section 6's run folders and keys), ``best.pt``
-  evaluated on the ``drift`` split by ``calq-train eval`` (``bench.exp_archs._eval``) at its
+  workers 0) by ``experiments.archs._fit`` (its run folders and keys), ``best.pt``
+  evaluated on the ``drift`` split by ``calq-train eval`` (``experiments.archs._eval``) at its
   default tolerance of 1 px, with the decision sigma of its own ``test`` split (stored by fit).
 - **Estimator.** ``calq-check eval`` on the same ``drift`` split of the same shards, at the
   shards' 696x256, LK matcher, no reference (the synthetic rig has no static row field),
@@ -36,10 +36,11 @@ Decided before any of it ran (this docstring was committed before the first comm
   the estimator, then CalQNet, then correlation-centred. Whatever does not fit about 60 minutes
   of wall time on the shared 2-core machine is not run, and the table says so.
 
-``python -m bench.exp_estimator run [--scales tolerance paper] [--archs ...]`` generates,
-trains and evaluates what is missing (resumable: section 6's fits are reused where present),
-then writes ``bench/exp_estimator_results.json`` and prints the table; ``... table`` makes the
-table of what is on disk, running nothing (what is missing is listed as not run).
+``python -m experiments.estimator_vs_networks run [--scales tolerance paper] [--archs ...]``
+generates, trains and evaluates what is missing (resumable: the networks experiment's fits are
+reused where present), then writes ``experiments/estimator_vs_networks_results.json`` and prints
+the table; ``... table`` makes the table of what is on disk, running nothing (what is missing is
+listed as not run).
 """
 
 from __future__ import annotations
@@ -59,12 +60,12 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from bench.exp_archs import VISIBLE, _config, _eval, _fit, _load_state, _predictions, _shards
-from bench.experiments import _f
-from bench.long import REPO, _commands, _now, _run
+from experiments.archs import VISIBLE, _config, _eval, _fit, _load_state, _predictions, _shards
+from experiments.comparisons import _f
+from experiments.long import REPO, _commands, _now, _run
 
 EXP = "runs/exp_estimator"
-RESULTS = REPO / "bench" / "exp_estimator_results.json"
+RESULTS = REPO / "experiments" / "estimator_vs_networks_results.json"
 SCALES = ("tolerance", "paper")
 ARCHS = ("calqnet", "correlation-centred")
 TOLERANCE_PX = 1.0
@@ -74,7 +75,7 @@ ESTIMATOR_CODE = ("calq_check/estimate.py", "calq_check/geometric.py", "calq_che
 
 
 def _network_key(scale: str, arch: str) -> str:
-    return f"{scale}-uniform-{arch}-{VISIBLE}"  # bench.exp_archs._row_key's form
+    return f"{scale}-uniform-{arch}-{VISIBLE}"  # experiments.archs._row_key's form
 
 
 def _estimator_dir(scale: str, band: float) -> str:
@@ -210,7 +211,7 @@ def _scale_rows(scale: str, args: argparse.Namespace, record: dict[str, Any]) ->
     """The rows of one scale into ``record``; with ``args.what == "table"`` only from what is
     on disk (what is missing is listed as not run)."""
     fresh = args.what == "run"
-    shards = f"data/shards/a16_{scale}_uniform"  # bench.exp_archs._shards's folder
+    shards = f"data/shards/a16_{scale}_uniform"  # experiments.archs._shards's folder
     if fresh:
         shards = _shards(scale, "uniform", record["commands"])
     elif not (REPO / shards / "manifest.json").is_file():
@@ -243,7 +244,7 @@ def _scale_rows(scale: str, args: argparse.Namespace, record: dict[str, Any]) ->
 
 def run(args: argparse.Namespace) -> None:
     """``run``: generate, train and evaluate what is missing, then the table; ``table``: the
-    table of what is on disk. The commands of earlier runs (this file's, and bench.exp_archs's
+    table of what is on disk. The commands of earlier runs (this file's, and experiments.archs's
     state for the fits) are kept."""
     record: dict[str, Any] = {"date": _now(), "machine": _machine(), "code": _code_state()}
     old = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
@@ -306,7 +307,9 @@ def markdown(r: dict[str, Any]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.exp_estimator", description=__doc__)
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.estimator_vs_networks", description=__doc__
+    )
     ap.add_argument("what", choices=("run", "table"))
     ap.add_argument("--scales", nargs="+", default=list(SCALES), choices=SCALES)
     ap.add_argument("--archs", nargs="+", default=list(ARCHS), choices=ARCHS)

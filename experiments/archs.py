@@ -61,9 +61,9 @@ Decided before any of it ran (this docstring was committed before the first fit)
   same budget; it meets the 25 % goal if its ``drift`` sigma is at most 0.75 times CalQNet's
   5.60 px, i.e. 4.20 px. Reported whatever it says.
 
-``python -m bench.exp_archs fit`` trains what is missing (resumable), ``... eval`` evaluates
+``python -m experiments.archs fit`` trains what is missing (resumable), ``... eval`` evaluates
 every trained row with the current ``calq-train eval`` and stores the table in
-``bench/long_results.json`` (``make bench`` copies it into BENCHMARKS.md).
+``experiments/long_results.json`` (written up in ``docs/experiments/networks.md``).
 """
 
 from __future__ import annotations
@@ -78,15 +78,15 @@ from typing import Any
 import numpy as np
 import yaml
 
-from bench.experiments import LABELS, TOLERANCE_D_THR, _f, _write_yaml
-from bench.long import REPO, _commands, _load, _now, _run, _store, _tool
-from bench.probes import detectability, label_structure
+from calq_datagen.shards.schema import SAMPLINGS
+from experiments.comparisons import LABELS, TOLERANCE_D_THR, _f, _write_yaml
+from experiments.long import REPO, _commands, _load, _now, _run, _store, _tool
+from experiments.probes import detectability, label_structure
 
 EXP = "runs/exp_archs"
 STATE = REPO / EXP / "state.json"
 SCALES = {"paper": 0.05, "tolerance": TOLERANCE_D_THR}
 ARCHS = ("calqnet", "correlation", "early-fusion")
-SAMPLINGS = ("uniform", "balanced")
 HIGH = 1.0  # wode at and above: the high bins
 SEQUENCE = {"groups": 12, "frames": 10}
 FRAMES = (1, 3, 5, 10)
@@ -455,7 +455,7 @@ def _bin_table(r: dict[str, Any], scale: str, arch: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.exp_archs", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m experiments.archs", description=__doc__)
     ap.add_argument("what", choices=("fit", "eval", "detect"))
     stages = ("uniform", "balanced", "visible", "small", "centred", "size", "frames")
     ap.add_argument("--stages", nargs="+", default=["uniform"], choices=stages)

@@ -1,4 +1,4 @@
-"""Probes of issue 16's datasets that need no training (``bench.exp_archs`` rules (e), (f)):
+"""Probes of issue 16's datasets that need no training (``experiments.archs`` rules (e), (f)):
 what SIFT finds in the drift split per input size, and what WODE is made of there."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.long import REPO
+from experiments.long import REPO
 
 
 def detectability(shards: str, sizes: tuple[tuple[int, int], ...]) -> dict[str, Any]:

@@ -1,10 +1,11 @@
 """Comparison experiments (not CI), decided before they are run and reported whatever they say.
 
 Each subcommand builds its datasets and runs with calq's own verbs, the same data and the same
-budget for every row, times the commands, and stores the table in ``bench/long_results.json``
-(``make bench`` copies it into BENCHMARKS.md, section 6).
+budget for every row, times the commands, and stores the table in
+``experiments/long_results.json``; the write-ups are ``docs/experiments/training_geometry.md`` and
+``docs/experiments/three_labels.md``.
 
-- ``python -m bench.experiments geometry``: issue 14's table. The synthetic default's frames
+- ``python -m experiments.comparisons geometry``: issue 14's table. The synthetic default's frames
   (``pipelines/synthetic.yaml``: 80 frames, 8 samples per frame, seed 0) made twice, in the
   paper's re-rectification geometry and in the drift geometry, each with its own ``test``
   split and the same ``drift`` split (the test frames rendered with the right camera truly
@@ -14,7 +15,7 @@ budget for every row, times the commands, and stores the table in ``bench/long_r
   split. Decided in advance: the number that decides is the WODE sigma on the ``drift`` split
   of the two Siamese models; the drift geometry becomes the shipped default if its sigma there
   is not larger than the paper geometry's. Plus ``calq-datagen audit`` of both datasets.
-- ``python -m bench.experiments labels``: issue 15's run. CalQNet with the three labels
+- ``python -m experiments.comparisons labels``: issue 15's run. CalQNet with the three labels
   ``[wode, misalignment_px, depth_error]`` (one output each, threshold-normalised, weights 1),
   same budget, on a drift-geometry dataset of the same frames whose ``d_thr`` is the per-DoF
   vector that ``calq-datagen threshold`` derives for the synthetic rig from the default
@@ -38,10 +39,10 @@ from typing import Any
 
 import yaml
 
-from bench.long import REPO, _commands, _load, _now, _run, _store, _tool
+from calq_datagen.shards.schema import GEOMETRIES
+from experiments.long import REPO, _commands, _load, _now, _run, _store, _tool
 
 EXP = "runs/experiments"
-GEOMETRIES = ("paper", "drift")
 ARCHS = ("calqnet", "left-only")
 LABELS = ("wode", "misalignment_px", "depth_error")
 # calq-datagen threshold --calib data/synthetic/2011_09_26/calib_cam_to_cam.txt
@@ -256,7 +257,7 @@ def rerender() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.experiments", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m experiments.comparisons", description=__doc__)
     ap.add_argument("experiment", choices=("geometry", "labels", "report"))
     ap.add_argument("--samples-per-frame", type=int, default=8)
     ap.add_argument("--epochs", type=int, default=None, help="override train_small's 8")

@@ -4,8 +4,8 @@ The protocol, decided before the run, is ``docs/experiments/euroc_stream.md``: t
 ``../shared/data/euroc_stream`` drifted by ``calq-datagen drift`` (a roll ``alpha`` or an in-plane
 ``gamma``, sized to a drift misalignment of 0 to 2 px), judged by ``calq-check check --pairs
 --rectified`` without a reference over the 40 frames and with a reference of the undrifted
-frames 0-9 over frames 10-39. ``python -m bench.exp_euroc_stream run`` writes
-``bench/exp_euroc_stream_results.json``; ``... table`` prints the markdown.
+frames 0-9 over frames 10-39. ``python -m experiments.euroc_stream run`` writes
+``experiments/euroc_stream_results.json``; ``... table`` prints the markdown.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 STREAM = REPO / ".." / "shared" / "data" / "euroc_stream" / "V1_01_easy" / "mav0"
 WORK = Path("/tmp/calq_exp_euroc_stream")
-RESULTS = REPO / "bench" / "exp_euroc_stream_results.json"
+RESULTS = REPO / "experiments" / "euroc_stream_results.json"
 TARGETS_PX = (0.5, 0.8, 1.2, 1.5, 2.0)
 REFERENCE_FRAMES = 10
 

@@ -1,20 +1,22 @@
 """Long documented runs (not CI): CalQNet trained to convergence on CPU, and the ORB-SLAM3 trials.
 
 Each subcommand runs calq's own command-line verbs, times them, and stores what they wrote in
-``bench/long_results.json``; ``make bench`` copies the markdown kept there into BENCHMARKS.md.
+``experiments/long_results.json`` with their markdown (``docs/experiments/calqnet_cpu.md`` and
+``docs/experiments/odometry.md`` hold the write-ups).
 
-- ``python -m bench.long train [--pipeline P] [--samples-per-frame K]``: generate a larger
+- ``python -m experiments.long train [--pipeline P] [--samples-per-frame K]``: generate a larger
   synthetic dataset (default ``pipelines/synthetic_paper.yaml``, the paper geometry on WODE,
   with more samples per frame), fit CalQNet with ``pipelines/train_long.yaml`` and evaluate it
   on the new-scene (``test``) and seen-scene (``seen``) splits: sigma, Spearman, the 2 sigma rule.
-- ``python -m bench.long odometry``: ``calq-datagen odometry pipelines/synthetic_odometry.yaml``
-  with N trials (default 100) on the 300-frame synthetic drive, optionally with the trained
-  checkpoint: the Spearman table of ATE RMSE against WODE and ``e_epi`` (method section 8).
-- ``python -m bench.long relabel``: recompute the harm labels ``misalignment_px`` and
+- ``python -m experiments.long odometry``: ``calq-datagen odometry
+  pipelines/synthetic_odometry.yaml`` with N trials (default 100) on the 300-frame synthetic
+  drive, optionally with the trained checkpoint: the Spearman table of ATE RMSE against WODE
+  and ``e_epi`` (method section 8).
+- ``python -m experiments.long relabel``: recompute the harm labels ``misalignment_px`` and
   ``depth_error`` (method section 10) of the stored odometry runs from their stored
   disturbances (they are functions of the calibration and ``d`` only: no ORB-SLAM3), their rows
   of ``trials.csv`` and their Spearman with ATE, then rewrite the markdown.
-- ``python -m bench.long report``: rewrite the markdown from the stored results.
+- ``python -m experiments.long report``: rewrite the markdown from the stored results.
 
 The output folders (``data/``, ``runs/``) are ignored by git; the commands are printed and
 stored so that anyone can rerun them.
@@ -47,7 +49,7 @@ from calq_datagen.run.config import load_config
 from calq_datagen.synthetic import default_calibration
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "bench" / "long_results.json"
+RESULTS = REPO / "experiments" / "long_results.json"
 BIN = REPO / ".venv" / "bin"
 DOF_ORDER = ("x", "y", "z", "alpha", "beta", "gamma")
 FIRST_TRIALS = 30  # the trials the method's table needs at least
@@ -414,7 +416,7 @@ def harm_table(runs: dict[str, Any]) -> list[str]:
         " bootstrap interval, `p`, `n`); `r all` ranks a failed run worst (all trials). "
         "`misalignment_px` and `depth_error` (method section 10) are recomputed from each "
         "trial's calibration and disturbance alone (paper geometry, as the trials are "
-        "rectified; `python -m bench.long relabel`).",
+        "rectified; `python -m experiments.long relabel`).",
         "",
         "| run | `d_thr` | metric | r | 95 % CI | p | n | r all | n all |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|",
@@ -435,7 +437,7 @@ def markdown(runs: dict[str, Any]) -> list[str]:
     the harm labels' table of the odometry runs."""
     lines: list[str] = []
     for name, r in runs.items():
-        if "table_markdown" in r:  # a comparison of bench.experiments, rendered when it ran
+        if "table_markdown" in r:  # a comparison of experiments.comparisons, rendered when it ran
             lines += r["table_markdown"]
         elif "eval" in r:
             lines += _train_markdown(name, r)
