@@ -16,13 +16,12 @@ from typing import Any
 import yaml
 
 from calq_common.errors import ConfigError
-from calq_train.model import ARCHS, feature_map_size
+from calq_datagen.shards.schema import TRAINABLE_LABELS
+from calq_train.archs import ARCHS
+from calq_train.archs.base import feature_map_size
 
 # Options that may change when a run is resumed; anything else must match the stored config.
 RESUMABLE_OVERRIDES = ("epochs", "workers", "device", "threads")
-# The labels a network can regress (method sections 5 and 10); e_epi is the baseline, not a
-# target (it has NaN where too few features match).
-TRAINABLE_LABELS = ("wode", "misalignment_px", "depth_error")
 # The user's tolerance per label when neither the config nor the command line gives one:
 # WODE 1 (every DoF at its d_thr), 1 px of vertical misalignment (where stereo matching
 # starts to fail), 2 % depth error.

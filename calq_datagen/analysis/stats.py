@@ -22,6 +22,7 @@ from calq_common.errors import ShardError
 from calq_datagen.analysis.flatness import Flatness, label_flatness, label_high_of
 from calq_datagen.geometry.disturbance import DOF_NAMES
 from calq_datagen.shards import (
+    LABEL_NAMES,
     MANIFEST_NAME,
     SPLITS,
     ShardReader,
@@ -36,15 +37,6 @@ HIST_BIN = 0.1  # WODE histogram bin width
 _BAR = 40  # characters of the longest text-histogram bar
 DOF_UNITS = ("mm", "mm", "mm", "mrad", "mrad", "mrad")
 
-LABEL_NAMES = (
-    "wode",
-    "misalignment_px",
-    "depth_error",
-    "e_epi",
-    "misalignment_px_exact",
-    "depth_error_exact",
-)
-"""The per-sample label datasets a shard may hold, in report order (wode first)."""
 LABEL_UNITS = {
     "wode": "delta / delta_thr",
     "misalignment_px": "px",

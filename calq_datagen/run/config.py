@@ -83,16 +83,18 @@ from calq_datagen.run.checks import (
     size_value,
     substitute,
 )
+from calq_datagen.shards.schema import (
+    COMPRESSIONS,
+    DEFAULT_DISPARITIES_PX,
+    DEPTH_MODES,
+    GEOMETRIES,
+    HARM_LABELS,
+    LABELS,
+    SAMPLINGS,
+)
 from calq_datagen.sources import SOURCE_KINDS
 
-COMPRESSIONS = ("none", "lzf", "blosc-lz4")
-LABELS = ("wode", "misalignment_px", "depth_error", "e_epi")
-HARM_LABELS = ("misalignment_px", "depth_error")
-GEOMETRIES = ("paper", "drift")
-DEPTH_MODES = ("exact", "sgbm", "folder")
-SAMPLINGS = ("uniform", "balanced")
 DEFAULT_SEQUENCE_FRAMES = 10
-DEFAULT_DISPARITIES_PX = (8.0, 16.0, 32.0, 64.0)
 METHODS = ("fast", "reference")
 PREFER = ("extract", "sync")
 CALIBRATION_UNITS = ("m", "cm", "mm")

@@ -58,7 +58,6 @@ if TYPE_CHECKING:
 
 F32 = NDArray[np.float32]
 
-DEPTH_SOURCES = ("exact", "sgbm", "folder")
 RENDERED_SPLITS = ("drift", "sequence")
 """The splits whose right image is rendered with the right camera truly drifted."""
 

@@ -76,11 +76,17 @@ from calq_datagen.shards.manifest import (
 from calq_datagen.shards.reader import ShardReader, check_shard, iter_readers, shard_paths
 from calq_datagen.shards.schema import (
     COMPRESSIONS,
+    DEFAULT_DISPARITIES_PX,
+    DEPTH_MODES,
+    EXACT_LABELS,
     EXTRA_LABEL_DTYPES,
     GEOMETRIES,
+    HARM_LABELS,
     IMAGE_DATASETS,
     LABEL_DTYPES,
+    LABEL_NAMES,
     LABEL_WIDTHS,
+    LABELS,
     MANIFEST_NAME,
     READABLE_VERSIONS,
     RECTIFICATION_SHAPES,
@@ -89,15 +95,22 @@ from calq_datagen.shards.schema import (
     SCHEMA_VERSION,
     SEQUENCE_DATASETS,
     SPLITS,
+    TRAINABLE_LABELS,
 )
 from calq_datagen.shards.writer import SampleRecord, ShardLayout, ShardWriter
 
 __all__ = [
     "COMPRESSIONS",
+    "DEFAULT_DISPARITIES_PX",
+    "DEPTH_MODES",
+    "EXACT_LABELS",
     "EXTRA_LABEL_DTYPES",
     "GEOMETRIES",
+    "HARM_LABELS",
     "IMAGE_DATASETS",
+    "LABELS",
     "LABEL_DTYPES",
+    "LABEL_NAMES",
     "LABEL_WIDTHS",
     "MANIFEST_NAME",
     "READABLE_VERSIONS",
@@ -107,6 +120,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "SEQUENCE_DATASETS",
     "SPLITS",
+    "TRAINABLE_LABELS",
     "SampleRecord",
     "ShardLayout",
     "ShardReader",

@@ -15,12 +15,12 @@ import numpy as np
 
 from calq_common.errors import DamagedDataError, ShardError
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.shards.info import DatasetInfo, decode_attrs, decode_value
 from calq_datagen.shards.manifest import manifest_path, read_manifest
 from calq_datagen.shards.schema import (
     EXTRA_LABEL_DTYPES,
     GEOMETRIES,
     IMAGE_DATASETS,
-    JSON_ATTRS,
     LABEL_DTYPES,
     LABEL_WIDTHS,
     READABLE_VERSIONS,
@@ -31,13 +31,6 @@ from calq_datagen.shards.schema import (
 )
 
 _SHARD_RE = re.compile(r"^shard-\d{5}\.h5$")
-_LABEL_NAMES = (
-    "misalignment_px",
-    "depth_error",
-    "e_epi",
-    "misalignment_px_exact",
-    "depth_error_exact",
-)
 _HDF5_ERRORS = (RuntimeError, KeyError, OSError, ValueError, TypeError)  # what damage raises
 
 
@@ -51,16 +44,6 @@ def hdf5_errors(path: Path) -> Iterator[None]:
     except _HDF5_ERRORS as exc:
         first = (str(exc).splitlines() or [type(exc).__name__])[0].strip("'\"")
         raise DamagedDataError(f"{path}: damaged shard, HDF5 cannot read it ({first})") from None
-
-
-def _decode_attr(value: Any) -> Any:
-    if isinstance(value, bytes):
-        return value.decode("utf-8")
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 class ShardReader:
@@ -104,7 +87,7 @@ class ShardReader:
         return f
 
     def _check_layout(self, f: h5py.File) -> None:
-        version = _decode_attr(f.attrs.get("schema_version"))
+        version = decode_value(f.attrs.get("schema_version"))
         if version is None:
             raise DamagedDataError(f"{self.path}: no schema_version (damaged, or not a shard)")
         if version not in READABLE_VERSIONS:
@@ -146,27 +129,19 @@ class ShardReader:
 
     @property
     def attrs(self) -> dict[str, Any]:
-        """Root attributes: arrays become lists, scalars Python; ``labels`` (list) and
-        ``label_thresholds`` (dict) are decoded from JSON, the other JSON strings (``pipeline``,
-        ``calibration``) stay ``str``.
-
-        Defaults where a shard lacks them (version 1): ``geometry`` ``"paper"``, ``labels`` the
-        label datasets present (``wode`` first), ``label_thresholds`` ``{"wode": 1.0}``; and
-        ``sampling`` ``"uniform"`` (written only by balanced datasets).
-        """
+        """Root attributes as Python values, with the defaults of older shards
+        (:func:`~calq_datagen.shards.info.decode_attrs`); :attr:`info` types them."""
         if self._attrs is None:
             f = self._h5()
             with hdf5_errors(self.path):
-                attrs = {k: _decode_attr(f.attrs[k]) for k in sorted(f.attrs)}
-            for key in JSON_ATTRS:
-                if isinstance(attrs.get(key), str):
-                    attrs[key] = json.loads(attrs[key])
-            attrs.setdefault("geometry", "paper")
-            attrs.setdefault("labels", ["wode", *(k for k in _LABEL_NAMES if k in f)])
-            attrs.setdefault("label_thresholds", {"wode": 1.0})
-            attrs.setdefault("sampling", "uniform")
-            self._attrs = attrs
+                self._attrs = decode_attrs(f.attrs, lambda name: name in f)
         return self._attrs
+
+    @property
+    def info(self) -> DatasetInfo:
+        """The recipe the shard's samples were made with (:class:`DatasetInfo`); ShardError
+        naming the shard when its attributes are unusable."""
+        return DatasetInfo.from_attrs(self.attrs, self.image_shape, self.path)
 
     @property
     def geometry(self) -> str:
