@@ -39,12 +39,12 @@ from typing import Any
 
 import yaml
 
-from calq_datagen.shards.schema import GEOMETRIES
+from calq_datagen.shards.schema import GEOMETRIES, TRAINABLE_LABELS
 from experiments.long import REPO, _commands, _load, _now, _run, _store, _tool
 
 EXP = "runs/experiments"
 ARCHS = ("calqnet", "left-only")
-LABELS = ("wode", "misalignment_px", "depth_error")
+LABELS = TRAINABLE_LABELS  # wode, misalignment_px, depth_error
 # calq-datagen threshold --calib data/synthetic/2011_09_26/calib_cam_to_cam.txt
 #   --max-misalignment-px 1.0 --max-depth-error 0.02   (drift geometry)
 TOLERANCE_D_THR = [0.01045, 0.01444, 0.02975, 0.001001, 0.0003701, 0.002495]
