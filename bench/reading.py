@@ -34,7 +34,7 @@ def _loader_rate(root: Path, workers: int, batch_size: int, epochs: int = 3) -> 
     open, page cache warm), shuffled as in training."""
     from torch.utils.data import BatchSampler
 
-    from calq_train.data import EpochShuffleSampler, LoaderSpec, make_loader
+    from calq_train.loader import EpochShuffleSampler, LoaderSpec, make_loader
 
     loader = make_loader(root, LoaderSpec(batch_size, workers, shuffle=True), "train")
     batches = loader.batch_sampler

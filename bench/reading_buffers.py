@@ -70,7 +70,8 @@ def measure(
     """The alternating rounds on the train split of ``root``: every rate and ratio (the batch
     fills with ``fills``)."""
     from calq_datagen.shards import shard_paths
-    from calq_train.data import LoaderSpec, ShardDataset, make_loader
+    from calq_train.data import ShardDataset
+    from calq_train.loader import LoaderSpec, make_loader
 
     paths = shard_paths(root, "train")
     ds = ShardDataset(root, "train")

@@ -51,8 +51,9 @@ def bench_archs(quick: bool) -> list[dict[str, Any]]:
     inference samples/s (:func:`calq_train.loop.benchmark_steps` and a no-grad forward)."""
     import torch
 
+    from calq_train.archs import ARCHS
     from calq_train.loop import StepWorkload, benchmark_steps
-    from calq_train.model import ARCHS, build_model, parameter_count
+    from calq_train.model import build_model, parameter_count
 
     size = SIZES["quarter"]
     devices = [("cpu", 8, 2 if quick else 4)]

@@ -39,6 +39,7 @@ from calq_check.result import (
 from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_train.archs.base import PixelModel
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -49,7 +50,6 @@ from calq_train.checkpoint import (
 )
 from calq_train.data import to_network_input
 from calq_train.distributed import resolve_device
-from calq_train.model import PixelModel
 
 
 def _positive_or_none(value: Any) -> float | None:

@@ -38,9 +38,10 @@ from calq_common.commit import (
 )
 from calq_common.errors import CheckpointError, ConfigError
 from calq_common.lock import folder_lock
+from calq_train.archs.base import ModelSpec, PixelModel
 from calq_train.config import DEFAULT_TOLERANCES, TrainConfig, config_from_dict
 from calq_train.data import Normalisation
-from calq_train.model import ModelSpec, PixelModel, build_from_spec
+from calq_train.model import build_from_spec
 
 CHECKPOINT_FORMAT = "calq-train-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -1,6 +1,6 @@
 """Training data: a torch ``Dataset`` over one split of a calq shard folder, and its
 normalisation statistics. Batching and loading (the sampler, ``make_loader``, ``to_device``)
-live in :mod:`calq_train.loader` (re-exported here); a union of several folders in
+live in :mod:`calq_train.loader`, above this module; a union of several folders in
 :mod:`calq_train.datasets`.
 
 Shards are read through :class:`calq_datagen.shards.ShardReader` only (the one owner of the
@@ -15,7 +15,8 @@ HDF5 schema). The design keeps a GPU fed from two CPU cores:
   process boundary without another copy and without collation.
 - Images stay ``uint8`` (B, H, W, C) through the loader (4x fewer bytes than float); the
   conversion to float, the (B, C, H, W) view, augmentation and normalisation happen on the
-  device, in the training step (:func:`to_device`), normalisation inside the network.
+  device, in the training step (:func:`calq_train.loader.to_device`), normalisation inside
+  the network.
 
 Per-channel normalisation statistics come from a bounded, evenly spaced sample of the train
 split (:func:`compute_normalisation`) and are stored in the checkpoint.
@@ -31,7 +32,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -40,17 +41,14 @@ from torch.utils.data import Dataset, get_worker_info
 
 from calq_common.errors import ImageError, ShardError
 from calq_datagen.shards import SPLITS, ShardReader, read_manifest
-from calq_train.loader import EpochShuffleSampler as EpochShuffleSampler
-from calq_train.loader import LoaderSpec as LoaderSpec
-from calq_train.loader import collate_batch as collate_batch
-from calq_train.loader import make_loader as make_loader
-from calq_train.loader import to_device as to_device
 from calq_train.targets import label_thresholds
 
-if TYPE_CHECKING:
-    from calq_train.datasets import UnionDataset
-
 _MAX_OPEN_READERS = 32
+
+
+def collate_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``collate_fn`` for the batch-aware datasets: their ``__getitems__`` built the batch."""
+    return batch
 
 
 @dataclass(frozen=True)
@@ -106,7 +104,9 @@ def split_index(root: str | Path, split: str) -> SplitIndex:
         entries.append(ShardEntry(path=path, count=int(e["count"]), offset=offset))
         offset += int(e["count"])
     if not entries:
-        raise ShardError(f"{root}: split {split!r} has no samples")
+        key = {"sequence": "sequence_split:", "drift": "drift_split:"}.get(split)
+        made = f" (a pipeline's {key} makes it)" if key else ""
+        raise ShardError(f"{root}: split {split!r} has no samples{made}")
     digest = hashlib.sha256((root / "manifest.json").read_bytes()).hexdigest()
     return SplitIndex(root, split, tuple(entries), digest, str(manifest["config_hash"]))
 
@@ -298,21 +298,26 @@ class ShardDataset(Dataset):
     def __getitems__(self, items: Sequence[int]) -> dict[str, torch.Tensor]:
         """A batch of dataset items: left/right (B, h, w, C) uint8, target (B, L) float32,
         position (B,)."""
-        idx = np.asarray(items, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
-            raise IndexError(f"dataset index out of range 0..{len(self) - 1}")
-        b = int(idx.size)
-        shape = (b, *self.image_shape)
+        idx = batch_index(items, len(self))
+        shape = (int(idx.size), *self.image_shape)
         left, right = _uint8_buffer(shape), _uint8_buffer(shape)
-        left_np, right_np = left.numpy(), right.numpy()
-        for p, i in enumerate(idx):
-            self.read_into(int(i), left_np[p], right_np[p])
+        target, position = self.read_batch_into(idx, left.numpy(), right.numpy())
         return {
             "left": left,
             "right": right,
-            "target": torch.from_numpy(self.targets[idx]),
-            "position": torch.from_numpy(self.positions[idx]),
+            "target": torch.from_numpy(target),
+            "position": torch.from_numpy(position),
         }
+
+    def read_batch_into(
+        self, items: Sequence[int] | np.ndarray, left: np.ndarray, right: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Read the items ``items`` into ``left`` and ``right`` ((B, h, w, C) uint8, B at least
+        the batch's size); their (target (b, L) float32, position (b,) int64)."""
+        idx = batch_index(items, len(self))
+        for p, i in enumerate(idx.tolist()):
+            self.read_into(i, left[p], right[p])
+        return self.targets[idx], self.positions[idx]
 
     def read_into(self, i: int, left: np.ndarray, right: np.ndarray) -> None:
         """Item ``i``'s images, as network input, into ``left`` and ``right`` (h, w, C) uint8."""
@@ -328,6 +333,15 @@ class ShardDataset(Dataset):
     def labels(self) -> np.ndarray:
         """The target of every item, (len, L) float32 in label units."""
         return self.targets.copy()
+
+
+def batch_index(items: Sequence[int] | np.ndarray, n: int) -> np.ndarray:
+    """The items of a batch of a dataset of ``n`` as (b,) int64; IndexError when one is
+    outside ``-n..n-1``."""
+    idx = np.asarray(items, dtype=np.int64).reshape(-1)
+    if idx.size and (idx.min() < -n or idx.max() >= n):
+        raise IndexError(f"dataset index out of range 0..{n - 1}")
+    return idx
 
 
 def spaced_positions(n: int, limit: int | None) -> np.ndarray:
@@ -357,8 +371,21 @@ class Normalisation:
         return cls(tuple(float(v) for v in d["mean"]), tuple(float(v) for v in d["std"]))
 
 
+class BatchSource(Protocol):
+    """A batch-aware dataset (:class:`ShardDataset`, :class:`calq_train.datasets.UnionDataset`)
+    as :func:`compute_normalisation` reads it."""
+
+    channels: int
+
+    def __len__(self) -> int: ...
+
+    def __getitems__(self, items: Sequence[int]) -> dict[str, torch.Tensor]: ...
+
+    def close(self) -> None: ...
+
+
 def compute_normalisation(
-    dataset: ShardDataset | UnionDataset, max_samples: int = 256, batch_size: int = 32
+    dataset: BatchSource, max_samples: int = 256, batch_size: int = 32
 ) -> Normalisation:
     """Per-channel mean and standard deviation over both images of up to ``max_samples``
     evenly spaced items of ``dataset`` (read here, in the calling process, then closed)."""

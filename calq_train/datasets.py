@@ -31,11 +31,19 @@ import torch
 from torch.utils.data import Dataset
 
 from calq_common.errors import CheckpointError, ConfigError, ShardError
+from calq_train.archs import check_spec
+from calq_train.archs.base import ModelSpec
 from calq_train.checkpoint import datasets_of, rectify_settings
 from calq_train.config import DatasetSource, TrainConfig
-from calq_train.data import ShardDataset, SplitIndex, _uint8_buffer, read_attrs, split_index
+from calq_train.data import (
+    ShardDataset,
+    SplitIndex,
+    _uint8_buffer,
+    batch_index,
+    read_attrs,
+    split_index,
+)
 from calq_train.loader import Mix
-from calq_train.model import ModelSpec
 from calq_train.targets import Targets
 
 NO_DATA = "fit: no data; give --shards PATH[:WEIGHT] (repeatable) or datasets: in the config"
@@ -172,29 +180,37 @@ class UnionDataset(Dataset):
         batch)."""
         if len(self.parts) == 1:
             return self.parts[0].__getitems__(items)
-        idx = np.asarray(items, dtype=np.int64).reshape(-1)
-        n = len(self)
-        if idx.size and (idx.min() < -n or idx.max() >= n):
-            raise IndexError(f"dataset index out of range 0..{n - 1}")
-        idx = idx % max(n, 1)
-        part = np.searchsorted(self.starts, idx, side="right") - 1
-        local = idx - self.starts[part]
+        idx = batch_index(items, len(self))
         b = int(idx.size)
         left, right = _uint8_buffer((b, *self.image_shape)), _uint8_buffer((b, *self.image_shape))
-        left_np, right_np = left.numpy(), right.numpy()
-        target = np.empty((b, len(self.label_names)), dtype=np.float32)
-        position = np.empty(b, dtype=np.int64)
-        for p, (k, j) in enumerate(zip(part.tolist(), local.tolist(), strict=True)):
-            ds = self.parts[k]
-            ds.read_into(j, left_np[p], right_np[p])
-            target[p] = ds.targets[j]
-            position[p] = self.position_bases[k] + ds.positions[j]
+        target, position = self.read_batch_into(idx, left.numpy(), right.numpy())
         return {
             "left": left,
             "right": right,
             "target": torch.from_numpy(target),
             "position": torch.from_numpy(position),
         }
+
+    def read_batch_into(
+        self, items: Sequence[int] | np.ndarray, left: np.ndarray, right: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Read the items ``items`` into ``left`` and ``right`` ((B, h, w, C) uint8, B at least
+        the batch's size); their (target (b, L) float32, position (b,) int64), as
+        :meth:`ShardDataset.read_batch_into` gives them."""
+        if len(self.parts) == 1:
+            return self.parts[0].read_batch_into(items, left, right)
+        n = len(self)
+        idx = batch_index(items, n) % max(n, 1)
+        part = np.searchsorted(self.starts, idx, side="right") - 1
+        local = idx - self.starts[part]
+        target = np.empty((idx.size, len(self.label_names)), dtype=np.float32)
+        position = np.empty(idx.size, dtype=np.int64)
+        for p, (k, j) in enumerate(zip(part.tolist(), local.tolist(), strict=True)):
+            ds = self.parts[k]
+            ds.read_into(j, left[p], right[p])
+            target[p] = ds.targets[j]
+            position[p] = self.position_bases[k] + ds.positions[j]
+        return target, position
 
 
 @dataclass(frozen=True)
@@ -221,7 +237,7 @@ def open_training_data(probes: Sequence[Probe], config: TrainConfig) -> Training
     labels = tuple(config.labels)
     H, W, C = (int(v) for v in probes[0].attrs["image_shape"])
     size, channels = config.input_size or (W, H), 1 if config.grayscale else C
-    spec = ModelSpec(size, channels, config.dropout, config.arch, n_outputs=len(labels))
+    spec = check_spec(ModelSpec(size, channels, config.dropout, config.arch, len(labels)))
     io = (spec.input_size, spec.in_channels)
     trains = [
         ShardDataset(p.root, "train", *io, max_samples=config.max_train_samples, labels=labels)

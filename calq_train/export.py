@@ -19,8 +19,8 @@ import torch
 
 from calq_common.atomic import atomic_path
 from calq_common.errors import CheckpointError, ConfigError
+from calq_train.archs.base import PixelModel
 from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
-from calq_train.model import PixelModel
 
 FORMATS = ("torchscript", "onnx")
 TOLERANCE = 1e-4

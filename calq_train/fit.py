@@ -37,6 +37,7 @@ from calq_common.errors import CheckpointError, ConfigError
 from calq_common.progress import Progress, say
 from calq_datagen import __version__ as calq_version
 from calq_datagen.shards.reader import verify_splits
+from calq_train.archs.base import PixelModel
 from calq_train.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -64,7 +65,7 @@ from calq_train.distributed import (
 )
 from calq_train.loader import LoaderSpec, make_loader
 from calq_train.loop import TrainStep, make_optimizer, predict, train_epoch
-from calq_train.model import PixelModel, build_from_spec, describe, parameter_count
+from calq_train.model import build_from_spec, describe, parameter_count
 from calq_train.rundir import (
     claim_run_folder,
     commit_epoch,

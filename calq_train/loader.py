@@ -1,8 +1,9 @@
 """Batches of training data: the epoch-shuffled sampler (optionally mixing several datasets
 by weight), the ``DataLoader`` of whole batches, and a batch's move to the device.
 
-Moved out of :mod:`calq_train.data` (which re-exports these names): the dataset reads samples,
-this module decides which samples form a batch, in which order, in which process.
+Above :mod:`calq_train.data`: the dataset reads samples, this module decides which samples
+form a batch, in which order, in which process (in this one, in torch's workers, or in the
+recycled buffers of :mod:`calq_train.ringloader`).
 
 Mixing (:class:`Mix`, fit on several datasets): the train split of a union of datasets is drawn
 by weight. A dataset of weight ``w`` has each of its samples drawn ``w`` times as often as a
@@ -22,11 +23,8 @@ import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler
 
 from calq_common.errors import ShardError
-
-
-def collate_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """``collate_fn`` for the batch-aware datasets: their ``__getitems__`` built the batch."""
-    return batch
+from calq_train.data import ShardDataset, collate_batch
+from calq_train.ringloader import RingLoader
 
 
 @dataclass(frozen=True)
@@ -169,8 +167,6 @@ def make_loader(
     reshuffle.
     """
     if isinstance(source, str | Path):
-        from calq_train.data import ShardDataset
-
         if split is None:
             raise ShardError(f"{source}: make_loader needs a split for a dataset folder")
         source = ShardDataset(source, split)
@@ -189,8 +185,6 @@ def make_loader(
     batches = BatchSampler(sampler, batch_size=spec.batch_size, drop_last=spec.drop_last)
     recycled = spec.buffers == "recycled" and not spec.pin_memory
     if spec.workers > 0 and recycled and hasattr(dataset, "image_shape"):
-        from calq_train.ringloader import RingLoader
-
         args = (spec.batch_size, spec.workers, spec.prefetch_factor, spec.seed)
         return RingLoader(dataset, batches, *args)
     kwargs: dict[str, Any] = {}

@@ -3,7 +3,7 @@ and the step throughput.
 
 Method section 7: mean squared error on ``wode``, Adam; with several labels (section 10) the
 weighted MSE over each label divided by its threshold value (:class:`Targets`). Images
-arrive as float (B, C, H, W) in pixel units 0..255 (:func:`calq_train.data.to_device`);
+arrive as float (B, C, H, W) in pixel units 0..255 (:func:`calq_train.loader.to_device`);
 the network normalises them itself. On CUDA with AMP the forward pass runs in float16
 under a gradient scaler.
 """

@@ -53,9 +53,7 @@ import torch
 import torch.multiprocessing  # registers the shared-tensor pickling
 from torch.utils.data import BatchSampler, DataLoader
 
-from calq_train.data import ShardDataset
-from calq_train.datasets import UnionDataset
-from calq_train.loader import collate_batch
+from calq_train.data import batch_index, collate_batch
 
 _WAIT_S = 5.0  # how often a waiting process checks that the other side is still there
 _JOIN_S = 10.0  # how long close() waits for a worker before terminating it
@@ -109,29 +107,13 @@ def fill_batch(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Read the batch ``items`` of ``dataset`` into ``left`` and ``right`` ((B, h, w, C) uint8,
     B at least the batch's size); its (target (b, L) float32, position (b,) int64), the batch
-    :meth:`ShardDataset.__getitems__` gives."""
-    if isinstance(dataset, UnionDataset) and len(dataset.parts) == 1:
-        dataset = dataset.parts[0]
-    idx = np.asarray(items, dtype=np.int64).reshape(-1)
-    n = len(dataset)
-    if idx.size and (idx.min() < -n or idx.max() >= n):
-        raise IndexError(f"dataset index out of range 0..{n - 1}")
-    if isinstance(dataset, ShardDataset):
-        for p, i in enumerate(idx.tolist()):
-            dataset.read_into(i, left[p], right[p])
-        return dataset.targets[idx], dataset.positions[idx]
-    if isinstance(dataset, UnionDataset):
-        idx = idx % max(n, 1)
-        part = np.searchsorted(dataset.starts, idx, side="right") - 1
-        local = idx - dataset.starts[part]
-        target = np.empty((idx.size, len(dataset.label_names)), dtype=np.float32)
-        position = np.empty(idx.size, dtype=np.int64)
-        for p, (k, j) in enumerate(zip(part.tolist(), local.tolist(), strict=True)):
-            ds = dataset.parts[k]
-            ds.read_into(j, left[p], right[p])
-            target[p] = ds.targets[j]
-            position[p] = dataset.position_bases[k] + ds.positions[j]
-        return target, position
+    :meth:`ShardDataset.__getitems__` gives. A dataset with ``read_batch_into``
+    (:class:`~calq_train.data.ShardDataset`, :class:`~calq_train.datasets.UnionDataset`) reads
+    in place; any other batch-aware one has its ``__getitems__`` copied in."""
+    idx = batch_index(items, len(dataset))
+    read_batch_into = getattr(dataset, "read_batch_into", None)
+    if read_batch_into is not None:
+        return read_batch_into(idx, left, right)
     batch = dataset.__getitems__(list(items))  # any other batch-aware dataset: one copy
     b = len(idx)
     left[:b], right[:b] = batch["left"].numpy(), batch["right"].numpy()

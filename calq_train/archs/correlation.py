@@ -43,7 +43,7 @@ from torch import nn
 from torch.nn import functional
 
 from calq_common.errors import ConfigError
-from calq_train.model import ModelSpec, PixelModel
+from calq_train.archs.base import ModelSpec, PixelModel
 
 FEATURE_STRIDE = 4
 MAX_VERTICAL = 8  # vertical offsets -8..8 feature rows

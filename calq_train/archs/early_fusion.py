@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from calq_train.model import PaperBackboneModel
+from calq_train.archs.base import PaperBackboneModel
 
 
 class EarlyFusionNet(PaperBackboneModel):

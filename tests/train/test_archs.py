@@ -12,13 +12,15 @@ from train_support import shifted_pair, trained_run, write_shards
 from calq_check.check import check_pair
 from calq_common.errors import ConfigError
 from calq_common.images import write_image
+from calq_train.archs import ARCHS
+from calq_train.archs.calqnet import CalQNet
 from calq_train.archs.correlation import correlation_volume
 from calq_train.checkpoint import atomic_torch_save, load_checkpoint, model_from_checkpoint
 from calq_train.config import load_config
 from calq_train.distributed import Runtime
 from calq_train.export import TOLERANCE, export_model, export_network
 from calq_train.loop import TrainStep, train_step
-from calq_train.model import ARCHS, CalQNet, build_model, parameter_count
+from calq_train.model import build_model, parameter_count
 
 SIZE = (128, 128)  # the smallest input of the paper backbone (7 max-pools)
 

@@ -13,16 +13,8 @@ from train_support import write_shards
 from calq_common.errors import ImageError, ShardError
 from calq_datagen import shards
 from calq_datagen.shards import ShardReader
-from calq_train.data import (
-    EpochShuffleSampler,
-    LoaderSpec,
-    ShardDataset,
-    compute_normalisation,
-    make_loader,
-    split_index,
-    to_device,
-    to_network_input,
-)
+from calq_train.data import ShardDataset, compute_normalisation, split_index, to_network_input
+from calq_train.loader import EpochShuffleSampler, LoaderSpec, make_loader, to_device
 
 
 @pytest.fixture(scope="module")

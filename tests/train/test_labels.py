@@ -23,6 +23,8 @@ from calq_check.verdict import (
     verdict_line,
 )
 from calq_common.errors import ConfigError, ShardError
+from calq_train.archs.base import ModelSpec
+from calq_train.archs.calqnet import CalQNet
 from calq_train.checkpoint import (
     labels_of,
     load_checkpoint,
@@ -36,7 +38,6 @@ from calq_train.config import load_config
 from calq_train.data import ShardDataset
 from calq_train.evaluate import EvalOptions, evaluate
 from calq_train.fit import fit
-from calq_train.model import CalQNet, ModelSpec
 from calq_train.targets import Targets, label_thresholds
 
 LABELS = ["wode", "misalignment_px", "depth_error"]

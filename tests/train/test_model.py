@@ -8,14 +8,10 @@ import pytest
 import torch
 
 from calq_common.errors import ConfigError
-from calq_train.model import (
-    BACKBONE_FILTERS,
-    CalQNet,
-    ModelSpec,
-    describe,
-    feature_map_size,
-    parameter_count,
-)
+from calq_train.archs import check_spec
+from calq_train.archs.base import BACKBONE_FILTERS, ModelSpec, feature_map_size
+from calq_train.archs.calqnet import CalQNet
+from calq_train.model import build_from_spec, describe, parameter_count
 
 
 def _expected_parameters(input_size: tuple[int, int], channels: int) -> int:
@@ -60,8 +56,13 @@ def test_feature_map_size(size, fmap):
 
 @pytest.mark.parametrize("size", [(127, 256), (696, 100), (64, 64)])
 def test_input_too_small_is_a_config_error(size):
+    spec = ModelSpec(size, 3)
     with pytest.raises(ConfigError, match="too small"):
-        ModelSpec(size, 3)
+        check_spec(spec)
+    with pytest.raises(ConfigError, match="too small"):
+        build_from_spec(spec)
+    with pytest.raises(ConfigError, match="too small"):
+        CalQNet(spec)
     with pytest.raises(ConfigError, match=f"{size[0]}x{size[1]}"):
         feature_map_size(size)
 

@@ -21,8 +21,9 @@ from train_support import write_shards
 
 from calq_common.errors import ShardError
 from calq_train import ringloader
-from calq_train.data import LoaderSpec, ShardDataset, make_loader
+from calq_train.data import ShardDataset
 from calq_train.datasets import UnionDataset
+from calq_train.loader import LoaderSpec, make_loader
 from calq_train.ringloader import RingLoader, WorkerTracebackError
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
@@ -227,7 +228,7 @@ def test_nothing_left_after_close_or_collection(root, how):
 
 _CTRL_C_SCRIPT = """
 import sys
-from calq_train.data import LoaderSpec, make_loader
+from calq_train.loader import LoaderSpec, make_loader
 loader = make_loader(sys.argv[1], LoaderSpec(2, 2, shuffle=True), "train")
 epoch = 0
 try:

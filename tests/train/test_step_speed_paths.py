@@ -11,8 +11,9 @@ from train_support import write_shards
 
 from calq_common.errors import ConfigError
 from calq_train.config import RESUMABLE_OVERRIDES, TrainConfig, config_diff, load_config
-from calq_train.data import LoaderSpec, ShardDataset, make_loader
+from calq_train.data import ShardDataset
 from calq_train.fit import fit, intra_op_threads
+from calq_train.loader import LoaderSpec, make_loader
 from calq_train.loop import make_optimizer, predict
 from calq_train.model import build_model
 

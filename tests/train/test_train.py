@@ -9,13 +9,15 @@ import torch
 from train_support import write_shards
 
 from calq_common.errors import CheckpointError, ConfigError
+from calq_train.archs.base import ModelSpec
+from calq_train.archs.calqnet import CalQNet
 from calq_train.checkpoint import load_checkpoint, model_from_checkpoint
 from calq_train.config import AugmentConfig, TrainConfig, load_config
-from calq_train.data import LoaderSpec, ShardDataset, compute_normalisation, make_loader
+from calq_train.data import ShardDataset, compute_normalisation
 from calq_train.distributed import Runtime
 from calq_train.fit import fit
+from calq_train.loader import LoaderSpec, make_loader
 from calq_train.loop import StepWorkload, TrainStep, augment_images, benchmark_steps, train_epoch
-from calq_train.model import CalQNet, ModelSpec
 
 QUICK = {"batch_size": 4, "workers": 0, "eval_batch_size": 8}
 
