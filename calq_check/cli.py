@@ -247,8 +247,9 @@ def check(
             "(leave --checkpoint out to judge rectified pairs with the estimator)"
         )
     from calq_check.check import Predictor, check_pair
+    from calq_check.crosscheck import with_estimator
     from calq_check.monitor import check_pairs
-    from calq_check.rowstream import RowWindow, with_estimator
+    from calq_check.rowstream import RowWindow
     from calq_check.text import format_check
 
     p = Predictor.load(checkpoint, device)

@@ -130,7 +130,7 @@ class CheckResult:
     description; ``calibration``: the source of the calibration used, ``calibration_from`` a
     key of :data:`CALIBRATION_FROM`; ``to_decide``: what would decide each uncertain label;
     ``notes``: lines printed before the overall verdict (the geometric estimator's judgement of
-    the same frames, :func:`calq_check.rowstream.with_estimator`)."""
+    the same frames, :func:`calq_check.crosscheck.with_estimator`)."""
 
     frames: tuple[tuple[str, tuple[float, ...]], ...]
     labels: tuple[str, ...]

@@ -20,12 +20,12 @@ first decision (valid or recalibrate), or as :class:`calq_check.aggregate.Stream
   at all within 8 px. Such a frame is matched again in a wider band
   (:func:`calq_check.matching.match_rows_widening`, which :class:`RowReader` applies).
 
-Its text is :mod:`calq_check.rowtext`'s.
+Its text is :mod:`calq_check.rowtext`'s; its judgement beside a network's is
+:mod:`calq_check.crosscheck`'s.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import threading
 from collections.abc import Iterator, Mapping
@@ -39,9 +39,7 @@ import numpy as np
 from calq_check.aggregate import UNTIL_DECIDED, StreamOptions
 from calq_check.estimate import (
     DEFAULT_TOLERANCES,
-    RECALIBRATE,
     UNCERTAIN,
-    VALID,
     Estimate,
     estimate,
 )
@@ -55,7 +53,7 @@ from calq_check.frames import (
 from calq_check.geometric import RowData, RowField
 from calq_check.matching import DEFAULT_MATCHER, MatchSettings
 from calq_check.reference import RowReader, calibration_hash, read_reference
-from calq_check.result import CheckResult, flag_of
+from calq_check.result import flag_of
 from calq_check.still import StillScene
 from calq_common.errors import ConfigError, ImageError, SourceError
 from calq_common.images import read_image
@@ -449,23 +447,3 @@ def check_row_pair(
     return RowResult(
         (step,), method.description, cal.source, "given", method.tolerances, method.ignored()
     )
-
-
-def with_estimator(result: CheckResult, window: RowWindow) -> CheckResult:
-    """A network's ``result`` with the estimator's judgement of the same frames (``window``):
-    ``estimator`` in its JSON, its verdict in the text, and *uncertain* in place of the
-    network's *valid* when the estimator says *recalibrate* (a label's 95 % interval lies
-    above its tolerance), with one line naming both."""
-    from calq_check.rowtext import conflict_line, estimator_line
-
-    est = window.estimate
-    method = window.method
-    doc = None if est is None else est.to_dict()
-    extra = {**result.extra, "estimator": doc, "network_verdict": result.verdict}
-    extra["estimator_method"] = method.description
-    notes = [*result.notes, estimator_line(est, method.tolerances)]
-    verdict = result.verdict
-    if verdict == VALID and est is not None and est.verdict == RECALIBRATE:
-        verdict = UNCERTAIN
-        notes.append(conflict_line(result, est, method.tolerances))
-    return dataclasses.replace(result, verdict=verdict, notes=tuple(notes), extra=extra)

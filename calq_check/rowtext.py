@@ -4,8 +4,8 @@
 95 % interval against the tolerance, the verdict so far), :class:`RowLog` and
 :func:`summary_lines` the end of ``monitor``, :func:`format_rows` the output of ``check``
 without a checkpoint (text, or JSON with an ``estimator`` object: the estimate's own
-``to_dict()``), :func:`estimator_line` and :func:`conflict_line` the estimator's lines beside a
-network's verdict. Intervals are 95 %, sigmas 1 sigma, as everywhere in ``calq-check``.
+``to_dict()``), :mod:`calq_check.crosscheck` the estimator's lines beside a network's verdict.
+Intervals are 95 %, sigmas 1 sigma, as everywhere in ``calq-check``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from calq_check.estimate import DEFAULT_TOLERANCES, UNCERTAIN, Estimate, Interval, judge
-from calq_check.result import CALIBRATION_FROM, CheckResult
+from calq_check.result import CALIBRATION_FROM
 from calq_check.text import KEPT_DECISIONS, decisions_lines, header_lines
 from calq_check.verdict import QUANTITIES, Quantity
 
@@ -27,19 +27,20 @@ if TYPE_CHECKING:
 UNITS = {"alpha": "rad", "beta": "rad", "gamma": "rad", "t_y": "m", "t_z": "m"}
 
 
-def _quantity(label: str) -> Quantity:
+def quantity_of(label: str) -> Quantity:
+    """How ``label`` is printed (name, unit, scale, digits); a bare name when it is unknown."""
     return QUANTITIES.get(label, Quantity(label, ""))
 
 
 def value_text(label: str, v: float) -> str:
     """``16.95 px``, ``0.41 %``: a label value in its printed unit."""
-    q = _quantity(label)
+    q = quantity_of(label)
     return f"{v * q.factor:.{q.digits}f}" + (f" {q.unit}" if q.unit else "")
 
 
 def interval_text(label: str, iv: Interval, tolerance: float) -> str:
     """``vertical misalignment 16.95 px (95 % 16.77 to 17.16), tolerance 1.00 px``."""
-    q = _quantity(label)
+    q = quantity_of(label)
     lo, hi = (f"{x * q.factor:.{q.digits}f}" for x in (iv.low, iv.high))
     return (
         f"{q.name} {value_text(label, iv.value)} (95 % {lo} to {hi}), "
@@ -280,37 +281,3 @@ def format_rows(result: RowResult, as_json: bool = False) -> str:
     more = " (look at more frames)" if result.verdict == UNCERTAIN else ""
     lines.append(f"overall: {result.verdict}{more}")
     return "\n".join(lines)
-
-
-def estimator_line(est: Estimate | None, tolerances: Mapping[str, float]) -> str:
-    """``geometric estimator on the same frames: vertical misalignment ... : recalibrate``."""
-    if est is None:
-        return "geometric estimator on the same frames: no frame judged"
-    return (
-        f"geometric estimator on the same frames: {estimate_text(est, tolerances)}: {est.verdict}"
-    )
-
-
-def conflict_line(result: CheckResult, est: Estimate, tolerances: Mapping[str, float]) -> str:
-    """Why a network's *valid* became *uncertain*, in one line: the network's judgement, and
-    each label of the estimator whose 95 % interval lies above its tolerance."""
-    net = ", ".join(
-        f"{_quantity(j.label).name} {value_text(j.label, j.median)} +- "
-        f"{value_text(j.label, j.sigma)} (1 sigma)"
-        + (f", tolerance {value_text(j.label, j.tolerance)}" if j.tolerance is not None else "")
-        for j in result.judgements
-    )
-    above = []
-    for label in DEFAULT_TOLERANCES:
-        iv, tol = est.labels.get(label), float(tolerances[label])
-        if iv is not None and iv.low > tol:
-            q = _quantity(label)
-            lo, hi = (f"{x * q.factor:.{q.digits}f}" for x in (iv.low, iv.high))
-            above.append(
-                f"{q.name} {value_text(label, iv.value)} (95 % {lo} to {hi}), above the "
-                f"tolerance {value_text(label, tol)}"
-            )
-    return (
-        f"uncertain: the network says valid ({net}), but the geometric estimator on the same "
-        f"frames measures {'; '.join(above)}"
-    )

@@ -22,11 +22,12 @@ import pytest
 from test_cli_check import assert_one_line_error, run_cli
 
 from calq_check.aggregate import FrameSigmas, Rule
+from calq_check.crosscheck import with_estimator
 from calq_check.frames import StreamSource
 from calq_check.monitor import check_pairs
 from calq_check.plot import row_series
 from calq_check.reference import RowReader
-from calq_check.rowstream import RowMethod, RowSettings, RowWindow, check_rows, with_estimator
+from calq_check.rowstream import RowMethod, RowSettings, RowWindow, check_rows
 from calq_check.text import format_check
 from calq_common.images import read_image, write_image
 from calq_datagen.formats import write_json
