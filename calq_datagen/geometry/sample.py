@@ -5,7 +5,7 @@ Besides WODE, a sample can carry the harm labels of method section 10 in paper g
 images rectified with ``S = C + d``, formed by the true ``C``): over the sample's crop and a
 set of disparities (:func:`~calq_datagen.geometry.harm.harm_labels`), and, when the caller has
 the left raw camera's inverse depth (the synthetic source), over the scene's own depths at the
-label grid (:func:`exact_harm_labels`). :func:`label_thresholds` gives the labels' values at
+label grid (:func:`exact_harm_labels`). :func:`labels_at_threshold` gives the labels' values at
 ``d = +d_thr`` in every DoF for any rig, so that the drift geometry reuses it with its own.
 """
 
@@ -145,7 +145,7 @@ def exact_harm_labels_of(
     return harm_labels_at_depths(rig, crop, depths)
 
 
-def label_thresholds(
+def labels_at_threshold(
     rig: RectifiedRig,
     crop: Crop,
     labels: Sequence[str],

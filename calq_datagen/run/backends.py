@@ -18,13 +18,8 @@ from calq_common.errors import ConfigError, ShardError
 from calq_common.workers import exit_with_parent, init_worker
 from calq_datagen.run.output import ShardResult
 from calq_datagen.run.plan import ShardJob
-from calq_datagen.run.worker import (
-    RunSpec,
-    WrittenShard,
-    forget_frames,
-    run_shard,
-    write_shard,
-)
+from calq_datagen.run.spec import RunSpec
+from calq_datagen.run.worker import WrittenShard, forget_frames, run_shard, write_shard
 
 T = TypeVar("T")
 

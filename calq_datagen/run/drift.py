@@ -11,8 +11,9 @@
 - the ``sequence`` split (synthetic source only, :mod:`~calq_datagen.run.sequence`): the same
   for frames past the source's, whose left image is rendered too (:func:`render_left`).
 
-Depth sources (:class:`DriftSettings`): ``exact``, the synthetic renderer's inverse-depth PNG of
-the right camera (``depth_03/data/<stem>.png`` beside ``image_03``; rendered here when absent);
+Depth sources (:class:`~calq_datagen.run.spec.DriftSettings`): ``exact``, the synthetic
+renderer's inverse-depth PNG of the right camera (``depth_03/data/<stem>.png`` beside
+``image_03``; rendered here when absent);
 ``folder``, the same encoding in a user folder (``<stem>.png`` of the right image); ``sgbm``,
 estimated from the undisturbed pair (:func:`~calq_datagen.geometry.depth.
 estimate_inverse_depth`, a depth model of the stored calibration rectified with alpha 1). PNG
@@ -25,10 +26,9 @@ renderer are cached per process (they depend only on the calibration and the rec
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,8 +44,10 @@ from calq_datagen.geometry.drift_sample import (
     plan_drift,
 )
 from calq_datagen.geometry.maps import rectification_maps
-from calq_datagen.geometry.rectify import RectificationSpec, RectifyPlan, plan_rectification
+from calq_datagen.geometry.rectify import Image, RectificationSpec, RectifyPlan, plan_rectification
 from calq_datagen.geometry.transforms import stereo_rectify
+from calq_datagen.run.spec import DriftSettings, RunSpec
+from calq_datagen.sources.frame import StereoFrame
 from calq_datagen.synthetic.depthmap import (
     depth_path_for,
     quantize_inverse_depth,
@@ -53,7 +55,6 @@ from calq_datagen.synthetic.depthmap import (
 )
 
 if TYPE_CHECKING:
-    from calq_datagen.run.worker import RunSpec
     from calq_datagen.synthetic.render import StereoRenderer
 
 F32 = NDArray[np.float32]
@@ -62,31 +63,9 @@ RENDERED_SPLITS = ("drift", "sequence")
 """The splits whose right image is rendered with the right camera truly drifted."""
 
 
-@dataclass(frozen=True)
-class DriftSettings:
-    """What drift samples need beyond the paper recipe (the geometry and the harm labels'
-    disparities are the run's :class:`~calq_datagen.run.worker.LabelSpec`).
-
-    Attributes:
-        depth: ``"exact"`` | ``"sgbm"`` | ``"folder"`` (drift geometry).
-        depth_folder: the folder of a ``"folder"`` depth.
-        source_kind: the pipeline's source kind (the drift split needs ``"synthetic"``).
-        source_seed: the synthetic street's seed.
-    """
-
-    depth: str = "exact"
-    depth_folder: str | None = None
-    source_kind: str = "synthetic"
-    source_seed: int = 0
-
-
 def uses_drift(geometry: str, split: str) -> bool:
     """Whether the samples of ``split`` are made here rather than by ``make_sample``."""
     return geometry == "drift" or split in RENDERED_SPLITS
-
-
-def _spec(spec: RunSpec) -> RectificationSpec:
-    return RectificationSpec(spec.output_size, spec.alpha, spec.method)
 
 
 @lru_cache(maxsize=2)
@@ -132,12 +111,14 @@ def _depth_png(path: Path, image_size: tuple[int, int]) -> F32:
     return inv
 
 
-def synthetic_index(frame: Any) -> int:
+def synthetic_index(frame: StereoFrame) -> int:
     """The rendered frame index of a synthetic frame (its image stem)."""
     return int(Path(frame.right_path).stem)
 
 
-def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettings) -> F32:
+def frame_inverse_depth(
+    frame: StereoFrame, left: Image, right: Image, settings: DriftSettings
+) -> F32:
     """The raw right camera's inverse depth of ``frame`` from the configured source."""
     calib = frame.calibration
     if settings.depth == "sgbm":
@@ -157,7 +138,7 @@ def frame_inverse_depth(frame: Any, left: Any, right: Any, settings: DriftSettin
     return quantize_inverse_depth(inv)
 
 
-def render_left(frame: Any, settings: DriftSettings) -> tuple[Any, F32]:
+def render_left(frame: StereoFrame, settings: DriftSettings) -> tuple[Image, F32]:
     """A synthetic frame's left image (H, W, 3) uint8 and its inverse depth (H, W) float32
     (1/m, through the depth PNG's encoding, as the rendered sequence stores it), rendered from
     one trace: the ``sequence`` split's frames lie past the rendered sequence."""
@@ -166,15 +147,15 @@ def render_left(frame: Any, settings: DriftSettings) -> tuple[Any, F32]:
     return image, quantize_inverse_depth(inv)
 
 
-def _drifted_right(frame: Any, d: np.ndarray, settings: DriftSettings) -> Any:
+def _drifted_right(frame: StereoFrame, d: np.ndarray, settings: DriftSettings) -> Image:
     renderer = _renderer(frame.calibration, settings.source_seed)
     return renderer.drifted(d).render(synthetic_index(frame), "right")
 
 
 def make_drift_samples(
-    frame: Any,
-    left: Any,
-    right: Any,
+    frame: StereoFrame,
+    left: Image,
+    right: Image | None,
     disturbances: Sequence[np.ndarray],
     spec: RunSpec,
     split: str,
@@ -182,7 +163,7 @@ def make_drift_samples(
     """The samples of one frame, one per disturbance, in order (module docstring).
 
     Args:
-        frame: a :class:`~calq_datagen.sources.Frame` (its calibration is the stored one).
+        frame: the frame (its calibration is the stored one).
         left, right: its raw images (``right`` is not used in :data:`RENDERED_SPLITS`).
         disturbances: (6,) each, the drift of each sample
             (:func:`~calq_datagen.run.sampling.disturbance_of`).
@@ -195,7 +176,7 @@ def make_drift_samples(
     """
     settings = spec.drift
     calib = frame.calibration
-    rspec = _spec(spec)
+    rspec = spec.rectification
     d_thr = np.asarray(spec.d_thr, dtype=np.float64)
     cache: dict = {}
     rendered = split in RENDERED_SPLITS
@@ -209,11 +190,15 @@ def make_drift_samples(
         plan = dplan.plan
     else:
         plan = _paper_plan(calib, rspec)
-    inv = None if rendered else frame_inverse_depth(frame, left, right, settings)
+    inv = None
+    if not rendered:
+        assert right is not None  # only the rendered splits go without the raw right image
+        inv = frame_inverse_depth(frame, left, right, settings)
     disparities = labels.disparities_px if labels.harm else None  # harm labels asked?
     for d in disturbances:
         if inv is None:
             right_d = _drifted_right(frame, d, settings)
             yield make_drifted_render_sample(plan, left, right_d, d, d_thr, disparities, cache)
         else:
+            assert right is not None
             yield make_drift_sample(dplan, left, right, d, inv, cache, harm=bool(labels.harm))

@@ -6,19 +6,20 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 from calq_common.errors import ImageError, SourceError
 from calq_common.progress import Progress
+from calq_datagen.geometry.rectify import Image
 from calq_datagen.run.config import PipelineConfig
 from calq_datagen.sources import open_source
+from calq_datagen.sources.frame import StereoFrame
 
 
 @dataclass(frozen=True)
 class SourceFrames:
     """The frames of a source and what it could not pair."""
 
-    frames: tuple[Any, ...]
+    frames: tuple[StereoFrame, ...]
     unmatched: int = 0
     report: tuple[str, ...] = ()
 
@@ -67,7 +68,7 @@ def open_frames(
     return SourceFrames(tuple(frames), unmatched, lines)
 
 
-def probe_channels(frames: Sequence[Any], skip_bad: bool) -> int:
+def probe_channels(frames: Sequence[StereoFrame], skip_bad: bool) -> int:
     """Channels (1 or 3) of the first readable left image; bad ones skipped with ``skip_bad``."""
     for f in frames:
         try:
@@ -80,7 +81,7 @@ def probe_channels(frames: Sequence[Any], skip_bad: bool) -> int:
     raise SourceError("no readable frame in the source (every frame was skipped as bad)")
 
 
-def check_channels(frame: Any, left: Any, right: Any, channels: int) -> None:
+def check_channels(frame: StereoFrame, left: Image, right: Image, channels: int) -> None:
     """Raise :class:`ImageError` naming the image when a frame's ``(H, W[, C])`` image has
     another channel count than the run's (``channels``, probed from the first frame), so that
     ``skip_bad`` can skip it like any other bad frame."""

@@ -37,19 +37,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from calq_common.errors import ConfigError, SourceError
 from calq_common.lock import FolderLock
 from calq_common.progress import Progress
 from calq_datagen import __version__
 from calq_datagen.geometry.calibration import StereoCalibration
-from calq_datagen.geometry.rectify import RectificationSpec
-from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.backends import BACKENDS, execute
 from calq_datagen.run.config import PipelineConfig
-from calq_datagen.run.drift import DriftSettings
 from calq_datagen.run.frames import open_frames, probe_channels
+from calq_datagen.run.info import dataset_info, rectification_of
 from calq_datagen.run.output import (
     ShardResult,
     finish_output,
@@ -59,12 +55,12 @@ from calq_datagen.run.output import (
     stray_shards,
 )
 from calq_datagen.run.plan import Plan, ShardJob, plan_jobs, samples_per_frame_of, split_frames_for
-from calq_datagen.run.sampling import sampling_attrs
+from calq_datagen.run.sampling import label_high
 from calq_datagen.run.sequence import SPLIT as SEQUENCE_SPLIT
-from calq_datagen.run.sequence import SequenceLayout
-from calq_datagen.run.worker import RunSpec, label_attrs, label_spec
+from calq_datagen.run.spec import DriftSettings, LabelSpec, RunSpec, SequenceSplitLayout
 from calq_datagen.shards import SCHEMA_VERSION, SPLITS
 from calq_datagen.sources.base import single_calibration
+from calq_datagen.sources.frame import StereoFrame
 
 
 @dataclass(frozen=True)
@@ -176,9 +172,9 @@ class GenerateResult:
 def _frames(
     config: PipelineConfig,
     options: RunOptions,
-    frames: Sequence[Any] | None,
+    frames: Sequence[StereoFrame] | None,
     progress: Progress | None,
-) -> tuple[list[Any], int]:
+) -> tuple[list[StereoFrame], int]:
     """The frames to generate from and the number of images left unpaired."""
     if frames is None:
         found = open_frames(
@@ -200,54 +196,33 @@ def _run_spec(
     skip_bad: bool,
     plan: Plan,
 ) -> RunSpec:
-    """The recipe every task shares: sample settings, image shape and shard attributes."""
-    w, hgt = config.output_size if config.output_size is not None else calib.image_size
-    d_thr = tuple(float(v) for v in config.d_thr_vector)
-    attrs = {
-        "calibration": calib.to_json(),
-        "d_thr": list(d_thr),
-        "delta_thr": _delta_thr(calib, d_thr),
-        "range_factor": config.range_factor,
-        "seed": config.seed,
-        "split": "",
-        "output_size": [int(w), int(hgt)],
-        "pipeline": config.to_json(),
-        **label_attrs(
-            config, calib, RectificationSpec(config.output_size, config.alpha, config.method)
-        ),
-    }
+    """The recipe every task shares: sample settings, image shape and the shards' info."""
+    rectification = rectification_of(config)
+    w, h = rectification.size_for(calib)
     sequence = None
     if config.sequence_split is not None:
-        sequence = SequenceLayout(plan.start_of(SEQUENCE_SPLIT), config.sequence_split.frames)
+        sequence = SequenceSplitLayout(plan.start_of(SEQUENCE_SPLIT), config.sequence_split.frames)
+    info = dataset_info(config, calib)
     spec = RunSpec(
         out=str(out.resolve()),
-        d_thr=d_thr,
-        range_factor=config.range_factor,
         seed=config.seed,
-        output_size=config.output_size,
-        alpha=config.alpha,
-        method=config.method,
-        with_e_epi=config.with_e_epi,
+        d_thr=info.d_thr,
+        range_factor=config.range_factor,
+        rectification=rectification,
+        image_shape=(int(h), int(w), channels),
         compression=config.compression,
-        image_shape=(int(hgt), int(w), channels),
-        attrs=attrs,
+        info=info,
+        labels=LabelSpec.of(config),
+        with_e_epi=config.with_e_epi,
         skip_bad=skip_bad,
-        drift=DriftSettings(
-            depth=config.depth_mode,
-            source_kind=config.source.kind,
-            source_seed=config.source.seed or 0,
-            depth_folder=config.depth_folder,
-        ),
-        labels=label_spec(config),
+        drift=DriftSettings.of(config),
         sampling=config.sampling,
         sequence=sequence,
     )
-    return dataclasses.replace(spec, attrs={**attrs, **sampling_attrs(spec, calib)})
-
-
-def _delta_thr(calib: StereoCalibration, d_thr: Sequence[float]) -> float:
-    """The WODE normaliser ``delta_thr`` of ``calib`` at the thresholds ``d_thr`` (6,)."""
-    return float(wode_label(calib, np.zeros(6), np.asarray(d_thr)).delta_thr)
+    high = label_high(spec, calib)
+    return dataclasses.replace(
+        spec, info=dataclasses.replace(info, sampling=config.sampling, label_high=high)
+    )
 
 
 def prepare_run(
@@ -255,7 +230,7 @@ def prepare_run(
     out: str | Path,
     options: RunOptions | None = None,
     *,
-    frames: Sequence[Any] | None = None,
+    frames: Sequence[StereoFrame] | None = None,
     progress: Progress | None = None,
 ) -> PreparedRun:
     """Open the source, plan the run, claim ``out`` and find the shards an earlier run left.
@@ -286,7 +261,7 @@ def prepare_run(
     except BaseException:
         state.lock.release()
         raise
-    delta_thr = float(spec.attrs["delta_thr"])
+    delta_thr = spec.info.delta_thr
     return PreparedRun(
         config,
         out,
@@ -421,7 +396,7 @@ def generate(
     out: str | Path,
     options: RunOptions | None = None,
     *,
-    frames: Sequence[Any] | None = None,
+    frames: Sequence[StereoFrame] | None = None,
 ) -> GenerateResult:
     """Generate (or resume) the dataset of ``config`` in ``out``, silently.
 

@@ -18,7 +18,6 @@ import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -27,13 +26,14 @@ from calq_datagen.run.config import PipelineConfig
 from calq_datagen.run.sequence import sequence_frames
 from calq_datagen.shards import SCHEMA_VERSION, SPLITS, shard_name
 from calq_datagen.sources import split_by_sequence, split_frames
+from calq_datagen.sources.frame import StereoFrame
 
 
 @dataclass(frozen=True)
 class FrameSamples:
     """One frame and the global sample indices a shard makes from it."""
 
-    frame: Any  # calq_datagen.sources.Frame
+    frame: StereoFrame
     sample_indices: tuple[int, ...]
 
 
@@ -61,7 +61,7 @@ class ShardJob:
 class Plan:
     """Frames per split (the splits the run makes) and the shard jobs, in global sample order."""
 
-    frames: dict[str, tuple[Any, ...]]
+    frames: dict[str, tuple[StereoFrame, ...]]
     jobs: tuple[ShardJob, ...]
     totals: dict[str, int]
 
@@ -81,7 +81,7 @@ def _fingerprint(config_hash: str, path: str, groups: Iterable[FrameSamples]) ->
 
 
 def plan_jobs(
-    frames_by_split: Mapping[str, Sequence[Any]],
+    frames_by_split: Mapping[str, Sequence[StereoFrame]],
     samples_per_frame: Mapping[str, int],
     samples_per_shard: int,
     config_hash: str,
@@ -133,7 +133,9 @@ def disturbance_for(seed: int, k: int, d_thr: Sequence[float], range_factor: flo
     return sample_disturbance(rng, np.asarray(d_thr, dtype=np.float64), range_factor)
 
 
-def split_frames_for(config: PipelineConfig, frames: Sequence[Any]) -> dict[str, list[Any]]:
+def split_frames_for(
+    config: PipelineConfig, frames: Sequence[StereoFrame]
+) -> dict[str, list[StereoFrame]]:
     """``{"train", "test", "seen"}`` frame lists: the configured split; seen = train frames;
     with a drift split also ``drift`` = the test frames; with a sequence split also
     ``sequence``, frames past the source's (:func:`~calq_datagen.run.sequence.sequence_frames`)."""

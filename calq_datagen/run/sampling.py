@@ -7,7 +7,7 @@ is close to uniform on ``[0, L_hi]`` (:mod:`calq_datagen.geometry.balance`); the
 ``drift`` and ``sequence`` samples stay uniform, so that a balanced and a uniform dataset of
 the same recipe hold the same test samples. Either way sample ``k`` draws from
 :func:`~calq_datagen.run.plan.sample_rng` of ``k`` alone; a ``sequence`` sample draws with its
-group's first index (:class:`~calq_datagen.run.sequence.SequenceLayout`).
+group's first index (:class:`~calq_datagen.run.spec.SequenceSplitLayout`).
 
 The label function of a balanced run (per-DoF WODE tables, or a harm label's geometry) is built
 once per process and cached on the calibration and the recipe, like the other caches of
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,14 +31,12 @@ from calq_datagen.geometry.balance import (
     wode_label_function,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
-from calq_datagen.geometry.harm import HARM_LABELS
 from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.run.drift import cached_drift_plan
 from calq_datagen.run.plan import disturbance_for, sample_rng
 from calq_datagen.run.sequence import SPLIT as SEQUENCE_SPLIT
-
-if TYPE_CHECKING:
-    from calq_datagen.run.worker import RunSpec
+from calq_datagen.run.spec import RunSpec
+from calq_datagen.shards.schema import HARM_LABELS
 
 BALANCED_SPLITS = ("train", "seen")
 """The splits whose draws ``sampling: balanced`` balances."""
@@ -73,7 +70,7 @@ def balance_recipe(spec: RunSpec) -> BalanceRecipe:
         geometry=spec.labels.geometry,
         d_thr=tuple(spec.d_thr),
         range_factor=float(spec.range_factor),
-        rectification=RectificationSpec(spec.output_size, spec.alpha, spec.method),
+        rectification=spec.rectification,
         disparities_px=tuple(spec.labels.disparities_px),
     )
 
@@ -104,20 +101,17 @@ def cached_balance(calib: StereoCalibration, recipe: BalanceRecipe) -> LabelBala
     return label_balance(label_of, d_thr, recipe.range_factor, recipe.label)
 
 
-def sampling_attrs(spec: RunSpec, calib: StereoCalibration) -> dict[str, Any]:
-    """The shard attributes of a run's sampling: none for ``uniform`` (so that uniform datasets
-    stay what they were; a reader takes a missing ``sampling`` as uniform), ``sampling`` and
-    ``label_high`` (``L_hi``, the top of the primary label's flat range) for ``balanced``.
+def label_high(spec: RunSpec, calib: StereoCalibration) -> float | None:
+    """``L_hi``, the top of the primary label's flat range, of a balanced run (its shards
+    record it with ``sampling``); ``None`` for ``uniform`` (whose shards record neither, so
+    that uniform datasets stay what they were).
 
     Raises:
         ConfigError: as :func:`cached_balance`, before any worker starts.
     """
     if spec.sampling == "uniform":
-        return {}
-    return {
-        "sampling": spec.sampling,
-        "label_high": cached_balance(calib, balance_recipe(spec)).high,
-    }
+        return None
+    return float(cached_balance(calib, balance_recipe(spec)).high)
 
 
 def disturbance_of(

@@ -14,55 +14,30 @@ consecutively: group ``g`` is frames ``start + g K .. start + g K + K - 1``, one
 position ``p = k - offset`` of the split, group ``p // K``, position ``p % K`` in the group. The
 group's drift is that of its first sample's index
 (:func:`~calq_datagen.run.plan.disturbance_for`, uniform as in the test splits), so the content
-does not depend on workers. Pure (no I/O).
+does not depend on workers (:class:`~calq_datagen.run.spec.SequenceSplitLayout`). Pure
+(no I/O).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from calq_datagen.run.config import SequenceSplitConfig
 from calq_datagen.run.drift import synthetic_index
+from calq_datagen.sources.frame import StereoFrame
 from calq_datagen.synthetic.render import FRAME_RATE_HZ, first_unseen_frame
 
 SPLIT = "sequence"
 
 
-@dataclass(frozen=True)
-class SequenceLayout:
-    """Where the ``sequence`` split's samples lie among the run's global sample indices.
-
-    Attributes:
-        offset: the global index of the split's first sample.
-        frames: ``K``, frames (samples) per group.
-    """
-
-    offset: int
-    frames: int
-
-    def group_of(self, k: int) -> int:
-        """The group (``sequence_id``) of global sample ``k``."""
-        return (int(k) - self.offset) // self.frames
-
-    def position_of(self, k: int) -> int:
-        """The position (``sequence_pos``, 0..K-1) of global sample ``k`` in its group."""
-        return (int(k) - self.offset) % self.frames
-
-    def first_of_group(self, k: int) -> int:
-        """The global index of the first sample of ``k``'s group (its drift's seed index)."""
-        return self.offset + self.group_of(k) * self.frames
-
-
-def _frame_at(template: Any, index: int) -> Any:
+def _frame_at(template: StereoFrame, index: int) -> StereoFrame:
     """A frame of ``template``'s drive at ``index``: its id, paths (never read: the frame is
     rendered) and timestamp continue the drive's."""
     name = f"{index:010d}"
     dt = (index - synthetic_index(template)) / FRAME_RATE_HZ
-    return dataclasses.replace(
+    return dataclasses.replace(  # type: ignore[type-var]  # every source's frame is a dataclass
         template,
         frame_id=f"{template.sequence}/{name}",
         timestamp=float(template.timestamp) + dt,
@@ -72,8 +47,8 @@ def _frame_at(template: Any, index: int) -> Any:
 
 
 def sequence_frames(
-    frames: Sequence[Any], split: SequenceSplitConfig, source_seed: int
-) -> list[Any]:
+    frames: Sequence[StereoFrame], split: SequenceSplitConfig, source_seed: int
+) -> list[StereoFrame]:
     """The ``G K`` frames of the split, in order (module docstring).
 
     Args:

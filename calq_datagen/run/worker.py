@@ -3,139 +3,37 @@ write the shard through a temporary name, record its sidecar, return the small r
 
 Paper geometry is made here; a task of ``geometry: drift`` (or of the ``drift`` or ``sequence``
 split) takes its samples from :func:`~calq_datagen.run.drift.make_drift_samples`. Every
-sample's disturbance comes from :func:`~calq_datagen.run.sampling.disturbance_of`.
-:func:`label_spec` and :func:`label_attrs` say which labels the samples get and what the shards
-record of them (``geometry``, ``labels``, ``label_thresholds``, ``disparities_px``)."""
+sample's disturbance comes from :func:`~calq_datagen.run.sampling.disturbance_of`. The recipe
+is the run's :class:`~calq_datagen.run.spec.RunSpec`; every shard's root attributes are its
+:class:`~calq_datagen.shards.info.DatasetInfo` (:mod:`~calq_datagen.run.info`) and the
+shard's split."""
 
 from __future__ import annotations
 
 import contextlib
-import json
 import resource
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 
 from calq_common.errors import ImageError
-from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.drift_sample import DriftSample, drift_rig
 from calq_datagen.geometry.epipolar import epipolar_error
-from calq_datagen.geometry.rectify import RectificationSpec
-from calq_datagen.geometry.sample import (
-    FrameContext,
-    Sample,
-    exact_harm_labels_of,
-    label_thresholds,
-    make_sample,
-    paper_threshold_rig,
-)
-from calq_datagen.run.config import DEFAULT_DISPARITIES_PX, PipelineConfig
-from calq_datagen.run.drift import (
-    DriftSettings,
-    cached_drift_plan,
-    make_drift_samples,
-    render_left,
-    uses_drift,
-)
+from calq_datagen.geometry.rectify import Image
+from calq_datagen.geometry.sample import FrameContext, Sample, exact_harm_labels_of, make_sample
+from calq_datagen.run.drift import make_drift_samples, render_left, uses_drift
 from calq_datagen.run.frames import check_channels
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob
 from calq_datagen.run.sampling import disturbance_of
 from calq_datagen.run.sequence import SPLIT as SEQUENCE_SPLIT
-from calq_datagen.run.sequence import SequenceLayout
+from calq_datagen.run.spec import LabelSpec, RunSpec
 from calq_datagen.shards import SampleRecord, ShardLayout, ShardWriter
+from calq_datagen.sources.frame import StereoFrame
 from calq_datagen.synthetic.depthmap import read_frame_inverse_depth
-
-
-@dataclass(frozen=True)
-class LabelSpec:
-    """Which labels a run's samples get beyond WODE (and ``e_epi``, :attr:`RunSpec.with_e_epi`).
-
-    Attributes:
-        geometry: ``"paper"`` or ``"drift"``.
-        harm: the harm labels asked for (``misalignment_px``, ``depth_error``).
-        disparities_px: their disparities, full-size rectified pixels.
-        exact: also their ``*_exact`` forms from each frame's rendered depth (synthetic source).
-        primary: ``labels[0]``, the label ``sampling: balanced`` balances.
-    """
-
-    geometry: str = "paper"
-    harm: tuple[str, ...] = ()
-    disparities_px: tuple[float, ...] = DEFAULT_DISPARITIES_PX
-    exact: bool = False
-    primary: str = "wode"
-
-    @property
-    def extra_labels(self) -> tuple[str, ...]:
-        """The harm label datasets of a shard, in the order they are listed."""
-        return (*self.harm, *(f"{k}_exact" for k in self.harm if self.exact))
-
-
-def label_spec(config: PipelineConfig) -> LabelSpec:
-    """The :class:`LabelSpec` of a pipeline: exact labels on the synthetic source."""
-    harm = config.harm_labels
-    return LabelSpec(
-        geometry=config.geometry,
-        harm=harm,
-        disparities_px=config.disparities_px,
-        exact=bool(harm) and config.source.kind == "synthetic",
-        primary=config.labels[0],
-    )
-
-
-def label_attrs(
-    config: PipelineConfig, calib: StereoCalibration, spec: RectificationSpec
-) -> dict[str, Any]:
-    """The shard attributes of the labels: ``geometry``, ``labels`` (the label datasets),
-    ``label_thresholds`` (at ``d = +d_thr`` in every DoF, in the dataset's geometry) and
-    ``disparities_px``."""
-    labels = label_spec(config)
-    d_thr = np.asarray(config.d_thr_vector, dtype=np.float64)
-    extra: dict[str, Any] = {}
-    if config.geometry == "drift":
-        dplan = cached_drift_plan(
-            calib, spec, tuple(config.d_thr_vector), config.range_factor, config.disparities_px
-        )
-        rig, crop = drift_rig(calib, dplan.rectification, d_thr), dplan.crop
-        extra["drift_crop"] = [int(v) for v in crop]
-    else:
-        rig, crop = paper_threshold_rig(calib, d_thr, spec)
-    names = [*config.labels, *(k for k in labels.extra_labels if k.endswith("_exact"))]
-    return {
-        "geometry": config.geometry,
-        "labels": json.dumps(names),
-        "label_thresholds": label_thresholds(rig, crop, config.labels, config.disparities_px),
-        "disparities_px": list(config.disparities_px),
-        **extra,
-    }
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """What every task needs besides its job: the sample recipe and the shard attributes
-    (``sampling``: ``"uniform"`` | ``"balanced"``; ``sequence``: where the sequence split's
-    samples lie, when the run has one)."""
-
-    out: str
-    d_thr: tuple[float, ...]
-    range_factor: float
-    seed: int
-    output_size: tuple[int, int] | None
-    alpha: float
-    method: str
-    with_e_epi: bool
-    compression: str
-    image_shape: tuple[int, int, int]
-    attrs: dict[str, Any]
-    skip_bad: bool
-    labels: LabelSpec = LabelSpec()
-    drift: DriftSettings = field(default_factory=DriftSettings)
-    sampling: str = "uniform"
-    sequence: SequenceLayout | None = None
 
 
 def _reset_peak_rss() -> bool:
@@ -158,11 +56,11 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-_last_frame: list[tuple[Any, tuple[Any, Any]]] = []
+_last_frame: list[tuple[StereoFrame, tuple[Image, Image]]] = []
 """The last frame this process loaded and its images (one entry at most)."""
 
 
-def load_frame(frame: Any) -> tuple[Any, Any]:
+def load_frame(frame: StereoFrame) -> tuple[Image, Image]:
     """``frame.load()``, the images of the frame loaded last reused when ``frame`` is the same
     object: a frame whose samples span two consecutive shards of one process is decoded once.
     :func:`forget_frames` drops the entry (the in-process runner, at the end of a run)."""
@@ -183,9 +81,9 @@ def forget_frames() -> None:
 
 
 def _make(
-    left: np.ndarray,
-    right: np.ndarray,
-    frame: Any,
+    left: Image,
+    right: Image,
+    frame: StereoFrame,
     k: int,
     spec: RunSpec,
     split: str,
@@ -200,12 +98,12 @@ def _make(
         frame.calibration,
         d,
         np.asarray(spec.d_thr, dtype=np.float64),
-        RectificationSpec(spec.output_size, spec.alpha, spec.method),
+        spec.rectification,
         ctx,
     )
 
 
-def _frame_context(frame: Any, labels: LabelSpec) -> FrameContext:
+def _frame_context(frame: StereoFrame, labels: LabelSpec) -> FrameContext:
     """A fresh per-frame context: the harm labels' disparities, the rendered left depth."""
     if not labels.harm:
         return FrameContext()
@@ -222,7 +120,9 @@ def _harm_extra(s: Sample | DriftSample, labels: LabelSpec) -> dict[str, float |
     return out
 
 
-def _record(frame: Any, k: int, s: Sample | DriftSample, spec: RunSpec, split: str) -> SampleRecord:
+def _record(
+    frame: StereoFrame, k: int, s: Sample | DriftSample, spec: RunSpec, split: str
+) -> SampleRecord:
     """What the shard stores of sample ``k`` (with its epipolar error when asked, and its
     group and position in the ``sequence`` split)."""
     extra = _harm_extra(s, spec.labels)
@@ -251,7 +151,9 @@ def _record(frame: Any, k: int, s: Sample | DriftSample, spec: RunSpec, split: s
     )
 
 
-def _load_drift_frame(frame: Any, spec: RunSpec, split: str) -> tuple[Any, Any, FrameContext]:
+def _load_drift_frame(
+    frame: StereoFrame, spec: RunSpec, split: str
+) -> tuple[Image, Image | None, FrameContext]:
     """The raw pair of a drift-path frame and its context; a ``sequence`` frame lies past the
     rendered sequence, so its left image and depth are rendered (its right one is anyway)."""
     if split != SEQUENCE_SPLIT:
@@ -285,7 +187,7 @@ def _write_drift_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, 
     return True
 
 
-def _with_exact(s: DriftSample, frame: Any, ctx: FrameContext) -> DriftSample:
+def _with_exact(s: DriftSample, frame: StereoFrame, ctx: FrameContext) -> DriftSample:
     """``s`` with its harm labels over the scene's own depths, when the frame has them."""
     if ctx.inv_depth_left is None:
         return s
@@ -382,7 +284,7 @@ def write_shard(job: ShardJob, spec: RunSpec) -> WrittenShard:
         out / job.path,
         layout,
         capacity=job.capacity,
-        attrs={**spec.attrs, "split": job.split},
+        attrs={**spec.info.to_attrs(), "split": job.split},
         fsync=False,  # resume re-verifies each kept shard's sha256 instead (see ShardWriter)
         defer_commit=True,
     )

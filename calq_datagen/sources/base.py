@@ -28,6 +28,7 @@ import numpy as np
 from calq_common.errors import ConfigError, ImageError, SourceError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.sources.frame import StereoFrame
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
 FIRST_NAMES = 5  # unmatched names kept per side in a report
@@ -370,7 +371,7 @@ def _sorted(keys: Iterable) -> list:
 # -- splits -------------------------------------------------------------------------------------
 
 
-def single_calibration(frames: Sequence[Frame]) -> StereoCalibration:
+def single_calibration(frames: Sequence[StereoFrame]) -> StereoCalibration:
     """The one calibration that all ``frames`` share; SourceError naming the first that differs.
 
     One pipeline (and one odometry run) is one rig: frames of several rigs are refused.
@@ -401,6 +402,7 @@ class _Identified(Protocol):
 
 
 _F = TypeVar("_F", bound=_Identified)
+_S = TypeVar("_S", bound=StereoFrame)
 
 
 def split_frames(frames: Sequence[_F], ratio: float = 0.8, seed: int = 0) -> dict[str, list[_F]]:
@@ -430,8 +432,8 @@ def split_frames(frames: Sequence[_F], ratio: float = 0.8, seed: int = 0) -> dic
 
 
 def split_by_sequence(
-    frames: Sequence[Frame], test_sequences: str | Iterable[str]
-) -> dict[str, list[Frame]]:
+    frames: Sequence[_S], test_sequences: str | Iterable[str]
+) -> dict[str, list[_S]]:
     """Split by sequence: frames of sequences matching ``test_sequences`` (names or globs) go to
     ``test``, all others to ``train``.
 

@@ -22,7 +22,7 @@ from calq_datagen.geometry.rectify import RectificationSpec, plan_rectification
 from calq_datagen.geometry.sample import (
     FrameContext,
     grid_depths,
-    label_thresholds,
+    labels_at_threshold,
     make_sample,
     paper_rig,
     paper_threshold_rig,
@@ -223,8 +223,8 @@ def test_make_sample_labels_and_thresholds() -> None:
     assert s.harm == harm_labels(paper_rig(calib, want), s.crop, DISPARITIES)
     assert isinstance(s.harm_exact, HarmLabels) and s.harm_exact.misalignment_px > 0
     rig, crop = paper_threshold_rig(calib, 0.05, spec)
-    t = label_thresholds(rig, crop, ("wode", "misalignment_px", "depth_error", "e_epi"))
+    t = labels_at_threshold(rig, crop, ("wode", "misalignment_px", "depth_error", "e_epi"))
     assert set(t) == {"wode", "misalignment_px", "depth_error"} and t["wode"] == 1.0
     h = harm_labels(_paper_rig(calib, np.full(6, 0.05)), crop)
     assert (t["misalignment_px"], t["depth_error"]) == (h.misalignment_px, h.depth_error)
-    assert label_thresholds(rig, crop, ("wode",)) == {"wode": 1.0}
+    assert labels_at_threshold(rig, crop, ("wode",)) == {"wode": 1.0}

@@ -20,8 +20,8 @@ from calq_datagen.run.config import from_dict
 from calq_datagen.run.generate import RunOptions, generate
 from calq_datagen.run.plan import disturbance_for, sample_rng
 from calq_datagen.run.sampling import BalanceRecipe, cached_balance, disturbance_of
-from calq_datagen.run.sequence import SequenceLayout
-from calq_datagen.run.worker import RunSpec
+from calq_datagen.run.spec import RunSpec, SequenceSplitLayout
+from calq_datagen.shards.info import DatasetInfo
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
 from calq_datagen.synthetic.render import default_calibration
 
@@ -43,20 +43,17 @@ def _config(root, **extra):
     return from_dict({**BASE, "source": {**SOURCE, "root": str(root)}, **extra})
 
 
-def _spec(sampling: str, sequence: SequenceLayout | None = None) -> RunSpec:
+def _spec(sampling: str, sequence: SequenceSplitLayout | None = None) -> RunSpec:
+    info = DatasetInfo(default_calibration(), D_THR, 1.0, 1.5, 7, RectificationSpec(), "{}")
     return RunSpec(
         out="/nowhere",
+        seed=7,
         d_thr=D_THR,
         range_factor=1.5,
-        seed=7,
-        output_size=None,
-        alpha=0.0,
-        method="fast",
-        with_e_epi=False,
-        compression="none",
+        rectification=RectificationSpec(),
         image_shape=(512, 1392, 3),
-        attrs={},
-        skip_bad=False,
+        compression="none",
+        info=info,
         sampling=sampling,
         sequence=sequence,
     )
@@ -97,7 +94,7 @@ def test_balanced_draws_only_train_and_seen_and_is_deterministic_per_index():
             assert not np.array_equal(b, u)
             np.testing.assert_array_equal(b, disturbance_of(balanced, calib, split, k))
     # a sequence sample draws (uniformly) with its group's first index
-    layout = SequenceLayout(offset=100, frames=4)
+    layout = SequenceSplitLayout(offset=100, frames=4)
     spec = _spec("balanced", layout)
     for k in range(100, 108):
         first = 100 + 4 * ((k - 100) // 4)
