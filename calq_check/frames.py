@@ -72,7 +72,7 @@ def source_kinds(root: str | Path) -> tuple[str, ...]:
     drives, a date folder, a drive folder), ``euroc`` (``mav0/`` in ``root`` or in its
     sequence folders), ``folder`` (``left/`` and ``right/``), ``rosbag`` (a bag, or a folder
     holding bags or folders of ``.bag`` files). Empty when none fits (or ``root`` is missing)."""
-    from calq_datagen.sources.bags import is_bag
+    from calq_datagen.bags.messages import is_bag
     from calq_datagen.synthetic.sequence import DATE, DRIVE, MARKER
 
     root = Path(root)
@@ -234,7 +234,7 @@ def open_frame_loaders(
     root = Path(src.root)
     kind = src.kind
     if kind is None:
-        from calq_datagen.sources.bags import is_bag
+        from calq_datagen.bags.messages import is_bag
 
         if not root.exists():
             raise SourceError(

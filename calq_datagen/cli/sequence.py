@@ -9,11 +9,12 @@ from typing import Any
 
 import click
 
+from calq_datagen.bags.calibration import NoCameraInfoError
 from calq_datagen.cli import cli
 from calq_datagen.cli.options import CAMERAS, SIZE
 from calq_datagen.sources import SOURCE_KINDS, open_source_to_read, split_frames
 from calq_datagen.sources.base import Frame
-from calq_datagen.sources.rosbag import BagPair, NoCameraInfoError, RosbagSource
+from calq_datagen.sources.rosbag import BagPair, RosbagSource
 
 
 @cli.command(name="synth")

@@ -13,7 +13,8 @@ Formats (see each module for its layout and conventions):
   ``extrinsics.*`` (:mod:`calq_datagen.formats.opencv`).
 - ``json``: the JSON that calq writes (:meth:`StereoCalibration.to_json`).
 - ``rosbag``: the ``sensor_msgs/CameraInfo`` topics of a ROS 1 ``.bag`` or ROS 2 bag folder
-  (:mod:`calq_datagen.formats.camerainfo`; needs the ``ros`` extra).
+  (:mod:`calq_datagen.bags.calibration`, :mod:`calq_datagen.formats.camerainfo`; needs the
+  ``ros`` extra).
 
 Files are recognised by their content (``docs/calibration-formats.md``). Every malformed input
 raises :class:`~calq_common.errors.CalibrationError` naming the file and the key; a calibration
@@ -377,7 +378,7 @@ def _load(
     if fmt == "euroc":
         return read_euroc(path)
     if fmt == "rosbag":
-        from calq_datagen.sources.rosbag import bag_calibration
+        from calq_datagen.bags.calibration import bag_calibration
 
         return bag_calibration(path)
     if fmt == "kalibr":

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import fnmatch
 import hashlib
-import re
 from abc import ABC, abstractmethod
 from bisect import bisect_left
 from collections.abc import Iterable, Sequence
@@ -27,6 +26,7 @@ import numpy as np
 
 from calq_common.errors import ConfigError, ImageError, SourceError
 from calq_common.images import read_image
+from calq_common.naming import natural_key
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.sources.frame import StereoFrame
 
@@ -161,11 +161,6 @@ class SequenceLayout:
     calibration: StereoCalibration
     sides: tuple[str, str]
     notes: tuple[str, ...] = ()
-
-
-def natural_key(text: str) -> tuple:
-    """Sort key that orders ``img_2`` before ``img_10``."""
-    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text))
 
 
 def select_names(

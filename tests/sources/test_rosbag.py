@@ -19,12 +19,12 @@ from conftest import EUROC_ROOT, KALIBR_CAMCHAIN, KITTI_CALIB, KITTI_EXTRACT, KI
 
 from calq_common.errors import CalibrationError, ImageError, SourceError
 from calq_common.images import read_image
+from calq_datagen.bags.messages import decode_image
 from calq_datagen.formats import load_calibration
 from calq_datagen.run.config import from_dict, load_config
 from calq_datagen.run.frames import open_frames
 from calq_datagen.run.generate import RunOptions, generate
 from calq_datagen.sources import EurocSource, KittiSource, open_source
-from calq_datagen.sources.bags import decode_image
 from calq_datagen.sources.kitti import read_timestamps
 
 rosbags = pytest.importorskip("rosbags")

@@ -24,7 +24,7 @@ import numpy as np
 
 from calq_common.errors import ImageError, SourceError
 from calq_common.images import quiet_opencv
-from calq_datagen.sources.base import natural_key
+from calq_common.naming import natural_key
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
