@@ -2,7 +2,10 @@
 
 :mod:`.street` (the world), :mod:`.texture` (noise and patterns), :mod:`.shading` (materials),
 :mod:`.environment` (ground, sky, light), :mod:`.raycast` (rays and hits) and :mod:`.render`
-(the pure renderer) compute; :mod:`.sequence` writes the KITTI-layout folder."""
+(the pure renderer) compute; :mod:`.sequence` writes the rendered drive as a recording: a
+sequence of frames in the KITTI raw layout (10 Hz timestamps, the left camera's poses), which
+the sources read like any other recorded sequence. The submodules import each other, never
+this package, which only gathers their public names."""
 
 from calq_datagen.synthetic.render import (
     FRAME_RATE_HZ,

@@ -13,11 +13,11 @@ import copy
 import cv2
 import numpy as np
 
+import calq_datagen.synthetic.environment as env
+import calq_datagen.synthetic.shading as sh
+import calq_datagen.synthetic.street as st
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import apply_disturbance
-from calq_datagen.synthetic import environment as env
-from calq_datagen.synthetic import shading as sh
-from calq_datagen.synthetic import street as st
 from calq_datagen.synthetic.raycast import CORNER_BITS, CameraRays, Hits, camera_rays, trace
 from calq_datagen.synthetic.texture import hash2
 
@@ -187,10 +187,6 @@ class StereoRenderer:
         if camera != "left":
             raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
         return M
-
-    def relative_poses(self, frames: int) -> np.ndarray:
-        """(frames, 4, 4) left camera poses in the frame-0 left camera's coordinates."""
-        return left_poses(self.seed, frames, self.rate_hz)
 
     def scene_corners(self, index: int) -> np.ndarray:
         """(N, 3) world corners of the boxes near frame ``index`` (exact scene points, m)."""

@@ -89,10 +89,6 @@ class SyntheticSequence:
     def drive_dir(self) -> Path:
         return self.root / DATE / DRIVE
 
-    @property
-    def poses_path(self) -> Path:
-        return self.drive_dir / POSES
-
 
 def _spec(frames: int, seed: int, calib: StereoCalibration) -> dict:
     return {

@@ -14,7 +14,7 @@ from functools import cached_property, partial
 
 import numpy as np
 
-from calq_datagen.synthetic import street as st
+import calq_datagen.synthetic.street as st
 from calq_datagen.synthetic.texture import (
     F32,
     M_A,
