@@ -184,10 +184,6 @@ class _Run:
     def last_path(self) -> Path:
         return self.out / "last.pt"
 
-    @property
-    def best_path(self) -> Path:
-        return self.out / "best.pt"
-
 
 @dataclass(frozen=True)
 class _Training:

@@ -186,40 +186,6 @@ def drift_sources(
     return project_right(calib, u)
 
 
-def drift_source_maps(
-    calib: StereoCalibration,
-    R_rect: F64,
-    P_grid: F64,
-    grid_size: tuple[int, int],
-    motion: DriftMotion,
-    inv_depth: F32,
-) -> tuple[F32, F32]:
-    """``cv2.remap`` maps of a rectified grid of the drifted right camera.
-
-    Args:
-        calib: the stored calibration.
-        R_rect: (3, 3) the stored right rectifying rotation ``R2``.
-        P_grid: (3, 3) projection onto the grid: ``P2`` with the crop and the output scale
-            folded in (grid pixel ``(i, j)`` is the rectified pixel that ``P_grid`` maps to it).
-        grid_size: ``(width, height)`` of the grid, pixels.
-        motion: the drift (:func:`drift_motion`).
-        inv_depth: (H, W) float32 inverse depth of the undrifted raw right image.
-
-    Returns:
-        ``(map_x, map_y)``, each (height, width) float32 source coordinates in the undrifted
-        raw right image (NaN where undefined: :func:`cv2.remap` then gives the border value).
-    """
-    gw, gh = grid_size
-    jj, ii = np.mgrid[0:gh, 0:gw]
-    xy = np.column_stack([ii.ravel(), jj.ravel()]).astype(np.float64)
-    src = drift_sources(calib, motion, rectified_rays(R_rect, P_grid, xy), inv_depth)
-    src = np.where(np.isfinite(src), src, -1e6)
-    return (
-        src[:, 0].reshape(gh, gw).astype(np.float32),
-        src[:, 1].reshape(gh, gw).astype(np.float32),
-    )
-
-
 def _inside(calib: StereoCalibration, uv: F64, margin: float) -> NDArray[np.bool_]:
     W, H = calib.image_size
     with np.errstate(invalid="ignore"):
@@ -449,13 +415,24 @@ def drift_grid_maps(
     motion: DriftMotion,
     depth: DepthLookup,
 ) -> tuple[F32, F32]:
-    """Fast :func:`drift_source_maps`: smooth fields on a lattice, depth per pixel.
+    """``cv2.remap`` maps of a rectified grid of the drifted right camera: the sources of
+    :func:`drift_sources` for every grid pixel, fast (smooth fields on a lattice, depth per
+    pixel).
 
     The source of a grid pixel depends smoothly on the pixel and, through the parallax, on the
     drifted ray's inverse depth ``rho``; the dependence on ``rho`` is a quadratic fitted from
     exact evaluations at ``0, rho_max / 2, rho_max`` on a lattice of :data:`LATTICE_STRIDE`
     (third-order error in ``rho tau``, under 0.01 px for calq's drifts); only the depth lookup
     is done per pixel (per ``depth.stride`` block). ``rho`` above ``rho_max`` is clipped.
+
+    Args:
+        calib: the stored calibration.
+        R_rect: (3, 3) the stored right rectifying rotation ``R2``.
+        P_grid: (3, 3) projection onto the grid: ``P2`` with the crop and the output scale
+            folded in (grid pixel ``(i, j)`` is the rectified pixel that ``P_grid`` maps to it).
+        grid_size: ``(width, height)`` of the grid, pixels.
+        motion: the drift (:func:`drift_motion`).
+        depth: the inverse depth of the undrifted raw right image (:class:`DepthLookup`).
 
     Returns:
         ``(map_x, map_y)``, (gh, gw) float32 sources in the undrifted raw right image.

@@ -25,7 +25,7 @@ import hashlib
 import json
 import math
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -361,11 +361,6 @@ def check_vocabulary(path: str | Path) -> Path:
     if len(last.split()) != 3 + DESCRIPTOR_BYTES:
         raise VocabularyError(f"{p}: the last line is not a vocabulary node (truncated file?)")
     return p
-
-
-def descriptors_of(images: Iterable[np.ndarray], n_features: int = DEFAULT_FEATURES) -> list:
-    """ORB descriptors of each image, as the documents of :func:`build_vocabulary`."""
-    return [orb_descriptors(img, n_features) for img in images]
 
 
 MAX_TRAINING_FRAMES = 40
