@@ -39,6 +39,7 @@ from calq_check.result import (
 from calq_common.errors import CheckpointError
 from calq_common.images import read_image
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_train.archs.base import PixelModel
 from calq_train.checkpoint import (
     labels_of,
@@ -68,8 +69,8 @@ class Predictor:
         model: the network in eval mode on ``device``.
         sigmas: the decision sigma per label (test split, new scenes), label units.
         calibration: the rig calibration the training shards were made with.
-        output_size: ``(w, h)`` of the shards' rectified images, pixels.
-        alpha, method: the rectification settings of the shards.
+        rectification: how the shards' samples were rectified: output size ``(w, h)`` of
+            their images, alpha and method.
         shard_channels: channels of the shard images (1: the generator stored grayscale).
         delta_thr: the WODE normalisation of the training shards (``delta`` at every DoF's
             ``d_thr``), so that a prediction converts to another ``d_thr``; None when the
@@ -86,9 +87,7 @@ class Predictor:
     model: PixelModel
     sigmas: dict[str, float]
     calibration: StereoCalibration
-    output_size: tuple[int, int]
-    alpha: float
-    method: str
+    rectification: RectificationSpec
     shard_channels: int
     device: torch.device
     checkpoint: Path
@@ -131,8 +130,8 @@ class Predictor:
         try:
             calib = StereoCalibration.from_json(data["calibration"], source=f"{path} [data]")
             w, h = (int(v) for v in data["output_size"])
+            spec = RectificationSpec((w, h), float(data["alpha"]), str(data["method"]))
             shard_channels = int(data["image_shape"][2])
-            alpha, method = float(data["alpha"]), str(data["method"])
             c = data.get("crop")
             crop = None if c is None else (int(c[0]), int(c[1]), int(c[2]), int(c[3]))
         except (KeyError, TypeError, ValueError) as exc:
@@ -144,9 +143,7 @@ class Predictor:
             model=model.to(dev),
             sigmas={k: sigmas[k] for k in labels},
             calibration=calib,
-            output_size=(w, h),
-            alpha=alpha,
-            method=method,
+            rectification=spec,
             shard_channels=shard_channels,
             device=dev,
             checkpoint=path,
@@ -177,13 +174,9 @@ class Predictor:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Raw pair (H, W[, C]) uint8 -> network input pair (h, w, C) uint8."""
         from calq_datagen.geometry.crop import Crop
-        from calq_datagen.geometry.rectify import (
-            RectificationSpec,
-            plan_rectification,
-            rectify_pair,
-        )
+        from calq_datagen.geometry.rectify import plan_rectification, rectify_pair
 
-        spec = RectificationSpec(self.output_size, self.alpha, self.method)
+        spec = self.rectification
         if self.crop is None:
             rect = rectify_pair(left, right, calib, spec)
         else:  # drift geometry: the dataset's fixed crop, as the generator cut the samples

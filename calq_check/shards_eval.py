@@ -63,8 +63,8 @@ from calq_datagen.geometry.crop import Crop
 from calq_datagen.geometry.harm import DEFAULT_DISPARITIES_PX
 from calq_datagen.geometry.transforms import Rectification
 from calq_datagen.shards import ShardReader
-from calq_datagen.shards.reader import verify_splits
 from calq_datagen.shards.schema import SEQUENCE_DATASETS
+from calq_datagen.shards.verify import verify_splits
 
 F64 = NDArray[np.float64]
 LABEL = "misalignment_px"
@@ -298,7 +298,7 @@ def read_split(root: str | Path, split: str, limit: int | None = None) -> ShardS
     for entry in index.shards:
         with ShardReader(entry.path) as reader:
             t, c, f = _shard_columns(reader)
-            attrs = reader.attrs
+            info = reader.info
             rows += [(entry.path, i) for i in range(len(t))]
             truth.append(t)
             crops.append(c)
@@ -308,17 +308,16 @@ def read_split(root: str | Path, split: str, limit: int | None = None) -> ShardS
     sequences = None
     if all(seq):
         sequences = {k: np.concatenate([s[k] for s in seq])[:n] for k in SEQUENCE_DATASETS}
-    thresholds = attrs.get("label_thresholds") or {}
     return ShardSplit(
         rows=rows[:n],
         truth=np.concatenate(truth)[:n].astype(np.float64),
         crops=np.concatenate(crops)[:n],
         frame_id=np.concatenate(frames)[:n],
         sequences=sequences,
-        calib=StereoCalibration.from_json(attrs["calibration"], source=str(index.root)),
-        output_size=(int(attrs["output_size"][0]), int(attrs["output_size"][1])),
-        disparities_px=tuple(float(d) for d in attrs.get("disparities_px", DEFAULT_DISPARITIES_PX)),
-        threshold=float(thresholds.get(LABEL, 1.0)),
+        calib=info.calibration,
+        output_size=info.output_size,
+        disparities_px=info.disparities_px,
+        threshold=float(info.label_thresholds.get(LABEL, 1.0)),
     )
 
 
@@ -384,7 +383,7 @@ def evaluate_shards(
     if not (math.isfinite(tolerance) and tolerance > 0):
         raise ConfigError(f"--max-misalignment-px: expected a positive number, got {tolerance}")
     if options.limit is not None and options.limit < 1:
-        raise ConfigError(f"--limit: expected a positive integer, got {options.limit}")
+        raise ConfigError(f"--max-samples: expected a positive integer, got {options.limit}")
     data = read_split(shards, options.split, options.limit)
     if options.verify:
         verify_splits(shards, (options.split,))

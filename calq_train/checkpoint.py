@@ -20,7 +20,6 @@ so a flipped bit anywhere in the weights is caught before the network is used.
 from __future__ import annotations
 
 import io
-import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -38,6 +37,7 @@ from calq_common.commit import (
 )
 from calq_common.errors import CheckpointError, ConfigError
 from calq_common.lock import folder_lock
+from calq_datagen.shards import DatasetInfo
 from calq_train.archs.base import ModelSpec, PixelModel
 from calq_train.config import DEFAULT_TOLERANCES, TrainConfig, config_from_dict
 from calq_train.data import Normalisation
@@ -226,27 +226,24 @@ def resume_config(run_dir: str | Path) -> TrainConfig | None:
     return config_from_dict(load_checkpoint(path, verify=False)["config"], "last.pt")
 
 
-def rectify_settings(attrs: Mapping[str, Any]) -> dict[str, Any]:
-    """The shard attributes ``check`` needs to prepare a live pair exactly like the samples:
-    calibration JSON, output size ``[w, h]``, rectification alpha and method, d_thr, and the
-    geometry with a drift dataset's fixed crop."""
-    try:
-        pipeline = json.loads(attrs.get("pipeline", "{}"))
-    except (TypeError, ValueError):
-        pipeline = {}
-    H, W, C = attrs["image_shape"]
+def rectify_settings(info: DatasetInfo) -> dict[str, Any]:
+    """What ``check`` needs of the training shards to prepare a live pair exactly like the
+    samples, as the checkpoint stores it: calibration JSON, output size ``[w, h]``,
+    rectification alpha and method, d_thr, and the geometry with a drift dataset's fixed
+    crop."""
+    spec = info.rectification
     return {
-        "calibration": attrs["calibration"],
-        "output_size": list(attrs.get("output_size") or [W, H]),
-        "alpha": float(pipeline.get("alpha", 0.0)),
-        "method": str(pipeline.get("method", "fast")),
-        "image_shape": [int(H), int(W), int(C)],
-        "d_thr": list(attrs.get("d_thr", [])),
-        "delta_thr": attrs.get("delta_thr"),
-        "pipeline_name": pipeline.get("name"),
-        "geometry": str(attrs.get("geometry", "paper")),
-        "crop": None if attrs.get("drift_crop") is None else list(attrs["drift_crop"]),
-        "source_kind": (pipeline.get("source") or {}).get("kind"),
+        "calibration": info.calibration_json,
+        "output_size": list(info.output_size),
+        "alpha": spec.alpha,
+        "method": spec.method,
+        "image_shape": list(info.image_shape),
+        "d_thr": list(info.d_thr),
+        "delta_thr": info.delta_thr,
+        "pipeline_name": info.pipeline_name,
+        "geometry": info.geometry,
+        "crop": None if info.crop is None else list(info.crop),
+        "source_kind": info.source_kind,
     }
 
 

@@ -40,8 +40,7 @@ import torch
 from torch.utils.data import Dataset, get_worker_info
 
 from calq_common.errors import ImageError, ShardError
-from calq_datagen.shards import SPLITS, ShardReader, read_manifest
-from calq_train.targets import label_thresholds
+from calq_datagen.shards import SPLITS, DatasetInfo, ShardReader, read_manifest
 
 _MAX_OPEN_READERS = 32
 
@@ -111,12 +110,11 @@ def split_index(root: str | Path, split: str) -> SplitIndex:
     return SplitIndex(root, split, tuple(entries), digest, str(manifest["config_hash"]))
 
 
-def read_attrs(index: SplitIndex) -> dict[str, Any]:
-    """Root attributes of the split's first shard (opened and closed here, in the caller)."""
+def read_info(index: SplitIndex) -> DatasetInfo:
+    """The :class:`DatasetInfo` of the split's first shard (opened and closed here, in the
+    caller)."""
     with ShardReader(index.shards[0].path) as reader:
-        attrs = dict(reader.attrs)
-        attrs["image_shape"] = list(reader.image_shape)
-    return attrs
+        return reader.info
 
 
 def to_network_input(img: np.ndarray, input_size: tuple[int, int], channels: int) -> np.ndarray:
@@ -206,8 +204,8 @@ class ShardDataset(Dataset):
         labels: Sequence[str] = ("wode",),
     ):
         self.index = split_index(root, split)
-        self.attrs = read_attrs(self.index)
-        H, W, C = (int(v) for v in self.attrs["image_shape"])
+        self.info = read_info(self.index)
+        H, W, C = self.info.image_shape
         self.shard_image_shape = (H, W, C)
         w, h = (W, H) if input_size is None else (int(v) for v in input_size)
         self.input_size: tuple[int, int] = (w, h)
@@ -228,7 +226,7 @@ class ShardDataset(Dataset):
         self._shard_of, self._local = self.index.locate(self.positions)
         self.label_names = tuple(labels)
         self.targets = self._read_targets()
-        self.thresholds = label_thresholds(self.attrs, self.label_names, self.index.shards[0].path)
+        self.thresholds = self.info.thresholds_of(self.label_names, self.index.shards[0].path)
         self._readers: OrderedDict[int, ShardReader] = OrderedDict()
 
     # -- worker-local state ---------------------------------------------------------------

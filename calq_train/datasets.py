@@ -31,6 +31,7 @@ import torch
 from torch.utils.data import Dataset
 
 from calq_common.errors import CheckpointError, ConfigError, ShardError
+from calq_datagen.shards import DatasetInfo
 from calq_train.archs import check_spec
 from calq_train.archs.base import ModelSpec
 from calq_train.checkpoint import datasets_of, rectify_settings
@@ -40,7 +41,7 @@ from calq_train.data import (
     SplitIndex,
     _uint8_buffer,
     batch_index,
-    read_attrs,
+    read_info,
     split_index,
 )
 from calq_train.loader import Mix
@@ -77,11 +78,11 @@ def resolve_sources(
 @dataclass(frozen=True)
 class Probe:
     """A dataset's train split, looked at before it is opened: its source, split index and
-    the root attributes of its first shard."""
+    what its first shard records (:class:`DatasetInfo`)."""
 
     source: DatasetSource
     index: SplitIndex
-    attrs: dict[str, Any]
+    info: DatasetInfo
 
     @property
     def root(self) -> Path:
@@ -94,15 +95,15 @@ def _size_text(shape: Sequence[int]) -> str:
 
 def _traits(p: Probe, labels: Sequence[str]) -> dict[str, str]:
     """What every dataset must share, as text to compare and to print."""
-    shape = p.attrs["image_shape"]
+    shape = p.info.image_shape
     traits = {
         "output size": _size_text(shape),
         "channels": str(int(shape[2])),
-        "geometry": str(p.attrs.get("geometry", "paper")),
-        "labels": ", ".join(sorted(p.attrs.get("labels") or ["wode"])),
+        "geometry": p.info.geometry,
+        "labels": ", ".join(sorted(p.info.labels)),
     }
     if "wode" in labels:  # WODE is delta / delta_thr: relative to the dataset's d_thr
-        traits["d_thr (wode is relative to it)"] = str([float(v) for v in p.attrs.get("d_thr", [])])
+        traits["d_thr (wode is relative to it)"] = str(list(p.info.d_thr))
     return traits
 
 
@@ -113,7 +114,7 @@ def probe_datasets(sources: Sequence[DatasetSource], labels: Sequence[str]) -> l
     probes = []
     for s in sources:
         index = split_index(s.shards, "train")
-        probes.append(Probe(s, index, read_attrs(index)))
+        probes.append(Probe(s, index, read_info(index)))
     first = probes[0]
     want = _traits(first, labels)
     for p in probes[1:]:
@@ -235,7 +236,7 @@ def open_training_data(probes: Sequence[Probe], config: TrainConfig) -> Training
     shards' size) and channels, with the labels of ``config.labels``; ``max_train_samples``
     and ``max_test_samples`` apply to each dataset."""
     labels = tuple(config.labels)
-    H, W, C = (int(v) for v in probes[0].attrs["image_shape"])
+    H, W, C = probes[0].info.image_shape
     size, channels = config.input_size or (W, H), 1 if config.grayscale else C
     spec = check_spec(ModelSpec(size, channels, config.dropout, config.arch, len(labels)))
     io = (spec.input_size, spec.in_channels)
@@ -273,7 +274,7 @@ def _entry(p: Probe, train: ShardDataset, test: ShardDataset, share: float) -> d
         "config_hash": train.index.config_hash,
         "train_samples": len(train),
         "test_samples": len(test),
-        **rectify_settings(train.attrs),
+        **rectify_settings(train.info),
         "weight": p.source.weight,
         "share": round(share, 6),
         "label_thresholds": dict(train.thresholds),

@@ -54,7 +54,7 @@ from calq_check.verdict import (
 from calq_common.atomic import atomic_path, atomic_write_text
 from calq_common.errors import CalqError, ConfigError
 from calq_common.progress import Progress
-from calq_datagen.shards.reader import verify_splits
+from calq_datagen.shards.verify import verify_splits
 from calq_train.checkpoint import (
     datasets_of,
     labels_of,
@@ -319,7 +319,7 @@ def _split_columns(
     columns = read_split_columns(index)
     if options.frames and columns.sequences is None:
         raise ConfigError(
-            f"--frames: split {options.split!r} of {shards} has no sequence_id (frames sharing "
+            f"--window: split {options.split!r} of {shards} has no sequence_id (frames sharing "
             "one drift), expected the sequence split"
         )
     return columns
@@ -458,7 +458,7 @@ def _check_store_sigma(
     if options.split == "sequence" and not options.frames:
         raise ConfigError(
             "--store-sigma: on the sequence split it stores the sigma of the median of k "
-            "frames, give --frames K"
+            "frames, give --window K"
         )
     if options.split not in ("test", "sequence"):
         raise ConfigError(

@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader
 from calq_common.errors import CheckpointError, ConfigError
 from calq_common.progress import Progress, say
 from calq_datagen import __version__ as calq_version
-from calq_datagen.shards.reader import verify_splits
+from calq_datagen.shards.verify import verify_splits
 from calq_train.archs.base import PixelModel
 from calq_train.checkpoint import (
     CHECKPOINT_FORMAT,

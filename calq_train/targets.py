@@ -1,50 +1,15 @@
 """Labels as the network's targets (issue 15): each label divided by its threshold value (the
-label at ``d = d_thr`` in every DoF, the shards' ``label_thresholds``), and the weighted MSE
-over the normalised targets. WODE's threshold is 1 (WODE is already ``delta / delta_thr``).
+label at ``d = d_thr`` in every DoF, the shards' ``label_thresholds``, decoded by
+:meth:`calq_datagen.shards.DatasetInfo.thresholds_of`), and the weighted MSE over the
+normalised targets. WODE's threshold is 1 (WODE is already ``delta / delta_thr``).
 """
 
 from __future__ import annotations
 
-import json
-import math
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import torch
 from torch import nn
-
-from calq_common.errors import ShardError
-
-
-def label_thresholds(
-    attrs: Mapping[str, Any], labels: Sequence[str], where: str | Path
-) -> dict[str, float]:
-    """``{label: value at d = d_thr}`` of ``labels`` from a shard's ``label_thresholds``
-    attribute (a JSON string or a mapping); wode's is 1.0 when the attribute lacks it
-    (version-1 shards have none). ShardError naming the label when a value is missing."""
-    raw = attrs.get("label_thresholds") or {}
-    if isinstance(raw, str):
-        try:
-            raw = json.loads(raw)
-        except ValueError:
-            raise ShardError(f"{where}: label_thresholds is not valid JSON") from None
-    out = {}
-    for label in labels:
-        value = (
-            raw.get(label, 1.0 if label == "wode" else None) if isinstance(raw, Mapping) else None
-        )
-        try:
-            v = float(value)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            v = math.nan
-        if not (math.isfinite(v) and v > 0):
-            raise ShardError(
-                f"{where}: label_thresholds has no positive value for {label!r} (got {value!r})"
-            )
-        out[label] = v
-    return out
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from calq_common.errors import ShardError
 from calq_common.progress import Progress
 from calq_datagen.analysis.audit_models import NuisanceFit, fit_nuisances
-from calq_datagen.analysis.stats import declared_labels, label_names
+from calq_datagen.analysis.stats import label_names
 from calq_datagen.geometry.calibration import StereoCalibration, rotation_angle_rad
 from calq_datagen.geometry.disturbance import apply_disturbance
 from calq_datagen.geometry.transforms import DEFAULT_ALPHA, stereo_rectify
@@ -147,7 +147,7 @@ class AuditData:
 
 
 def _geometry(reader: ShardReader) -> str:
-    return str(reader.attrs.get("geometry", "paper"))
+    return reader.info.geometry
 
 
 def _shard_rectifications(reader: ShardReader, labels: dict[str, Any]) -> tuple[Array, Array]:
@@ -188,7 +188,7 @@ def _shard_columns(
         "crop_h_px": crop[:, 3],
         **_image_columns(reader, progress),
     }
-    names = label_names(labels, declared_labels(reader.attrs))
+    names = label_names(labels, reader.info.labels)
     return nuisances, {k: np.asarray(labels[k], np.float64) for k in names}
 
 

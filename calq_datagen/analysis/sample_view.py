@@ -14,7 +14,7 @@ import numpy as np
 
 from calq_common.atomic import atomic_path
 from calq_common.errors import ShardError
-from calq_datagen.analysis.stats import DOF_UNITS, agg_figure, declared_labels, label_names
+from calq_datagen.analysis.stats import DOF_UNITS, agg_figure, label_names
 from calq_datagen.geometry.disturbance import DOF_NAMES
 from calq_datagen.shards import ShardReader, shard_paths
 
@@ -48,7 +48,7 @@ def inspect_sample(
     with ShardReader(shard) as r:
         left, right = r.pair(i)
         labels = r.labels()
-        declared = declared_labels(r.attrs)
+        declared = r.info.labels
         sequence = r.sequence()
     info = {
         "shard": str(shard),

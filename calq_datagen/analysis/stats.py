@@ -1,5 +1,5 @@
-"""Looking at a dataset: statistics and histograms of every label, and ``verify``
-(``inspect`` is in :mod:`.sample_view`).
+"""Looking at a dataset: statistics and histograms of every label (``inspect`` is in
+:mod:`.sample_view`; ``verify`` in :mod:`calq_datagen.shards.verify`).
 
 Works on a dataset folder (``OUT`` with ``manifest.json``) or a single shard file. Only labels
 are read for statistics (images are not touched), so it is cheap on large datasets. Plots use
@@ -8,8 +8,6 @@ matplotlib's Agg canvas directly (no display, no global backend switch).
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,14 +21,11 @@ from calq_datagen.analysis.flatness import Flatness, label_flatness, label_high_
 from calq_datagen.geometry.disturbance import DOF_NAMES
 from calq_datagen.shards import (
     LABEL_NAMES,
-    MANIFEST_NAME,
     SPLITS,
     ShardReader,
-    check_shard,
-    read_manifest,
-    sha256_file,
     shard_paths,
 )
+from calq_datagen.shards.verify import verify_dataset as verify_dataset  # until the CLI imports it
 
 PERCENTILES = (5, 25, 50, 75, 95)
 HIST_BIN = 0.1  # WODE histogram bin width
@@ -54,23 +49,6 @@ def label_names(labels: Mapping[str, np.ndarray], declared: Iterable[str] = ()) 
     names = [k for k in LABEL_NAMES if k in labels]
     extra = [k for k in declared if k not in names and k in labels and labels[k].ndim == 1]
     return names + extra
-
-
-def declared_labels(attrs: Mapping[str, Any]) -> list[str]:
-    """The ``labels`` attribute of a shard (schema 2: a JSON list or a list; absent: [])."""
-    value = attrs.get("labels", [])
-    if isinstance(value, str):
-        value = json.loads(value) if value.strip().startswith("[") else [value]
-    return [str(v) for v in value]
-
-
-def label_thresholds(attrs: Mapping[str, Any]) -> dict[str, float]:
-    """The ``label_thresholds`` attribute of a shard (schema 2: {label: value at d_thr}; a JSON
-    string or a mapping; absent: {})."""
-    value = attrs.get("label_thresholds", {})
-    if isinstance(value, str):
-        value = json.loads(value)
-    return {str(k): float(v) for k, v in dict(value).items()}
 
 
 def _label_summary(values: np.ndarray, threshold: float | None) -> dict[str, Any]:
@@ -216,17 +194,17 @@ def dataset_stats(path: str | Path) -> DatasetStats:
     sampling = "uniform"
     for sp in paths:
         with ShardReader(sp) as r:
+            info = r.info
             if primary is None:  # one recipe per dataset: the first shard's
-                name = (declared_labels(r.attrs) or ["wode"])[0]
-                primary, sampling = (name, label_high_of(r.attrs, name)), r.attrs["sampling"]
+                name = info.primary
+                primary, sampling = (name, label_high_of(r.attrs, name)), info.sampling
             split = r.split or sp.parent.name
             labels = r.labels()
-            keep = ["disturbance", *label_names(labels, declared_labels(r.attrs))]
+            keep = ["disturbance", *label_names(labels, info.labels)]
             parts.setdefault(split, []).append({k: labels[k] for k in keep})
             shapes.setdefault(split, r.image_shape)
-            thresholds |= label_thresholds(r.attrs)
-            d_thr = tuple(r.attrs.get("d_thr", d_thr))
-            rf = float(r.attrs.get("range_factor", rf))
+            thresholds |= info.label_thresholds
+            d_thr, rf = info.d_thr, info.range_factor
     order = [s for s in SPLITS if s in parts] + sorted(set(parts) - set(SPLITS))
     assert primary is not None
     splits = {s: _split_stats(s, shapes[s], parts[s], thresholds, primary) for s in order}
@@ -400,85 +378,3 @@ def plot_stats(stats: DatasetStats, png: str | Path) -> Path:
     with atomic_path(out, fsync=False) as tmp:
         fig.savefig(tmp, dpi=80)
     return out
-
-
-# -- verify ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class VerifyResult:
-    """Outcome of :func:`verify_dataset`: ``bad`` maps a shard path to its problems."""
-
-    path: Path
-    checked: int
-    bad: dict[str, list[str]] = field(default_factory=dict)
-    checksums: bool = True
-
-    @property
-    def ok(self) -> bool:
-        return not self.bad
-
-
-def verify_dataset(path: str | Path) -> VerifyResult:
-    """Check schema and checksums of every shard.
-
-    For a folder with a manifest: every listed shard exists, conforms to the schema, has the
-    listed count and SHA-256 and was made by the manifest's config; no unlisted shard lies in
-    the split folders. For one shard file or a folder without a manifest: the schema only.
-    """
-    p = Path(path)
-    if not p.exists():
-        raise ShardError(f"{p}: no such dataset folder or shard")
-    bad: dict[str, list[str]] = {}
-    if p.is_dir() and (p / MANIFEST_NAME).is_file():
-        manifest = read_manifest(p)
-        listed = set()
-        for e in manifest["shards"]:
-            sp = p / e["path"]
-            listed.add(sp.resolve())
-            problems = _verify_listed(sp, e, manifest["config_hash"])
-            if problems:
-                bad[e["path"]] = problems
-        for sp in shard_paths_on_disk(p):
-            if sp.resolve() not in listed:
-                bad[str(sp.relative_to(p))] = ["not listed in the manifest"]
-        total = sum(int(e["count"]) for e in manifest["shards"])
-        if manifest["totals"].get("all", total) != total:
-            bad[MANIFEST_NAME] = [f"totals.all {manifest['totals'].get('all')} != {total}"]
-        return VerifyResult(p, len(manifest["shards"]), bad, True)
-    paths = shard_paths(p)
-    if not paths:
-        raise ShardError(f"{p}: no shards found")
-    for sp in paths:
-        problems = check_shard(sp)
-        if problems:
-            bad[str(sp)] = problems
-    return VerifyResult(p, len(paths), bad, False)
-
-
-def shard_paths_on_disk(root: Path) -> list[Path]:
-    """Shard files in ``root/<split>/`` whatever the manifest says."""
-    return [f for s in SPLITS if (root / s).is_dir() for f in sorted((root / s).glob("shard-*.h5"))]
-
-
-def _verify_listed(path: Path, entry: dict[str, Any], config_hash: str) -> list[str]:
-    if not path.is_file():
-        return ["missing"]
-    problems = []
-    digest = sha256_file(path)
-    if digest != entry["sha256"]:
-        problems.append(
-            f"checksum {digest[:12]} differs from the manifest's {entry['sha256'][:12]}"
-        )
-    schema = check_shard(path)
-    problems += [s.split(": ", 1)[-1] for s in schema]
-    if not schema:
-        with ShardReader(path) as r:
-            if len(r) != int(entry["count"]):
-                problems.append(f"{len(r)} samples, the manifest lists {entry['count']}")
-            pipeline = r.attrs.get("pipeline", "")
-            if hashlib.sha256(pipeline.encode("utf-8")).hexdigest() != config_hash:
-                problems.append("made by another config than the manifest's")
-            if r.split != entry["split"]:
-                problems.append(f"split {r.split!r}, the manifest lists {entry['split']!r}")
-    return problems

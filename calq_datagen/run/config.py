@@ -74,8 +74,8 @@ from typing import Any
 import yaml
 
 from calq_common.errors import ConfigError
-from calq_datagen.run.checks import (
-    Checker,
+from calq_datagen.run.validate import (
+    Validator,
     d_thr_value,
     disparities_value,
     labels_value,
@@ -261,7 +261,7 @@ class PipelineConfig:
         return from_dict(data, where="config")
 
 
-def _folder_names(c: Checker, data: Any) -> Any:
+def _folder_names(c: Validator, data: Any) -> Any:
     """A folder source's ``left:`` / ``right:`` (its two image folders) as ``cameras``."""
     if not isinstance(data, Mapping) or data.get("kind") != "folder":
         return data
@@ -276,7 +276,7 @@ def _folder_names(c: Checker, data: Any) -> Any:
     return rest
 
 
-def _source(c: Checker, data: Any, data_root: str | None) -> SourceConfig:
+def _source(c: Validator, data: Any, data_root: str | None) -> SourceConfig:
     known = tuple(f.name for f in SourceConfig.__dataclass_fields__.values())
     data = _folder_names(c, data)
     c.keys(data, known, ("kind", "root"), "source.")
@@ -329,7 +329,7 @@ def _source(c: Checker, data: Any, data_root: str | None) -> SourceConfig:
     return SourceConfig(kind=kind, root=root, **opt)
 
 
-def _split(c: Checker, value: Any) -> SplitConfig:
+def _split(c: Validator, value: Any) -> SplitConfig:
     if value is None:
         return SplitConfig()
     c.keys(value, ("ratio", "seed", "test_sequences"), (), "split.")
@@ -342,7 +342,7 @@ def _split(c: Checker, value: Any) -> SplitConfig:
 
 
 def _depth(
-    c: Checker, data: Mapping[str, Any], source: SourceConfig, data_root: str | None
+    c: Validator, data: Mapping[str, Any], source: SourceConfig, data_root: str | None
 ) -> tuple[str | None, str | None]:
     """``depth`` and ``depth_folder``: exact only on the synthetic source; a folder iff folder."""
     depth = data.get("depth")
@@ -362,7 +362,7 @@ def _depth(
     return depth, folder
 
 
-def _drift_split(c: Checker, value: Any, source: SourceConfig) -> DriftSplitConfig | None:
+def _drift_split(c: Validator, value: Any, source: SourceConfig) -> DriftSplitConfig | None:
     if value is None:
         return None
     c.keys(value, ("samples_per_frame",), ("samples_per_frame",), "drift_split.")
@@ -374,7 +374,7 @@ def _drift_split(c: Checker, value: Any, source: SourceConfig) -> DriftSplitConf
     return DriftSplitConfig(samples_per_frame=n)
 
 
-def _sequence_split(c: Checker, value: Any, source: SourceConfig) -> SequenceSplitConfig | None:
+def _sequence_split(c: Validator, value: Any, source: SourceConfig) -> SequenceSplitConfig | None:
     if value is None:
         return None
     c.keys(value, ("groups", "frames"), ("groups",), "sequence_split.")
@@ -395,7 +395,7 @@ def from_dict(
     Raises :class:`ConfigError` for an unknown key (naming it) or a bad value (naming the key and
     what was expected). ``where`` prefixes every message (the file name).
     """
-    c = Checker(where)
+    c = Validator(where)
     known = tuple(f.name for f in PipelineConfig.__dataclass_fields__.values())
     c.keys(data, known, ("name", "source", "d_thr", "samples_per_frame"), "")
     labels = labels_value(c, data.get("labels", ["wode"]), LABELS)

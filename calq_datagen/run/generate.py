@@ -198,18 +198,17 @@ def _run_spec(
 ) -> RunSpec:
     """The recipe every task shares: sample settings, image shape and the shards' info."""
     rectification = rectification_of(config)
-    w, h = rectification.size_for(calib)
     sequence = None
     if config.sequence_split is not None:
         sequence = SequenceSplitLayout(plan.start_of(SEQUENCE_SPLIT), config.sequence_split.frames)
-    info = dataset_info(config, calib)
+    info = dataset_info(config, calib, channels)
     spec = RunSpec(
         out=str(out.resolve()),
         seed=config.seed,
         d_thr=info.d_thr,
         range_factor=config.range_factor,
         rectification=rectification,
-        image_shape=(int(h), int(w), channels),
+        image_shape=info.image_shape,
         compression=config.compression,
         info=info,
         labels=LabelSpec.of(config),
@@ -253,7 +252,7 @@ def prepare_run(
         by_split, samples_per_frame_of(config), config.samples_per_shard, config.config_hash()
     )
     channels = probe_channels(frames, options.skip_bad)
-    _check_output_size(config, calib, options.allow_upscale)
+    _validate_output_size(config, calib, options.allow_upscale)
     spec = _run_spec(config, out, calib, channels, options.skip_bad, plan)
     state = prepare_output(out, config, options.overwrite)
     try:
@@ -303,7 +302,7 @@ def _sort_jobs(
     return kept, pending, notes
 
 
-def _check_output_size(config: PipelineConfig, calib: StereoCalibration, allow: bool) -> None:
+def _validate_output_size(config: PipelineConfig, calib: StereoCalibration, allow: bool) -> None:
     """Refuse an ``output_size`` larger than the input images unless ``allow``."""
     if config.output_size is None or allow:
         return

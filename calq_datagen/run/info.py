@@ -30,14 +30,16 @@ def delta_thr_of(calib: StereoCalibration, d_thr: Sequence[float]) -> float:
     return float(wode_label(calib, np.zeros(6), np.asarray(d_thr)).delta_thr)
 
 
-def dataset_info(config: PipelineConfig, calib: StereoCalibration) -> DatasetInfo:
-    """The :class:`DatasetInfo` of a run of ``config`` on the rig ``calib`` (uniform sampling:
-    a balanced run adds its ``label_high``, :func:`~calq_datagen.run.sampling.label_high`).
+def dataset_info(config: PipelineConfig, calib: StereoCalibration, channels: int) -> DatasetInfo:
+    """The :class:`DatasetInfo` of a run of ``config`` on the rig ``calib`` whose images have
+    ``channels`` (uniform sampling: a balanced run adds its ``label_high``,
+    :func:`~calq_datagen.run.sampling.label_high`).
 
     ``labels`` lists the label datasets (the asked ones, then the exact harm labels of the
     synthetic source); ``label_thresholds`` their values at ``d = +d_thr`` in every DoF, in the
     dataset's geometry (drift: the fixed crop, recorded as ``crop``)."""
     spec = rectification_of(config)
+    w, h = spec.size_for(calib)
     labels = LabelSpec.of(config)
     d_thr = tuple(float(v) for v in config.d_thr_vector)
     crop = None
@@ -52,13 +54,14 @@ def dataset_info(config: PipelineConfig, calib: StereoCalibration) -> DatasetInf
     names = (*config.labels, *(k for k in labels.extra_labels if k.endswith("_exact")))
     thresholds = labels_at_threshold(rig, rig_crop, config.labels, config.disparities_px)
     return DatasetInfo(
-        calibration=calib,
+        calibration_json=calib.to_json(),
         d_thr=d_thr,
         delta_thr=delta_thr_of(calib, d_thr),
         range_factor=config.range_factor,
         seed=config.seed,
         rectification=spec,
         pipeline=config.to_json(),
+        image_shape=(h, w, int(channels)),
         geometry=config.geometry,
         labels=names,
         label_thresholds=thresholds,

@@ -1,8 +1,11 @@
 """The shard schema: the one owner of calq's HDF5 format.
 
-Modules: ``schema`` (the constants below), ``writer`` (:class:`ShardWriter`, :class:`SampleRecord`,
-:class:`ShardLayout`), ``reader`` (:class:`ShardReader`, :func:`check_shard`, :func:`shard_paths`)
-and ``manifest`` (``manifest.json``, checksums, shard names); their public names are here.
+Modules: ``schema`` (the constants below and the vocabulary of their values), ``writer``
+(:class:`ShardWriter`, :class:`SampleRecord`, :class:`ShardLayout`), ``reader``
+(:class:`ShardReader`, :func:`shard_paths`), ``info`` (:class:`DatasetInfo`, the one decoding of
+the root attributes), ``verify`` (:func:`verify_shard`, :func:`verify_dataset`,
+:func:`verify_splits`) and ``manifest`` (``manifest.json``, checksums, shard names); their public
+names are here.
 
 Layout of a dataset folder::
 
@@ -65,6 +68,7 @@ shard is written under ``<name>.tmp-<pid>``, fsynced, checksummed and renamed in
 a final name never holds a half-written file.
 """
 
+from calq_datagen.shards.info import DatasetInfo
 from calq_datagen.shards.manifest import (
     manifest_path,
     read_manifest,
@@ -73,7 +77,7 @@ from calq_datagen.shards.manifest import (
     write_manifest,
     write_text,
 )
-from calq_datagen.shards.reader import ShardReader, check_shard, iter_readers, shard_paths
+from calq_datagen.shards.reader import ShardReader, StoredDataset, iter_readers, shard_paths
 from calq_datagen.shards.schema import (
     COMPRESSIONS,
     DEFAULT_DISPARITIES_PX,
@@ -97,6 +101,7 @@ from calq_datagen.shards.schema import (
     SPLITS,
     TRAINABLE_LABELS,
 )
+from calq_datagen.shards.verify import VerifyResult, verify_dataset, verify_shard, verify_splits
 from calq_datagen.shards.writer import SampleRecord, ShardLayout, ShardWriter
 
 __all__ = [
@@ -121,17 +126,22 @@ __all__ = [
     "SEQUENCE_DATASETS",
     "SPLITS",
     "TRAINABLE_LABELS",
+    "DatasetInfo",
     "SampleRecord",
     "ShardLayout",
     "ShardReader",
     "ShardWriter",
-    "check_shard",
+    "StoredDataset",
+    "VerifyResult",
     "iter_readers",
     "manifest_path",
     "read_manifest",
     "sha256_file",
     "shard_name",
     "shard_paths",
+    "verify_dataset",
+    "verify_shard",
+    "verify_splits",
     "write_manifest",
     "write_text",
 ]

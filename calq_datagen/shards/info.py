@@ -20,6 +20,7 @@ import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -95,13 +96,15 @@ class DatasetInfo:
     """The recipe a dataset's samples were made with, as its shards record it.
 
     Attributes:
-        calibration: the rig's true calibration (the samples' labels are relative to it).
+        calibration_json: the rig's true calibration as JSON (:attr:`calibration` parses it;
+            the samples' labels are relative to it).
         d_thr: the 6 thresholds ``(x, y, z, alpha, beta, gamma)``, metres and radians.
         delta_thr: WODE's normaliser, ``delta`` at ``d = d_thr``.
         range_factor: ``f`` of the disturbance box ``+-f d_thr``.
         seed: the disturbance seed.
         rectification: output size ``(w, h)`` of the stored images, alpha and method.
         pipeline: the resolved pipeline config, canonical JSON (it identifies the dataset).
+        image_shape: ``(H, W, C)`` of the stored images (not an attribute: the datasets').
         geometry: ``"paper"`` or ``"drift"``.
         labels: the label datasets, ``wode`` first (the exact harm labels after the asked ones).
         label_thresholds: ``{label: value at d = +d_thr in every DoF}``; ``wode`` 1.0.
@@ -109,16 +112,17 @@ class DatasetInfo:
         crop: a drift dataset's fixed crop ``(x, y, w, h)``; ``None`` in paper geometry.
         sampling: ``"uniform"`` or ``"balanced"``.
         label_high: a balanced dataset's ``L_hi`` (the primary label's flat range's top).
-        image_shape: ``(H, W, C)`` of the stored images (not an attribute: the datasets').
+        source: where the info was read (a shard's path; messages name it).
     """
 
-    calibration: StereoCalibration
+    calibration_json: str
     d_thr: tuple[float, ...]
     delta_thr: float
     range_factor: float
     seed: int
     rectification: RectificationSpec
     pipeline: str
+    image_shape: tuple[int, int, int]
     geometry: str = "paper"
     labels: tuple[str, ...] = ("wode",)
     label_thresholds: Mapping[str, float] = field(default_factory=lambda: {"wode": 1.0})
@@ -126,7 +130,15 @@ class DatasetInfo:
     crop: tuple[int, int, int, int] | None = None
     sampling: str = "uniform"
     label_high: float | None = None
-    image_shape: tuple[int, int, int] | None = None
+    source: str = field(default="", compare=False)
+
+    @cached_property
+    def calibration(self) -> StereoCalibration:
+        """The rig's true calibration; ShardError when the stored JSON is not one."""
+        try:
+            return StereoCalibration.from_json(self.calibration_json, source=self.source)
+        except CalibrationError as exc:
+            raise ShardError(f"{self.source}: unusable calibration attribute ({exc})") from None
 
     @property
     def output_size(self) -> tuple[int, int]:
@@ -176,7 +188,7 @@ class DatasetInfo:
         ``schema_version`` and ``calq_version``)."""
         w, h = self.output_size
         attrs: dict[str, Any] = {
-            "calibration": self.calibration.to_json(),
+            "calibration": self.calibration_json,
             "d_thr": list(self.d_thr),
             "delta_thr": self.delta_thr,
             "range_factor": self.range_factor,
@@ -199,21 +211,16 @@ class DatasetInfo:
     def from_attrs(
         cls,
         attrs: Mapping[str, Any],
-        image_shape: tuple[int, int, int] | None = None,
+        image_shape: tuple[int, int, int],
         where: str | Path = "",
     ) -> DatasetInfo:
         """The info of a shard's root attributes (as :func:`decode_attrs` gives them; raw JSON
         text is accepted too); :class:`ShardError` naming ``where`` when one is unusable."""
         try:
-            calib = StereoCalibration.from_json(attrs["calibration"], source=str(where))
             config = json.loads(attrs.get("pipeline") or "{}")
             config = config if isinstance(config, dict) else {}
-            if attrs.get("output_size") is not None:
-                size = tuple(int(v) for v in attrs["output_size"])
-            elif image_shape is not None:
-                size = (int(image_shape[1]), int(image_shape[0]))
-            else:
-                size = calib.image_size
+            H, W, C = (int(v) for v in image_shape)
+            size = tuple(int(v) for v in attrs.get("output_size") or (W, H))
             spec = RectificationSpec(
                 size,  # type: ignore[arg-type]
                 float(config.get("alpha", 0.0)),
@@ -222,13 +229,14 @@ class DatasetInfo:
             crop = attrs.get("drift_crop")
             high = attrs.get("label_high")
             return cls(
-                calibration=calib,
+                calibration_json=str(attrs["calibration"]),
                 d_thr=tuple(float(v) for v in attrs.get("d_thr", ())),
-                delta_thr=float(attrs.get("delta_thr", math.nan)),
+                delta_thr=float(attrs["delta_thr"]),
                 range_factor=float(attrs.get("range_factor", 1.5)),
                 seed=int(attrs.get("seed", 0)),
                 rectification=spec,
                 pipeline=str(attrs.get("pipeline", "")),
+                image_shape=(H, W, C),
                 geometry=str(attrs.get("geometry", "paper")),
                 labels=_labels(attrs.get("labels")),
                 label_thresholds=_thresholds(attrs.get("label_thresholds"), where),
@@ -238,7 +246,7 @@ class DatasetInfo:
                 crop=None if crop is None else tuple(int(v) for v in crop),  # type: ignore[arg-type]
                 sampling=str(attrs.get("sampling", "uniform")),
                 label_high=None if high is None else float(high),
-                image_shape=None if image_shape is None else tuple(image_shape),  # type: ignore[arg-type]
+                source=str(where),
             )
         except ShardError:
             raise

@@ -1,4 +1,5 @@
-"""The shard reader, the schema check of one shard, and the shard files of a dataset folder."""
+"""The shard reader and the shard files of a dataset folder (their verification is in
+:mod:`calq_datagen.shards.verify`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import json
 import os
 import re
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,13 +21,10 @@ from calq_datagen.shards.info import DatasetInfo, decode_attrs, decode_value
 from calq_datagen.shards.manifest import manifest_path, read_manifest
 from calq_datagen.shards.schema import (
     EXTRA_LABEL_DTYPES,
-    GEOMETRIES,
     IMAGE_DATASETS,
     LABEL_DTYPES,
-    LABEL_WIDTHS,
     READABLE_VERSIONS,
     RECTIFICATION_SHAPES,
-    REQUIRED_ATTRS,
     SEQUENCE_DATASETS,
     SPLITS,
 )
@@ -44,6 +43,17 @@ def hdf5_errors(path: Path) -> Iterator[None]:
     except _HDF5_ERRORS as exc:
         first = (str(exc).splitlines() or [type(exc).__name__])[0].strip("'\"")
         raise DamagedDataError(f"{path}: damaged shard, HDF5 cannot read it ({first})") from None
+
+
+@dataclass(frozen=True)
+class StoredDataset:
+    """How a shard stores one dataset: its shape, dtype, chunk shape (``None``: contiguous)
+    and whether it holds UTF-8 text (``frame``)."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    chunks: tuple[int, ...] | None
+    text: bool
 
 
 class ShardReader:
@@ -246,6 +256,21 @@ class ShardReader:
         with hdf5_errors(self.path):
             return f["left"][start:stop], f["right"][start:stop]
 
+    def datasets(self) -> dict[str, StoredDataset]:
+        """Every dataset of the shard by name, as stored (nothing is read)."""
+        f = self._h5()
+        with hdf5_errors(self.path):
+            return {
+                name: StoredDataset(
+                    tuple(d.shape),
+                    d.dtype,
+                    None if d.chunks is None else tuple(d.chunks),
+                    h5py.check_string_dtype(d.dtype) is not None,
+                )
+                for name, d in f.items()
+                if isinstance(d, h5py.Dataset)
+            }
+
     def labels(self) -> dict[str, np.ndarray]:
         """Every label array present: wode (N,), delta (N,), disturbance (N, 6), weights
         (N, 6), crop (N, 4), frame (N,) str, sample_index (N,), and when stored e_epi /
@@ -282,98 +307,6 @@ class ShardReader:
             raise ShardError(f"{self.path}: has {present[0]} but no {missing}, expected both")
         with hdf5_errors(self.path):
             return {k: f[k][()] for k in SEQUENCE_DATASETS}
-
-
-# -- schema check ---------------------------------------------------------------------------
-
-
-def check_shard(path: str | Path) -> list[str]:
-    """Schema problems of one shard file (empty list: it conforms). Never raises."""
-    p = Path(path)
-    try:
-        reader = ShardReader(p)
-        f = reader._h5()
-    except ShardError as exc:
-        return [str(exc)]
-    problems: list[str] = []
-    try:
-        attrs = reader.attrs
-        for key in (*REQUIRED_ATTRS, "calq_version"):
-            if key not in attrs:
-                problems.append(f"missing attribute {key}")
-        if "d_thr" in attrs and np.shape(attrs["d_thr"]) != (6,):
-            problems.append("attribute d_thr must hold 6 numbers")
-        if "output_size" in attrs and np.shape(attrs["output_size"]) != (2,):
-            problems.append("attribute output_size must be [w, h]")
-        left, right = f["left"], f["right"]
-        n = left.shape[0]
-        if left.dtype != np.uint8 or left.ndim != 4 or left.shape[3] not in (1, 3):
-            problems.append(f"left must be uint8 (N, H, W, 1|3), got {left.dtype} {left.shape}")
-        if right.shape != left.shape or right.dtype != left.dtype:
-            problems.append(f"right {right.shape} differs from left {left.shape}")
-        if left.ndim == 4 and left.chunks != (1, *left.shape[1:]):
-            problems.append(f"left must have one chunk per sample, got chunks {left.chunks}")
-        if "output_size" in attrs and left.ndim == 4:
-            w, h = attrs["output_size"]
-            if (left.shape[2], left.shape[1]) != (w, h):
-                problems.append(
-                    f"images are {left.shape[2]}x{left.shape[1]}, attribute says {w}x{h}"
-                )
-        for key, dtype in {**LABEL_DTYPES, **EXTRA_LABEL_DTYPES}.items():
-            if key not in f:
-                continue
-            d = f[key]
-            width = LABEL_WIDTHS.get(key)
-            shape = (n,) if width is None else (n, width)
-            if d.shape != shape or d.dtype != dtype:
-                problems.append(f"{key} must be {dtype} {shape}, got {d.dtype} {d.shape}")
-        if f["frame"].shape != (n,) or h5py.check_string_dtype(f["frame"].dtype) is None:
-            problems.append(f"frame must be UTF-8 strings ({n},)")
-        if ("e_epi" in f) != ("matches" in f):
-            problems.append("e_epi and matches must be stored together")
-        problems += _rectification_problems(f, n)
-        problems += _sequence_problems(f, n)
-        if attrs.get("geometry") not in GEOMETRIES:
-            problems.append(f"attribute geometry must be one of {', '.join(GEOMETRIES)}")
-        if not problems and n:
-            reader.pair(n - 1)
-            labels = reader.labels()
-            if not np.all(np.isfinite(labels["wode"])):
-                problems.append("wode holds NaN or inf")
-    except Exception as exc:  # a damaged file can fail anywhere inside HDF5
-        problems.append(f"unreadable content ({type(exc).__name__}: {exc})")
-    finally:
-        reader.close()
-    return [f"{p}: {m}" for m in problems]
-
-
-def _rectification_problems(f: h5py.File, n: int) -> list[str]:
-    """Problems of the ``R1, R2, P1, P2`` datasets: all or none, float64 ``(N, *shape)``."""
-    present = [k for k in RECTIFICATION_SHAPES if k in f]
-    if not present:
-        return []
-    if len(present) != len(RECTIFICATION_SHAPES):
-        return [f"R1, R2, P1, P2 must be stored together, got {', '.join(present)}"]
-    problems = []
-    for key, shape in RECTIFICATION_SHAPES.items():
-        d = f[key]
-        if d.shape != (n, *shape) or d.dtype != np.float64:
-            problems.append(f"{key} must be float64 {(n, *shape)}, got {d.dtype} {d.shape}")
-    return problems
-
-
-def _sequence_problems(f: h5py.File, n: int) -> list[str]:
-    """Problems of ``sequence_id`` and ``sequence_pos``: both or neither, int32 ``(N,)``."""
-    present = [k for k in SEQUENCE_DATASETS if k in f]
-    if not present:
-        return []
-    if len(present) != len(SEQUENCE_DATASETS):
-        return [f"sequence_id and sequence_pos must be stored together, got {present[0]}"]
-    return [
-        f"{key} must be {dtype} ({n},), got {f[key].dtype} {f[key].shape}"
-        for key, dtype in SEQUENCE_DATASETS.items()
-        if f[key].shape != (n,) or f[key].dtype != dtype
-    ]
 
 
 def _split_of(path: Path) -> str:
@@ -415,38 +348,3 @@ def iter_readers(root_or_shard: str | Path, split: str | None = None) -> Iterato
     """A :class:`ShardReader` for each shard of :func:`shard_paths`."""
     for path in shard_paths(root_or_shard, split):
         yield ShardReader(path)
-
-
-def verify_splits(root: str | Path, splits: tuple[str, ...]) -> int:
-    """Check the shards of ``splits`` in the dataset folder ``root`` against its manifest,
-    before training or evaluating on them: each file's SHA-256 (one sequential read) and its
-    ``split`` attribute. Returns the number of shards checked.
-
-    Raises:
-        DamagedDataError: a shard's checksum differs from the manifest's, or HDF5 cannot read it.
-        ShardError: a shard is missing, or its split attribute disagrees with the manifest.
-    """
-    from calq_datagen.shards.manifest import sha256_file
-
-    p = Path(root)
-    checked = 0
-    for e in read_manifest(p)["shards"]:
-        if e["split"] not in splits:
-            continue
-        path = p / e["path"]
-        if not path.is_file():
-            raise ShardError(f"{path}: shard listed in {manifest_path(p)} not found")
-        if sha256_file(path) != e["sha256"]:
-            raise DamagedDataError(
-                f"{path}: checksum differs from the manifest's (damaged or edited); "
-                f"see calq-datagen verify {p}, or pass --no-verify"
-            )
-        with ShardReader(path) as reader:
-            stored = reader.split
-        if stored != e["split"]:
-            raise ShardError(
-                f"{path}: the shard's split attribute is {stored!r}, the manifest lists it as "
-                f"{e['split']!r} (edited manifest?)"
-            )
-        checked += 1
-    return checked

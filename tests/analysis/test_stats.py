@@ -17,7 +17,6 @@ from calq_datagen.analysis.stats import (
     nice_bin_width,
     plot_stats,
     text_histogram,
-    verify_dataset,
 )
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.shards import (
@@ -29,6 +28,7 @@ from calq_datagen.shards import (
     shard_name,
     write_manifest,
 )
+from calq_datagen.shards.verify import verify_dataset
 
 H, W = 24, 64
 PIPELINE = json.dumps({"name": "unit"}, separators=(",", ":"))

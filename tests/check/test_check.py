@@ -38,7 +38,7 @@ def run(shared_data, tmp_path_factory):
 
 def test_predictor_takes_the_settings_of_the_shards(run):
     p = Predictor.load(run / "best.pt")
-    assert p.output_size == (348, 128) and p.alpha == 0.0 and p.method == "fast"
+    assert p.rectification == RectificationSpec((348, 128), 0.0, "fast")
     assert p.calibration == load_calibration(KITTI_CALIB)
     assert p.shard_channels == 3 and p.model.spec.input_size == (348, 128)
     assert p.sigma > 0 and p.sigmas == {"wode": p.sigma} and p.labels == ("wode",)
@@ -60,15 +60,18 @@ def test_a_drift_checkpoint_cuts_live_pairs_with_the_fixed_crop(run):
     import dataclasses
 
     from calq_datagen.geometry.drift_sample import make_drift_sample, plan_drift
+    from calq_datagen.shards import DatasetInfo
     from calq_train.checkpoint import rectify_settings
 
     p = Predictor.load(run / "best.pt")
     calib = load_calibration(KITTI_CALIB)
     dplan = plan_drift(calib, RectificationSpec((348, 128)), 0.05, 1.5)
-    attrs = {"calibration": "{}", "image_shape": [128, 348, 3], "geometry": "drift"}
-    settings = rectify_settings({**attrs, "drift_crop": list(dplan.crop)})
+    attrs = {"calibration": calib.to_json(), "delta_thr": 1.0, "geometry": "drift"}
+    info = DatasetInfo.from_attrs({**attrs, "drift_crop": list(dplan.crop)}, (128, 348, 3))
+    settings = rectify_settings(info)
     assert settings["geometry"] == "drift" and settings["crop"] == list(dplan.crop)
-    assert rectify_settings(attrs)["crop"] is None
+    assert settings["output_size"] == [348, 128] and settings["image_shape"] == [128, 348, 3]
+    assert rectify_settings(DatasetInfo.from_attrs(attrs, (128, 348, 3)))["crop"] is None
     drift = dataclasses.replace(p, crop=tuple(settings["crop"]))
     left, right = (read_image(f) for f in _raw(FRAMES[0]))
     x_l, _ = drift.prepare(left, right, calib)

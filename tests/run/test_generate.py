@@ -18,7 +18,6 @@ import pytest
 from conftest import KITTI_ROOT
 
 from calq_common.errors import ConfigError
-from calq_datagen.analysis.stats import verify_dataset
 from calq_datagen.geometry.disturbance import sample_disturbance
 from calq_datagen.geometry.wode import wode_label
 from calq_datagen.run.config import load_config
@@ -26,6 +25,7 @@ from calq_datagen.run.generate import RunOptions, generate, prepare_run, run_pre
 from calq_datagen.run.output import PARTIAL_DIR
 from calq_datagen.run.plan import disturbance_for, plan_jobs
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
+from calq_datagen.shards.verify import verify_dataset
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 

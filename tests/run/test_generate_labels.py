@@ -16,7 +16,7 @@ from calq_datagen.geometry.sample import paper_rig
 from calq_datagen.geometry.transforms import stereo_rectify
 from calq_datagen.run.config import from_dict
 from calq_datagen.run.generate import generate
-from calq_datagen.shards import ShardReader, check_shard, shard_paths
+from calq_datagen.shards import ShardReader, shard_paths, verify_shard
 from calq_datagen.synthetic.depthmap import depth_path_for, read_inverse_depth
 
 BASE = {
@@ -44,7 +44,7 @@ def runs(tmp_path_factory) -> tuple[Path, Path, Path]:
 def test_labels_leave_images_and_wode_unchanged(runs) -> None:
     _, plain, harm = runs
     for a, b in zip(shard_paths(plain), shard_paths(harm), strict=True):
-        assert check_shard(b) == []
+        assert verify_shard(b) == []
         ra, rb = ShardReader(a), ShardReader(b)
         la, lb = ra.labels(), rb.labels()
         for key in la:

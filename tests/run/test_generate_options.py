@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from conftest import EUROC_ROOT, KITTI_CALIB, KITTI_ROOT
 
-from calq_datagen.analysis.stats import dataset_stats, verify_dataset
+from calq_datagen.analysis.stats import dataset_stats
 from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.run.config import load_config
 from calq_datagen.run.generate import generate
 from calq_datagen.shards import ShardReader, shard_paths
+from calq_datagen.shards.verify import verify_dataset
 
 pytestmark = pytest.mark.usefixtures("shared_data")
 

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from calq_common.errors import ConfigError
-from calq_datagen.analysis.stats import dataset_stats, format_stats, verify_dataset
+from calq_datagen.analysis.stats import dataset_stats, format_stats
 from calq_datagen.cli import main
 from calq_datagen.geometry.balance import draw_balanced, label_balance, wode_label_function
 from calq_datagen.geometry.rectify import RectificationSpec
@@ -21,8 +21,9 @@ from calq_datagen.run.generate import RunOptions, generate
 from calq_datagen.run.plan import disturbance_for, sample_rng
 from calq_datagen.run.sampling import BalanceRecipe, cached_balance, disturbance_of
 from calq_datagen.run.spec import RunSpec, SequenceSplitLayout
-from calq_datagen.shards.info import DatasetInfo
 from calq_datagen.shards import ShardReader, read_manifest, shard_paths
+from calq_datagen.shards.info import DatasetInfo
+from calq_datagen.shards.verify import verify_dataset
 from calq_datagen.synthetic.render import default_calibration
 
 SOURCE = {"kind": "synthetic", "root": "frames", "frames": 5, "image_size": [232, 86]}
@@ -44,13 +45,14 @@ def _config(root, **extra):
 
 
 def _spec(sampling: str, sequence: SequenceSplitLayout | None = None) -> RunSpec:
-    info = DatasetInfo(default_calibration(), D_THR, 1.0, 1.5, 7, RectificationSpec(), "{}")
+    spec, calib = RectificationSpec(), default_calibration().to_json()
+    info = DatasetInfo(calib, D_THR, 1.0, 1.5, 7, spec, "{}", (512, 1392, 3))
     return RunSpec(
         out="/nowhere",
         seed=7,
         d_thr=D_THR,
         range_factor=1.5,
-        rectification=RectificationSpec(),
+        rectification=spec,
         image_shape=(512, 1392, 3),
         compression="none",
         info=info,

@@ -20,11 +20,11 @@ from calq_datagen.shards import (
     ShardLayout,
     ShardReader,
     ShardWriter,
-    check_shard,
     read_manifest,
     sha256_file,
     shard_name,
     shard_paths,
+    verify_shard,
     write_manifest,
 )
 
@@ -146,7 +146,7 @@ def test_layout_one_chunk_per_sample_no_compression_by_default(tmp_path):
         assert f["left"].chunks == (1, H, W, 3)
         assert f["left"].compression is None
         assert f["frame"].dtype.kind == "O"
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
 
 
 @pytest.mark.parametrize("compression", ["lzf", "blosc-lz4"])
@@ -158,7 +158,7 @@ def test_compressed_round_trip(tmp_path, compression):
     with ShardReader(path) as r:
         for k in range(7):
             np.testing.assert_array_equal(r.pair(k)[1], _sample(k)["right"])
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
 
 
 @pytest.mark.parametrize("compression", ["none", "lzf"])
@@ -193,7 +193,7 @@ def test_partial_shard_is_shrunk_to_its_count(tmp_path):
     _write(path, 3, capacity=8)
     with ShardReader(path) as r:
         assert len(r) == 3 and r.labels()["wode"].shape == (3,)
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
 
 
 def test_empty_shard_is_valid(tmp_path):
@@ -202,7 +202,7 @@ def test_empty_shard_is_valid(tmp_path):
     with ShardReader(path) as r:
         assert len(r) == 0
         assert r.labels()["frame"].shape == (0,)
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
 
 
 def test_extra_labels(tmp_path):
@@ -213,7 +213,7 @@ def test_extra_labels(tmp_path):
     assert np.isnan(labels["e_epi"][0]) and labels["e_epi"][1] == pytest.approx(0.1)
     assert labels["matches"].dtype == np.int32
     np.testing.assert_array_equal(labels["matches"], [10, 11, 12])
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
 
 
 def test_byte_identical_files_for_identical_content(tmp_path):
@@ -249,7 +249,7 @@ def test_append_validates_shapes_capacity_and_extras(tmp_path):
         w.append(good)
         with pytest.raises(ShardError, match="full"):
             w.append(_record(1))
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
 
 
 def test_writer_rejects_bad_arguments(tmp_path):
@@ -285,7 +285,7 @@ def test_reader_errors(tmp_path):
         f.attrs["schema_version"] = 99
     with pytest.raises(ShardError, match="schema_version 99, expected 1"):
         ShardReader(other).attrs  # noqa: B018
-    assert "schema_version" in check_shard(other)[0]
+    assert "schema_version" in verify_shard(other)[0]
 
 
 def test_reader_index_bounds(tmp_path):
@@ -314,7 +314,7 @@ def test_check_shard_finds_schema_problems(tmp_path):
         del f["crop"]
         f.create_dataset("crop", data=np.zeros((2, 3), np.int32))
         del f.attrs["delta_thr"]
-    problems = check_shard(path)
+    problems = verify_shard(path)
     assert any("crop must be int32 (2, 4)" in p for p in problems)
     assert any("missing attribute delta_thr" in p for p in problems)
 

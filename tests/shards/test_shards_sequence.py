@@ -17,8 +17,8 @@ from calq_datagen.shards import (
     ShardLayout,
     ShardReader,
     ShardWriter,
-    check_shard,
     shard_paths,
+    verify_shard,
 )
 
 H, W = 8, 16
@@ -63,7 +63,7 @@ def test_sequence_datasets_round_trip(tmp_path: Path) -> None:
     assert seq["sequence_id"].dtype == np.int32 and seq["sequence_pos"].dtype == np.int32
     np.testing.assert_array_equal(seq["sequence_id"], [0, 0, 0, 1, 1, 1])
     np.testing.assert_array_equal(seq["sequence_pos"], [0, 1, 2, 0, 1, 2])
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
     assert shard_paths(tmp_path, "sequence") == [path]
 
 
@@ -106,9 +106,9 @@ def test_check_shard_reports_a_lone_or_mistyped_sequence_dataset(tmp_path: Path)
     _write(path, ShardLayout((H, W, 3), sequence=True), [_record(k, 0, k) for k in range(2)])
     with h5py.File(path, "a") as f:
         del f["sequence_pos"]
-    assert any("stored together" in p for p in check_shard(path))
+    assert any("stored together" in p for p in verify_shard(path))
     with ShardReader(path) as r, pytest.raises(ShardError, match="has sequence_id but no"):
         r.sequence()  # a reader does not take a lone dataset for "no sequence"
     with h5py.File(path, "a") as f:
         f.create_dataset("sequence_pos", data=np.zeros(2, np.int64))
-    assert any("sequence_pos must be int32" in p for p in check_shard(path))
+    assert any("sequence_pos must be int32" in p for p in verify_shard(path))

@@ -20,8 +20,8 @@ from calq_datagen.shards import (
     ShardLayout,
     ShardReader,
     ShardWriter,
-    check_shard,
     shard_paths,
+    verify_shard,
 )
 from calq_datagen.shards import writer as writer_module
 
@@ -76,7 +76,7 @@ def test_version_2_round_trip(tmp_path: Path) -> None:
     ) as w:
         for k in range(3):
             w.append(_record(k, _harm(k), _rect(k)))
-    assert check_shard(path) == []
+    assert verify_shard(path) == []
     with ShardReader(path) as r:
         a = r.attrs
         assert a["schema_version"] == SCHEMA_VERSION == 2
@@ -112,7 +112,7 @@ def test_rectification_is_all_or_nothing(tmp_path: Path) -> None:
         w.append(_record(0, {}, _rect(0)))
     with h5py.File(path, "a") as f:
         del f["P2"]
-    assert any("stored together" in p for p in check_shard(path))
+    assert any("stored together" in p for p in verify_shard(path))
 
 
 def test_version_1_shards_still_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -125,7 +125,7 @@ def test_version_1_shards_still_read(tmp_path: Path, monkeypatch: pytest.MonkeyP
         for k in range(2):
             w.append(_record(k, {"e_epi": 0.5, "matches": 9}, None))
     monkeypatch.undo()
-    assert 1 in READABLE_VERSIONS and check_shard(path) == []
+    assert 1 in READABLE_VERSIONS and verify_shard(path) == []
     with ShardReader(path) as r:
         assert r.attrs["schema_version"] == 1
         assert r.geometry == "paper" and r.attrs["labels"] == ["wode", "e_epi"]

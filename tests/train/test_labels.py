@@ -23,6 +23,8 @@ from calq_check.verdict import (
     verdict_line,
 )
 from calq_common.errors import ConfigError, ShardError
+from calq_datagen.shards import DatasetInfo
+from calq_datagen.synthetic.render import default_calibration
 from calq_train.archs.base import ModelSpec
 from calq_train.archs.calqnet import CalQNet
 from calq_train.checkpoint import (
@@ -38,7 +40,7 @@ from calq_train.config import load_config
 from calq_train.data import ShardDataset
 from calq_train.evaluate import EvalOptions, evaluate
 from calq_train.fit import fit
-from calq_train.targets import Targets, label_thresholds
+from calq_train.targets import Targets
 
 LABELS = ["wode", "misalignment_px", "depth_error"]
 QUICK = {"batch_size": 4, "workers": 0, "eval_batch_size": 8, "labels": LABELS}
@@ -75,9 +77,13 @@ def test_missing_label_and_threshold_are_one_line(tmp_path, harm_root):
     plain = write_shards(tmp_path / "plain", {"train": 4})
     with pytest.raises(ShardError, match=r"shard-00000.h5: shard has no label 'depth_error'"):
         ShardDataset(plain, "train", labels=["wode", "depth_error"])
-    assert label_thresholds({}, ["wode"], "x") == {"wode": 1.0}  # version-1 shards
-    with pytest.raises(ShardError, match="label_thresholds has no positive value for 'depth"):
-        label_thresholds({"label_thresholds": '{"wode": 1.0}'}, ["depth_error"], "x")
+    v1 = {"calibration": default_calibration().to_json(), "delta_thr": 1.0}  # version-1 shards
+    assert DatasetInfo.from_attrs(v1, (4, 8, 3), "x").thresholds_of(["wode"]) == {"wode": 1.0}
+    v2 = DatasetInfo.from_attrs({**v1, "label_thresholds": '{"wode": 1.0}'}, (4, 8, 3), "x")
+    with pytest.raises(ShardError, match="x: label_thresholds has no positive value for 'depth"):
+        v2.thresholds_of(["depth_error"], "x")
+    with pytest.raises(ShardError, match="x: label_thresholds is not valid JSON"):
+        DatasetInfo.from_attrs({**v1, "label_thresholds": "{"}, (4, 8, 3), "x")
     with pytest.raises(ConfigError, match="labels: expected a non-empty list"):
         load_config(None, {"labels": ["wode", "e_epi"]})
     with pytest.raises(ConfigError, match=r"unknown key 'label_weights\.depth_error'"):

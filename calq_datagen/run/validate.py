@@ -1,5 +1,8 @@
-"""Value checks of the pipeline config (:mod:`calq_datagen.run.config`): every error is one
-:class:`ConfigError` of the form ``<where>: <key>: expected <what>, got <value>``."""
+"""Validating the values of a pipeline config (:mod:`calq_datagen.run.config`): every error is
+one :class:`ConfigError` of the form ``<where>: <key>: expected <what>, got <value>``.
+
+"Validate" is the name for a config's keys and values; stored shards are *verified*
+(:mod:`calq_datagen.shards.verify`) and "check" is ``calq-check``'s verdict on a live rig."""
 
 from __future__ import annotations
 
@@ -14,8 +17,9 @@ from calq_common.errors import ConfigError
 _VAR = re.compile(r"\$\{([^}]*)\}")
 
 
-class Checker:
-    """Builds errors of the form ``<where>: <key>: expected <what>, got <value>``."""
+class Validator:
+    """Validates one config's values (``where`` names it); builds errors of the form
+    ``<where>: <key>: expected <what>, got <value>``."""
 
     def __init__(self, where: str) -> None:
         self.where = where
@@ -73,7 +77,7 @@ class Checker:
         return tuple(self.string(key, v) for v in value)
 
 
-def substitute(c: Checker, key: str, value: str, data_root: str | None) -> str:
+def substitute(c: Validator, key: str, value: str, data_root: str | None) -> str:
     def one(match: re.Match[str]) -> str:
         name = match.group(1)
         if name != "DATA_ROOT":
@@ -91,7 +95,7 @@ def substitute(c: Checker, key: str, value: str, data_root: str | None) -> str:
     return _VAR.sub(one, value)
 
 
-def d_thr_value(c: Checker, value: Any) -> float | tuple[float, ...]:
+def d_thr_value(c: Validator, value: Any) -> float | tuple[float, ...]:
     expected = "a positive number or a list of 6 positive numbers"
     if isinstance(value, list | tuple):
         if len(value) != 6:
@@ -106,7 +110,7 @@ def d_thr_value(c: Checker, value: Any) -> float | tuple[float, ...]:
         raise c.fail("d_thr", expected, value) from None
 
 
-def size_value(c: Checker, key: str, value: Any) -> tuple[int, int]:
+def size_value(c: Validator, key: str, value: Any) -> tuple[int, int]:
     expected = "[w, h] (or WxH), two positive integers"
     if isinstance(value, str):
         try:
@@ -120,7 +124,7 @@ def size_value(c: Checker, key: str, value: Any) -> tuple[int, int]:
     return (int(value[0]), int(value[1]))
 
 
-def output_size_value(c: Checker, value: Any) -> tuple[int, int] | None:
+def output_size_value(c: Validator, value: Any) -> tuple[int, int] | None:
     if value is None:
         return None
     try:
@@ -131,7 +135,7 @@ def output_size_value(c: Checker, value: Any) -> tuple[int, int] | None:
         ) from None
 
 
-def labels_value(c: Checker, value: Any, known: tuple[str, ...]) -> tuple[str, ...]:
+def labels_value(c: Validator, value: Any, known: tuple[str, ...]) -> tuple[str, ...]:
     """``known[0]`` (``wode``) first, then any of the other ``known`` labels, each once."""
     expected = f"[{known[0]}] or {known[0]} first, then any of {', '.join(known[1:])} (each once)"
     labels = c.strings("labels", value)
@@ -141,7 +145,7 @@ def labels_value(c: Checker, value: Any, known: tuple[str, ...]) -> tuple[str, .
     return labels
 
 
-def disparities_value(c: Checker, value: Any) -> tuple[float, ...]:
+def disparities_value(c: Validator, value: Any) -> tuple[float, ...]:
     expected = "a non-empty list of positive numbers (pixels)"
     if not isinstance(value, list | tuple) or not value:
         raise c.fail("disparities_px", expected, value)
