@@ -22,7 +22,7 @@ import math
 import os
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -34,7 +34,7 @@ from calq_common.workers import init_worker
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance, d_thr_vector
 from calq_datagen.geometry.epipolar import DEFAULT_RATIO, MIN_MATCHES, epipolar_error
-from calq_datagen.geometry.rectify import METHODS, RectificationSpec, rectify_pair
+from calq_datagen.geometry.rectify import RectificationSpec, rectify_pair
 from calq_datagen.geometry.wode import wode_label
 
 DOF_UNITS: tuple[str, ...] = ("m", "m", "m", "rad", "rad", "rad")
@@ -186,10 +186,26 @@ class SweepSpec:
     min_matches: int = MIN_MATCHES
 
     @property
+    def rectification(self) -> RectificationSpec:
+        """Output size, alpha and method as the spec of :func:`rectify_pair` (ConfigError
+        naming a bad value)."""
+        return RectificationSpec(self.output_size, float(self.alpha), self.method)
+
+    @property
     def evaluations(self) -> int:
         """The number of distinct disturbances a sweep evaluates: ``d = 0`` once, then every
         non-zero step of the six DoFs (what its :data:`Progress` counts up to)."""
         return 1 + len(DOF_NAMES) * (len(sweep_grid(self.steps, self.range_factor)) - 1)
+
+
+@dataclass(frozen=True)
+class _Measure:
+    """How every disturbance of a sweep is measured, built once: the rectification and the
+    SIFT settings (plain numbers)."""
+
+    rectification: RectificationSpec
+    ratio: float
+    min_matches: int
 
 
 @dataclass(frozen=True)
@@ -206,7 +222,7 @@ def _evaluate(
     calib_true: StereoCalibration,
     d: np.ndarray,
     d_thr: np.ndarray,
-    spec: SweepSpec,
+    measure: _Measure,
     single_thread: bool,
 ) -> _Point:
     """WODE, e_epi and match count of one disturbance ``d`` (6,) (runs in a worker)."""
@@ -214,10 +230,10 @@ def _evaluate(
         cv2.setNumThreads(1)  # one OpenCV thread per worker process: the workers fill the cores
     cpu_start = time.process_time()
     believed = apply_disturbance(calib_true, d)
-    pair = rectify_pair(
-        left, right, believed, RectificationSpec(spec.output_size, spec.alpha, spec.method)
+    pair = rectify_pair(left, right, believed, measure.rectification)
+    err = epipolar_error(
+        pair.left, pair.right, ratio=measure.ratio, min_matches=measure.min_matches
     )
-    err = epipolar_error(pair.left, pair.right, ratio=spec.ratio, min_matches=spec.min_matches)
     label = wode_label(calib_true, d, d_thr)
     return _Point(
         wode=float(label.wode),
@@ -237,23 +253,6 @@ def _check_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration) -
                 f"{name} image: size {a.shape[1]}x{a.shape[0]} differs from the calibration's "
                 f"image size {calib.image_size[0]}x{calib.image_size[1]}"
             )
-
-
-def _check_output_size(
-    calib: StereoCalibration, output_size: tuple[int, int] | None
-) -> tuple[int, int]:
-    if output_size is None:
-        return calib.image_size
-    try:
-        w, h = (int(v) for v in output_size)
-        ok = [w, h] == [float(v) for v in output_size]
-    except (TypeError, ValueError):
-        ok = False
-    if not ok or w <= 0 or h <= 0:
-        raise ConfigError(
-            f"output_size: expected (width, height) as two positive integers, got {output_size!r}"
-        )
-    return w, h
 
 
 def _disturbances(
@@ -310,16 +309,13 @@ def sweep(
     d_thr_vec = d_thr_vector(d_thr)
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
-    if spec.method not in METHODS:
-        raise ConfigError(f"method: expected one of {', '.join(METHODS)}, got {spec.method!r}")
+    rectification = spec.rectification  # checks output_size, alpha and method
     _check_pair(left, right, calib_true)
-    w, h = _check_output_size(calib_true, spec.output_size)
+    w, h = rectification.size_for(calib_true)
     disturbances, index = _disturbances(grid, d_thr_vec)
 
     start = time.perf_counter()
-    measure = replace(
-        spec, alpha=float(spec.alpha), ratio=float(spec.ratio), min_matches=int(spec.min_matches)
-    )
+    measure = _Measure(rectification, float(spec.ratio), int(spec.min_matches))
     task = _Task(left, right, calib_true, d_thr_vec, measure)
     points = _run(task, disturbances, int(workers), progress)
     seconds = time.perf_counter() - start
@@ -341,13 +337,13 @@ def sweep(
 @dataclass(frozen=True)
 class _Task:
     """What every evaluation of one sweep shares: the raw pair, the true rig, ``d_thr`` (6,)
-    and the spec (its numbers already plain floats and ints)."""
+    and how each disturbance is measured."""
 
     left: np.ndarray
     right: np.ndarray
     calib_true: StereoCalibration
     d_thr: np.ndarray
-    spec: SweepSpec
+    measure: _Measure
 
 
 def _run(
@@ -356,7 +352,7 @@ def _run(
     t = task
     if workers == 1:
         results: Iterable[_Point] = (
-            _evaluate(t.left, t.right, t.calib_true, d, t.d_thr, t.spec, single_thread=False)
+            _evaluate(t.left, t.right, t.calib_true, d, t.d_thr, t.measure, single_thread=False)
             for d in disturbances
         )
     else:
@@ -371,7 +367,7 @@ def _run(
             initargs=(os.getpid(),),
         )
         results = parallel(
-            delayed(_evaluate)(t.left, t.right, t.calib_true, d, t.d_thr, t.spec, True)
+            delayed(_evaluate)(t.left, t.right, t.calib_true, d, t.d_thr, t.measure, True)
             for d in disturbances
         )
     points = []

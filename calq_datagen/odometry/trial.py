@@ -97,9 +97,9 @@ def trial_labels(
     believed = apply_disturbance(calib, d)
     e, matches, preds = [], [], []
     label = None
+    spec = RectificationSpec(alpha=settings.alpha, method=settings.method)  # the raw size
     for i in settings.e_epi_indices():
         left, right = _read_pair(settings.frames[i])
-        spec = RectificationSpec(alpha=settings.alpha, method=settings.method)
         sample = make_sample(left, right, calib, d, d_thr, spec)
         label = sample.label
         ee = epipolar_error(sample.left, sample.right)
