@@ -9,7 +9,8 @@ calibration) and:
   :mod:`calq_datagen.geometry.harm`, ``t_x = 0``: the rows do not see the baseline length);
 - without one: the measured rows are the rig's whole row error. The same fit gives
   ``misalignment_px`` over section 10's grid (the drift model extrapolates as a drift does,
-  where a free polynomial invented rows outside the matches: BENCHMARKS 7b); the yaw
+  where a free polynomial invented rows outside the matches:
+  docs/experiments/estimator_vs_networks.md); the yaw
   (``beta``) and the depth error are "needs a reference" (a static lens pattern shapes the rows
   like a yaw, which the misalignment counts and the yaw must not).
 

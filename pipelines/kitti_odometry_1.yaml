@@ -16,7 +16,7 @@ d_thr: [0.01053, 0.01456, 0.02472, 0.001382, 0.0004774, 0.002825]
 range_factor: 1.5
 samples_per_frame: 8
 seen_samples_per_frame: 2
-output_size: [348, 105]     # about 1/3.5 of the native size (networks of BENCHMARKS 6)
+output_size: [348, 105]     # about 1/3.5 of the native size (docs/experiments/networks.md)
 alpha: 0.0
 split: {ratio: 0.8, seed: 0}
 samples_per_shard: 128

@@ -3,8 +3,8 @@
 # first time it is needed, then reused. `make dataset` runs this pipeline.
 # The drift geometry (docs/drift.md): the right camera truly drifted while the stored
 # calibration stays, as on a deployed rig; its labels are what a drift shows (method section 10:
-# misalignment_px, depth_error; wode too), and `make train` learns misalignment_px (BENCHMARKS
-# section 6). The paper's reproduction (paper geometry, WODE) is pipelines/synthetic_paper.yaml.
+# misalignment_px, depth_error; wode too), and `make train` learns misalignment_px
+# (docs/experiments/networks.md). The paper's reproduction (paper geometry, WODE) is pipelines/synthetic_paper.yaml.
 name: synthetic
 source:
   kind: synthetic

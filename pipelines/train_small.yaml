@@ -1,7 +1,7 @@
 # `make train`: a short CPU run of CalQNet on data/shards/$(SEQ) (the synthetic default: 504
 # train / 136 test pairs at 696x256, drift geometry), shrunk to a quarter of KITTI's raw size so
 # that fitting and evaluation finish within 10 minutes on two CPU cores. It learns
-# misalignment_px, a label a drift shows (BENCHMARKS section 6: WODE is not learnt on the drift
+# misalignment_px, a label a drift shows (docs/experiments/networks.md: WODE is not learnt on the drift
 # geometry); pipelines/train_paper.yaml is the paper's WODE recipe. For the real thing use the
 # shards' size (input_size: null), more epochs and a GPU (see the README). Near the tolerance
 # judge with the geometric estimator (calq-check without --checkpoint): at 348x128 a network's

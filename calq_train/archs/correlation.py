@@ -189,7 +189,7 @@ class CentredCorrelationNet(CorrelationNet):
     per channel over each image before the unit norm, so that the cosine reads local
     structure rather than each channel's image-wide offset (in the same spirit as the zero
     mean of ZNCC). Trained, the plain network's volume peaked at ``dy = 0`` for every probed
-    drift pair whatever its misalignment (BENCHMARKS.md section 6, rule (h))."""
+    drift pair whatever its misalignment (docs/experiments/networks.md, rule (h))."""
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         f = self.backbone(self.normalise(x))
