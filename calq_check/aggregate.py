@@ -12,7 +12,7 @@ are related:
   content of consecutive frames) is common to them: it stays in the median whatever k.
 
 So sigma_k is measured, not derived. :func:`frames_table` (``calq-train eval --split sequence
---frames K``) cuts each group of the sequence split (frames sharing one true drift) into
+--window K``) cuts each group of the sequence split (frames sharing one true drift) into
 consecutive, non-overlapping windows of K frames in ``sequence_pos`` order (:func:`windows`),
 takes the median per label and the standard deviation of its error over the windows, and
 judges each median by the tolerance rule with that sigma. ``eval --store-sigma`` keeps the
@@ -207,7 +207,7 @@ class FrameSigmas:
         return (
             "sigma of the median of n frames assumed 1.2533 sigma / sqrt(n) (independent "
             "frames: optimistic when frames share errors; measure it with calq-train eval "
-            "--split sequence --frames K --store-sigma)"
+            "--split sequence --window K --store-sigma)"
         )
 
     def frames_to_decide(self, label: str, margin: float) -> int | None:

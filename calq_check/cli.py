@@ -1,18 +1,18 @@
 """``calq-check``: is this rig's stored calibration still good enough?
 
-The verbs ``check`` (one raw pair, or many up to a decision) and ``monitor`` (a stream, frame
-by frame) load, call one library function and print; user errors are one line on stderr and
-exit code 2 (:func:`calq_common.cli.run_cli`). Both judge with the geometric estimator
-(:mod:`calq_check.rowstream`) when no checkpoint is given; with one, ``monitor --method
-network`` judges by the network's running median (:mod:`calq_check.monitor`) and ``check`` by
-the network with the estimator beside it on the same frames
-(:func:`calq_check.rowstream.with_estimator`).
+The verbs ``check`` (one raw pair, or many up to a decision; here) and ``monitor`` (a
+stream, frame by frame; :mod:`calq_check.cli_monitor`) load, call one library function and
+print; user errors are one line on stderr and exit code 2 (:func:`calq_common.cli.run_cli`).
+Both judge with the geometric estimator (:mod:`calq_check.rowstream`) when no checkpoint is
+given; with one, ``monitor --method network`` judges by the network's running median
+(:mod:`calq_check.monitor`) and ``check`` by the network with the estimator beside it on the
+same frames (:func:`calq_check.crosscheck.with_estimator`).
 
 More verbs register on the same group from their own modules: such a module imports
 :data:`cli` and decorates its commands with ``@cli.command()``, using the shared options below
-(:func:`tolerance_options`, :func:`rule_of`, :func:`read_calib`, :func:`kind_option`,
-:func:`echo_warnings`, :func:`estimator_options`, :data:`PATH`, :data:`DEVICE`, :data:`KINDS`,
-:data:`RULE`), and is
+(:func:`tolerance_options`, :func:`rule_of`, :func:`calibration_options`, :func:`read_calib`,
+:func:`kind_option`, :func:`echo_warnings`, :func:`estimator_options`, :data:`PATH`,
+:data:`DEVICE`, :data:`KINDS`, :data:`RULE`), and is
 named in :data:`VERB_MODULES`, which :func:`main` imports before it runs the group.
 """
 
@@ -21,13 +21,14 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import click
 
+from calq_common import cli as common
 from calq_common.cli import run_cli
 from calq_common.errors import ConfigError, SourceError
 
@@ -47,7 +48,11 @@ GROUP_HELP = (
 
 # Modules whose import adds verbs to ``cli`` (each does ``@cli.command()``); main imports them.
 INTERRUPTED = 130  # the exit code of a verb stopped by Ctrl-C (calq_common.cli.run_cli)
-VERB_MODULES: tuple[str, ...] = ("calq_check.cli_geometric", "calq_check.cli_eval")
+VERB_MODULES: tuple[str, ...] = (
+    "calq_check.cli_monitor",
+    "calq_check.cli_geometric",
+    "calq_check.cli_eval",
+)
 
 PATH = click.Path(path_type=Path)
 DEVICE = click.Choice(["auto", "cpu", "cuda"])
@@ -87,19 +92,55 @@ def rule_of(rule: str, values: Mapping[str, float | None]) -> Rule:
     return Rule(rule, tolerances_of(values))
 
 
-def read_calib(path: Path | None) -> StereoCalibration | None:
-    """``--calib``: the rig's stored calibration (any calq format), or None when not given."""
-    if path is None:
+def _formats() -> Sequence[str]:
+    from calq_datagen.formats import FORMATS  # numpy: only once main has limited its threads
+
+    return FORMATS
+
+
+def _units() -> Sequence[str]:
+    from calq_datagen.formats import UNITS
+
+    return list(UNITS)
+
+
+def calibration_options(calib_help: str, required: bool = False) -> Callable[[F], F]:
+    """``--calib`` (parameter ``calib_path``) and ``--format --cameras --rectified-calib
+    --image-size --units`` (:func:`calq_common.cli.calibration_options`): the stored calibration
+    as every calq verb reads one; collect them with :func:`read_calib`."""
+    return common.calibration_options(_formats, _units, calib_help, required)
+
+
+def read_calib(
+    calib_path: Path | None,
+    fmt: str = "auto",
+    cameras: tuple[str, str] | None = None,
+    rectified_calib: bool = False,
+    image_size: tuple[int, int] | None = None,
+    units: str = "m",
+) -> StereoCalibration | None:
+    """The options of :func:`calibration_options`: the rig's stored calibration (any calq
+    format), or None when no ``--calib`` is given."""
+    if calib_path is None:
         return None
     from calq_check.frames import read_calibration
 
-    return read_calibration(path)
+    options = dict(
+        format=fmt, cameras=cameras, rectified=rectified_calib, image_size=image_size, units=units
+    )
+    return read_calibration(calib_path, **options)
+
+
+def calib_of(options: dict[str, Any]) -> StereoCalibration | None:
+    """Pop the parameters of :func:`calibration_options` out of a command's keyword
+    arguments and read the calibration they name (:func:`read_calib`)."""
+    return read_calib(*(options.pop(name) for name in common.CALIBRATION_PARAMS))
 
 
 @contextmanager
 def kind_option(option: str) -> Iterator[None]:
     """Within: a :class:`~calq_check.frames.KindNeededError` error names the kind option as
-    ``option`` (``check --pairs`` has ``--source``, ``monitor`` ``--kind``)."""
+    ``option`` (``--kind`` in every verb)."""
     from calq_check.frames import KindNeededError
 
     try:
@@ -166,13 +207,13 @@ def row_method(
     return RowMethod(RowSettings(reference, rectified, matcher or "lk", given))
 
 
-def _check_options(single: bool, pairs: Path | None, source, limit, all_pairs) -> None:
+def _check_options(single: bool, pairs: Path | None, kind, max_frames, all_pairs) -> None:
     if single == (pairs is not None):
         raise ConfigError("check: give either --left and --right, or --pairs")
-    if source is not None and pairs is None:
-        raise ConfigError("check: --source needs --pairs")
-    if limit is not None and limit < 1:
-        raise ConfigError(f"--limit: expected a positive integer, got {limit}")
+    if kind is not None and pairs is None:
+        raise ConfigError("check: --kind needs --pairs")
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
     if all_pairs and pairs is None:
         raise ConfigError("check: --all needs --pairs")
 
@@ -184,17 +225,15 @@ def _check_options(single: bool, pairs: Path | None, source, limit, all_pairs) -
     help="A CalQNet checkpoint with sigma (without one the geometric estimator judges alone; "
     "with one it also runs on the same frames).",
 )
-@click.option(
-    "--calib",
-    type=PATH,
-    help="The rig's stored calibration (any calq format; default: with --pairs the folder's "
-    "calibration.json or the source's own, else, with --checkpoint, the trained rig's).",
+@calibration_options(
+    "The rig's stored calibration (any calq format; default: with --pairs the folder's "
+    "calibration.json or the source's own, else, with --checkpoint, the trained rig's)."
 )
 @click.option("--left", type=PATH, help="Raw left image.")
 @click.option("--right", type=PATH, help="Raw right image.")
 @click.option("--pairs", type=PATH, help="Folder with left/ and right/ (or a source root).")
-@click.option("--source", type=KINDS, help="Read --pairs as a frame source of this kind.")
-@click.option("--limit", type=int, help="Use the first N pairs of --pairs only.")
+@click.option("--kind", type=KINDS, help="Read --pairs as a frame source of this kind.")
+@click.option("--max-frames", type=int, help="Use the first N pairs of --pairs only.")
 @click.option(
     "--all", "all_pairs", is_flag=True, help="Judge every pair of --pairs, not up to a decision."
 )
@@ -205,12 +244,11 @@ def _check_options(single: bool, pairs: Path | None, source, limit, all_pairs) -
 @tolerance_options
 def check(
     checkpoint,
-    calib,
     left,
     right,
     pairs,
-    source,
-    limit,
+    kind,
+    max_frames,
     all_pairs,
     as_json,
     device,
@@ -218,7 +256,7 @@ def check(
     reference,
     rectified,
     matcher,
-    **tolerances,
+    **options,
 ) -> None:
     """Verdict (valid / recalibrate / uncertain) on a raw pair, or over many pairs, stopping
     at the first decision (unless --all). Without --checkpoint the geometric estimator judges:
@@ -233,13 +271,14 @@ def check(
     single = left is not None or right is not None
     if single and (left is None or right is None):
         raise ConfigError("check: give either --left and --right, or --pairs")
-    _check_options(single, pairs, source, limit, all_pairs)
-    cal = read_calib(calib)
-    options = StreamOptions(stop_at_decision=not all_pairs, max_frames=limit)
-    src = None if single else StreamSource(pairs, source)
+    _check_options(single, pairs, kind, max_frames, all_pairs)
+    cal = calib_of(options)
+    tolerances = options
+    stream = StreamOptions(stop_at_decision=not all_pairs, max_frames=max_frames)
+    src = None if single else StreamSource(pairs, kind)
     if checkpoint is None:
         method = row_method(reference, rectified, matcher, tolerances)
-        _check_rows(method, src, (left, right), cal, options, rule, as_json)
+        _check_rows(method, src, (left, right), cal, stream, rule, as_json)
         return
     if rectified:
         raise ConfigError(
@@ -258,8 +297,8 @@ def check(
     if src is None:
         result = check_pair(p, left, right, cal, device, how, window)
     else:
-        with kind_option("--source"):
-            result = check_pairs(p, src, cal, device, how, options, window)
+        with kind_option("--kind"):
+            result = check_pairs(p, src, cal, device, how, stream, window)
     result = with_estimator(result, window)
     echo_warnings(result.warnings)
     click.echo(format_check(result, as_json))
@@ -275,194 +314,10 @@ def _check_rows(method: RowMethod, src, pair, cal, options, rule: str, as_json: 
     if src is None:
         result = check_row_pair(method, pair[0], pair[1], cal)
     else:
-        with kind_option("--source"):
+        with kind_option("--kind"):
             result = check_rows(method, src, cal, options)
     echo_warnings(result.warnings)
     click.echo(format_rows(result, as_json))
-
-
-@cli.command()
-@click.argument("source", type=PATH)
-@click.option(
-    "--method",
-    type=METHODS,
-    help="network: a checkpoint's CalQNet (the default with --checkpoint); geometric: the "
-    "row estimator (the default without).",
-)
-@click.option("--checkpoint", type=PATH, help="A checkpoint with sigma (--method network).")
-@click.option(
-    "--kind",
-    type=KINDS,
-    help="SOURCE is a frame source of this kind (default: a folder with left/ and right/, "
-    "or a ROS bag).",
-)
-@click.option(
-    "--calib",
-    type=PATH,
-    help="The rig's stored calibration (any calq format; default: the source's own, for a "
-    "folder with left/ and right/ its calibration.json, else, with --checkpoint, the trained "
-    "rig's).",
-)
-@click.option("--max-frames", type=int, help="Read at most N frames.")
-@click.option(
-    "--continuous",
-    is_flag=True,
-    help="Go on after a decision, starting a new window (Ctrl-C ends with the summary).",
-)
-@click.option("--device", type=DEVICE, default="cpu", show_default=True)
-@click.option("--rule", type=RULE, default="tolerance", show_default=True, help=RULE_HELP)
-@click.option(
-    "--plot",
-    type=PATH,
-    help="Write the running estimate per frame, its interval and the tolerance (PNG).",
-)
-@estimator_options
-@tolerance_options
-def monitor(
-    source,
-    method,
-    checkpoint,
-    kind,
-    calib,
-    max_frames,
-    continuous,
-    device,
-    rule,
-    plot,
-    reference,
-    rectified,
-    matcher,
-    **tolerances,
-) -> None:
-    """Judge a stream of raw pairs frame by frame, stopping at the first decision unless
-    --continuous, then a summary. --method geometric: one line per frame with its matches,
-    the running misalignment (95 % interval) against the tolerance and the verdict so far;
-    --method network: its prediction, the running median +- 1 sigma and the verdict so far."""
-    from calq_check.aggregate import StreamOptions
-    from calq_check.frames import StreamSource  # not calq_check.monitor's: it imports torch
-
-    if max_frames is not None and max_frames < 1:
-        raise ConfigError(f"--max-frames: expected a positive integer, got {max_frames}")
-    method = method or ("network" if checkpoint is not None else "geometric")
-    options = StreamOptions(continuous=continuous, max_frames=max_frames)
-    cal, src = read_calib(calib), StreamSource(source, kind)
-    if method == "geometric":
-        if checkpoint is not None:
-            raise ConfigError("--checkpoint is a network's: give --method network, or leave it out")
-        if rule == "paper":
-            raise ConfigError("--rule paper judges WODE, a network's label: use --method network")
-        _monitor_rows(
-            row_method(reference, rectified, matcher, tolerances), src, cal, options, plot
-        )
-        return
-    if checkpoint is None:
-        raise ConfigError("--method network needs --checkpoint")
-    if reference is not None or rectified or matcher is not None:
-        raise ConfigError(
-            "--reference, --rectified and --matcher are the estimator's: --method geometric"
-        )
-    _monitor_network(checkpoint, src, cal, device, rule_of(rule, tolerances), options, plot)
-
-
-def _echo_stream(
-    stream: Iterable[Any],
-    log: Any,
-    header: Callable[[], None],
-    step_text: Callable[[Any], str],
-    decision_text: Callable[[Any], str],
-    continuous: bool,
-    keep: bool,
-) -> tuple[list[Any], bool]:
-    """Run a monitor's stream (network or rows alike): ``header()`` before the first step, one
-    line per step (and the decision's when ``continuous``), each step added to ``log``; Ctrl-C
-    ends it. Returns the steps (when ``keep``, for the plot) and whether it was interrupted."""
-    steps: list[Any] = []
-    try:
-        for step in stream:
-            if not log.frames:
-                header()
-            decision = log.add(step)
-            if keep:
-                steps.append(step)
-            click.echo(step_text(step))
-            if decision is not None and continuous:
-                click.echo(decision_text(decision))
-    except KeyboardInterrupt:
-        return steps, True
-    return steps, False
-
-
-def _monitor_network(checkpoint, src, cal, device: str, how: Rule, options, plot) -> None:
-    """``monitor --method network``: a checkpoint's running median, frame by frame."""
-    from calq_check.check import Predictor
-    from calq_check.monitor import Stream
-    from calq_check.text import StreamLog, decision_line, header_lines, step_line, summary_lines
-
-    p = Predictor.load(checkpoint, device)
-    with kind_option("--kind"):
-        stream = Stream(p, src, cal, how, options)
-
-    def header() -> None:
-        for line in header_lines(p.description, stream.calibration, stream.calibration_from):
-            click.echo(line)
-        echo_warnings(stream.warnings())
-
-    log = StreamLog()
-    steps, interrupted = _echo_stream(
-        stream,
-        log,
-        header,
-        lambda step: step_line(step, p.labels),
-        decision_line,
-        options.continuous,
-        plot is not None,
-    )
-    decide = stream.to_decide(log.last.estimate) if log.last is not None else ()
-    for line in summary_lines(log, stream.sigma_basis, interrupted, decide):
-        click.echo(line)
-    if plot is not None:
-        from calq_check.plot import network_series, plot_running
-
-        plot_running(plot, network_series(steps), f"calq-check monitor: {p.description}")
-        click.echo(f"plot: {plot}")
-    if interrupted:  # the summary so far is printed; Ctrl-C's exit code, as every verb
-        raise SystemExit(INTERRUPTED)
-
-
-def _monitor_rows(method: RowMethod, src, cal, options, plot: Path | None) -> None:
-    """``monitor --method geometric``: the estimator over all rows so far, frame by frame."""
-    from calq_check.rowstream import RowStream
-    from calq_check.rowtext import RowLog, decision_line, step_line, summary_lines
-    from calq_check.text import header_lines
-
-    with kind_option("--kind"):
-        stream = RowStream(method, src, cal, options)
-
-    def header() -> None:
-        for line in header_lines(method.description, stream.calibration, stream.calibration_from):
-            click.echo(line)
-        echo_warnings(method.ignored())
-
-    log = RowLog()
-    steps, interrupted = _echo_stream(
-        stream,
-        log,
-        header,
-        lambda step: step_line(step, method.tolerances),
-        decision_line,
-        options.continuous,
-        plot is not None,
-    )
-    for line in summary_lines(log, method.tolerances, interrupted):
-        click.echo(line)
-    if plot is not None:
-        from calq_check.plot import plot_running, row_series
-
-        series = row_series(steps, method.labels, method.tolerances)
-        plot_running(plot, series, f"calq-check monitor: {method.description}")
-        click.echo(f"plot: {plot}")
-    if interrupted:
-        raise SystemExit(INTERRUPTED)
 
 
 def register() -> None:

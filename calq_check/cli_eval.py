@@ -8,6 +8,7 @@ to :data:`calq_check.cli.cli` on import (named in :data:`calq_check.cli.VERB_MOD
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -71,9 +72,10 @@ def summary_lines(metrics: dict[str, Any], out: str) -> list[str]:
     show_default=True,
     help="Tolerated depth error (a fraction; without a reference it is not estimated).",
 )
-@click.option("--limit", type=int, help="The first N samples of the split only.")
+@click.option("--max-samples", type=int, help="The first N samples of the split only.")
 @click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--json", "as_json", is_flag=True, help="Print metrics.json's object.")
 def eval_cmd(
     shards,
     split,
@@ -82,26 +84,32 @@ def eval_cmd(
     band_px,
     max_misalignment_px,
     max_depth_error,
-    limit,
+    max_samples,
     no_verify,
     no_progress,
+    as_json,
 ) -> None:
     """Run the geometric estimator on every sample of a split and write the same
     metrics.json / predictions.csv as calq-train eval, so that networks and the estimator are
     compared on identical samples."""
     from calq_check.shards_eval import ShardEvalOptions, evaluate_shards, read_split
+    from calq_common.cli import json_ready
     from calq_common.errors import ConfigError
     from calq_common.progress import progress_bar
 
     if not (band_px > 0 and math.isfinite(band_px)):
         raise ConfigError(f"--band-px: expected a positive number, got {band_px}")
     tolerances = {"misalignment_px": max_misalignment_px, "depth_error": max_depth_error}
+    limit = max_samples
     options = ShardEvalOptions(split, matcher, band_px, tolerances, limit, not no_verify)
     total = len(read_split(shards, split, limit).rows) if limit is None or limit > 0 else None
     with progress_bar(
         total=total, desc="estimate", unit="sample", enabled=not no_progress
     ) as progress:
         metrics = evaluate_shards(shards, out, options, progress)
+    if as_json:
+        click.echo(json.dumps(json_ready(metrics), sort_keys=True))
+        return
     for line in summary_lines(metrics, str(out)):
         click.echo(line)
 

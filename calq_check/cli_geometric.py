@@ -11,23 +11,11 @@ from pathlib import Path
 
 import click
 
-from calq_check.cli import PATH, cli
+from calq_check.cli import PATH, calibration_options, cli
+from calq_common.cli import CALIBRATION_PARAMS
 from calq_common.errors import ConfigError
 
 _MATCHER = click.Choice(["lk", "sift"])
-
-
-def _calibration(path: Path, fmt: str, image_size: str | None):
-    from calq_datagen.formats import load_calibration
-
-    size = None
-    if image_size:
-        try:
-            w, h = (int(v) for v in image_size.lower().split("x"))
-        except ValueError as exc:
-            raise ConfigError(f"--image-size: expected WxH, got {image_size!r}") from exc
-        size = (w, h)
-    return load_calibration(path, format=fmt, image_size=size)
 
 
 def _pairs(lefts: tuple[Path, ...], rights: tuple[Path, ...], folder: Path | None):
@@ -51,6 +39,23 @@ def _pairs(lefts: tuple[Path, ...], rights: tuple[Path, ...], folder: Path | Non
     return [(f"{a.name}", a, b) for a, b in zip(lefts, rights, strict=True)]
 
 
+def _stored(options: dict):
+    """The stored calibration of the options of :func:`calq_check.cli.calibration_options`."""
+    from calq_datagen.formats import load_calibration
+
+    path, fmt, cameras, rectified_calib, image_size, units = (
+        options[name] for name in CALIBRATION_PARAMS
+    )
+    return load_calibration(
+        path,
+        format=fmt,
+        cameras=cameras,
+        rectified=rectified_calib,
+        image_size=image_size,
+        units=units,
+    )
+
+
 def _reader(calib, rectified: bool, matcher: str):
     from calq_check.matching import MatchSettings
     from calq_check.reference import RowReader
@@ -59,17 +64,9 @@ def _reader(calib, rectified: bool, matcher: str):
 
 
 def _common(f):
+    f = calibration_options("The stored calibration.", required=True)(f)
     for option in reversed(
         [
-            click.option("--calib", required=True, type=PATH, help="The stored calibration."),
-            click.option(
-                "--format",
-                "fmt",
-                default="auto",
-                show_default=True,
-                help="Calibration format (auto, kitti, euroc, kalibr, opencv, json...).",
-            ),
-            click.option("--image-size", help="WxH, for a calibration file without it."),
             click.option("--left", "lefts", multiple=True, type=PATH, help="Left image (repeat)."),
             click.option(
                 "--right", "rights", multiple=True, type=PATH, help="Right image (repeat)."
@@ -92,12 +89,13 @@ def _common(f):
 @cli.command()
 @_common
 @click.option("--out", required=True, type=PATH, help="The reference file to write (JSON).")
-def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, out) -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
+def reference(lefts, rights, pairs, rectified, matcher, out, as_json, **calibration) -> None:
     """Record the rig's static row field over frames you declare good."""
     from calq_check.geometric import LEAVE_ONE_OUT_MIN, RowData, reference_field
     from calq_check.reference import reference_document, write_reference
 
-    cal = _calibration(calib, fmt, image_size)
+    cal = _stored(calibration)
     reader = _reader(cal, rectified, matcher)
     frames = _pairs(lefts, rights, pairs)
     per_frame = [reader.rows_of_files(a, b) for _, a, b in frames]
@@ -109,6 +107,18 @@ def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, 
         )
     field = reference_field(per_frame, reader.rig)
     write_reference(out, reference_document(field, cal, [n for n, _, _ in frames], rectified))
+    residual_px = field.scale * reader.rig.f
+    if as_json:
+        record = {
+            "reference": str(out),
+            "frames": len(frames),
+            "matches": n,
+            "residual_px": residual_px,
+            "sigma_scale": field.sigma_scale,
+            "calibration": cal.source,
+        }
+        click.echo(json.dumps(record))
+        return
     scale = (
         f"sigma scale {field.sigma_scale:.2f} (measured on these frames)"
         if field.sigma_scale is not None
@@ -116,7 +126,7 @@ def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, 
     )
     click.echo(
         f"reference {out}: {len(frames)} frames, {n} matches, residual "
-        f"{field.scale * reader.rig.f:.3f} px, {scale} (calibration {cal.source})"
+        f"{residual_px:.3f} px, {scale} (calibration {cal.source})"
     )
 
 
@@ -140,9 +150,6 @@ def reference(calib, fmt, image_size, lefts, rights, pairs, rectified, matcher, 
 @click.option("--plot", "plot_path", type=PATH, help="Write the matches and fields as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def estimate(
-    calib,
-    fmt,
-    image_size,
     lefts,
     rights,
     pairs,
@@ -154,12 +161,14 @@ def estimate(
     out_calib,
     plot_path,
     as_json,
+    **calibration,
 ) -> None:
     """Estimate the drift from the rows of the pairs, and judge the rig."""
     from calq_check.estimate import estimate as run_estimate
     from calq_check.reference import corrected_calibration, read_reference, write_corrected
 
-    cal = _calibration(calib, fmt, image_size)
+    calib, fmt = calibration["calib_path"], calibration["fmt"]
+    cal = _stored(calibration)
     reader = _reader(cal, rectified, matcher)
     field = None if ref_path is None else read_reference(ref_path, cal)
     frames = _pairs(lefts, rights, pairs)

@@ -25,7 +25,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -121,14 +121,15 @@ def _kind_hint(root: Path, kind: str, exc: SourceError) -> SourceError:
     return SourceError(f"{exc}; {root} looks like a {' or '.join(kinds)} source")
 
 
-def read_calibration(path: str | Path) -> StereoCalibration:
-    """The rig's stored calibration from ``path`` (any format calq reads); its ``source``
-    names ``path`` (a calq JSON keeps the source it was written with: it follows the path)."""
+def read_calibration(path: str | Path, **options: Any) -> StereoCalibration:
+    """The rig's stored calibration from ``path`` (any format calq reads; ``options``: those of
+    :func:`calq_datagen.formats.load_calibration`); its ``source`` names ``path`` (a calq JSON
+    keeps the source it was written with: it follows the path)."""
     import dataclasses
 
     from calq_datagen.formats import load_calibration
 
-    calib = load_calibration(path)
+    calib = load_calibration(path, **options)
     if str(path) in calib.source:
         return calib
     source = f"{path} ({calib.source})" if calib.source else str(path)

@@ -1,11 +1,10 @@
 """``calq-train``: fit, eval and export CalQNet. Each verb loads, calls one library function and
-reports; user errors are one line on stderr and exit code 2 (``run_cli``).
-
-``check`` and ``monitor`` moved to ``calq-check`` (:mod:`calq_check.cli`); they stay here as
-aliases that say so on stderr and run the same command."""
+reports; user errors are one line on stderr and exit code 2 (``run_cli``). Judging a rig is
+``calq-check``'s (:mod:`calq_check.cli`)."""
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
@@ -13,9 +12,8 @@ from pathlib import Path
 
 import click
 
-from calq_check import cli as check_cli
 from calq_check.cli import tolerance_options, tolerances_of
-from calq_common.cli import run_cli
+from calq_common.cli import json_ready, run_cli
 from calq_common.errors import ConfigError
 from calq_common.progress import Progress, progress_bar
 from calq_train import __doc__ as _pkg_doc
@@ -112,6 +110,7 @@ def cli() -> None:
 @click.option("--overwrite", is_flag=True, help="Replace an existing run in --out.")
 @click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
 def fit(
     shards,
     config_path,
@@ -127,6 +126,7 @@ def fit(
     overwrite,
     no_verify,
     no_progress,
+    as_json,
 ) -> None:
     """Train CalQNet on the train split; test loss and sigma on the test split each epoch.
     Several --shards (or the config's datasets:) train one network on their union."""
@@ -165,6 +165,18 @@ def fit(
         result = fit_run(sources, out, config, resume=resume, progress=progress, safety=safety)
     if not main_rank:
         return
+    if as_json:
+        record = {
+            "run": str(out),
+            "best": str(Path(out) / "best.pt"),
+            "epochs": result.epochs,
+            "best_epoch": result.best_epoch,
+            "best_test_loss": result.best_test_loss,
+            "best_sigma": result.best_sigma,
+            "parameters": result.parameters,
+        }
+        click.echo(json.dumps(json_ready(record), sort_keys=True))
+        return
     sigmas = ", ".join(f"{k} {v:.4f}" for k, v in result.best_sigma.items())
     click.echo(
         f"best epoch {result.best_epoch}: test loss {result.best_test_loss:.4f}, "
@@ -182,7 +194,7 @@ def fit(
     show_default=True,
     help="test: new scenes; seen: training frames, new disturbances; drift: the test "
     "frames with the right camera truly drifted (synthetic); sequence: groups of frames "
-    "sharing one true drift (for --frames).",
+    "sharing one true drift (for --window; a pipeline's sequence_split: makes it).",
 )
 @click.option("--out", required=True, type=_PATH, help="Folder for metrics.json and scatter.png.")
 @click.option(
@@ -197,19 +209,21 @@ def fit(
 @click.option("--device", type=_DEVICE, default="auto", show_default=True)
 @tolerance_options
 @click.option(
-    "--frames",
+    "--window",
     "frames",
     type=int,
     multiple=True,
-    help="Decide over the median of K frames of one drift (repeatable; the sequence split).",
+    help="Decide over the median of a window of K frames of one drift (repeatable; the "
+    "sequence split).",
 )
 @click.option(
     "--store-sigma",
     is_flag=True,
-    help="Store sigma in the checkpoint (its own test split; with --frames, the sequence "
-    "split's sigma per K).",
+    help="Store sigma in the checkpoint (its own test split; with --window, the sequence "
+    "split's sigma per K); the line 'sigma stored in ...' says what.",
 )
 @click.option("--no-verify", is_flag=True, help="Skip the shard checksum check.")
+@click.option("--json", "as_json", is_flag=True, help="Print metrics.json's object.")
 def eval_cmd(
     checkpoint,
     shards,
@@ -222,6 +236,7 @@ def eval_cmd(
     frames,
     store_sigma,
     no_verify,
+    as_json,
     **tolerances,
 ) -> None:
     """Evaluate a checkpoint on a split; --store-sigma makes a test sigma the decision sigma.
@@ -231,7 +246,7 @@ def eval_cmd(
     if batch_size < 1 or workers < 0:
         raise ConfigError("--batch-size must be >= 1 and --workers >= 0")
     if any(k < 1 for k in frames):
-        raise ConfigError(f"--frames: expected positive numbers of frames, got {min(frames)}")
+        raise ConfigError(f"--window: expected positive numbers of frames, got {min(frames)}")
     tol = tolerances_of(tolerances)
     options = EvalOptions(
         split,
@@ -245,7 +260,22 @@ def eval_cmd(
         frames=tuple(frames),
     )
     r = evaluate(checkpoint, shards, out, options)
-    click.echo(_format_eval(r.metrics, r.metrics_path))
+    if as_json:
+        click.echo(json.dumps(json_ready(r.metrics), sort_keys=True))
+    else:
+        click.echo(_format_eval(r.metrics, r.metrics_path))
+    if store_sigma:
+        click.echo(_stored_text(checkpoint, r.metrics), err=as_json)
+
+
+def _stored_text(checkpoint: Path, m: dict) -> str:
+    """What ``--store-sigma`` wrote into the checkpoint."""
+    sigma = ", ".join(f"{k} {x['sigma']:.4f}" for k, x in m["labels"].items())
+    what = "the decision sigma" if m["split"] == "test" else f"the {m['split']} split's sigma"
+    windows = [int(r["k"]) for r in m.get("frames") or []]
+    if windows:
+        what += f" and the sigma of the median of k frames for k = {', '.join(map(str, windows))}"
+    return f"sigma stored in {checkpoint}: {what} ({sigma})"
 
 
 def _ratio(v: float) -> str:  # precision has no value when nothing is judged positive
@@ -286,7 +316,7 @@ def _format_eval(m: dict, path: Path) -> str:
 
 
 def _frames_text(rows: list, primary: str) -> list[str]:
-    """The k-table of ``eval --frames``: the primary label's sigma, the overall rule."""
+    """The k-table of ``eval --window``: the primary label's sigma, the overall rule."""
     if not rows:
         return []
     lines = [
@@ -303,38 +333,22 @@ def _frames_text(rows: list, primary: str) -> list[str]:
 
 
 @cli.command()
-@click.option("--checkpoint", required=True, type=_PATH)
-@click.option("--format", "fmt", required=True, type=click.Choice(["torchscript", "onnx"]))
+@click.option("--checkpoint", required=True, type=_PATH, help="A checkpoint of fit.")
+@click.option(
+    "--to", "fmt", required=True, type=click.Choice(["torchscript", "onnx"]), help="Export format."
+)
 @click.option("--out", required=True, type=_PATH, help="Output file.")
-def export(checkpoint, fmt, out) -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
+def export(checkpoint, fmt, out, as_json) -> None:
     """Export the model (normalisation included) and check it against PyTorch (1e-4)."""
     from calq_train.export import export_model
 
     r = export_model(checkpoint, fmt, out)
+    if as_json:
+        record = {"format": r.format, "path": str(r.path), "max_abs_diff": r.max_abs_diff}
+        click.echo(json.dumps(record, sort_keys=True))
+        return
     click.echo(f"{r.format} -> {r.path} (max |diff| vs PyTorch {r.max_abs_diff:.2e})")
-
-
-class _Moved(click.Command):
-    """A verb that moved to ``calq-check``: the same options and callback under the old name;
-    it says the new name on stderr first."""
-
-    def __init__(self, target: click.Command) -> None:
-        self.new_name = f"calq-check {target.name}"
-        super().__init__(
-            name=target.name,
-            params=target.params,
-            callback=target.callback,
-            help=f"Now {self.new_name} (this alias says so, then runs it).\n\n{target.help}",
-            short_help=f"Now {self.new_name}.",
-        )
-
-    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
-        click.echo(f"calq-train {self.name} is now {self.new_name}", err=True)
-        return super().parse_args(ctx, args)
-
-
-for _verb in (check_cli.check, check_cli.monitor):
-    cli.add_command(_Moved(_verb))
 
 
 def main(args: list[str] | None = None) -> None:

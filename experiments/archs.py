@@ -350,7 +350,7 @@ def _frames(state: dict[str, Any]) -> None:
     shards = _shards("paper", "uniform", state["commands"], sequence=True)
     best = _best_arch(state, "paper")
     keys = [k for k in (f"paper-uniform-{best}" if best else None, _best_visible(state)) if k]
-    frames = [a for k in FRAMES for a in ("--frames", str(k))]
+    frames = [a for k in FRAMES for a in ("--window", str(k))]
     state["frames"] = {}
     for key in keys:
         row = state["rows"][key]

@@ -109,7 +109,7 @@ def _fit_eval(
 def _audit(shards: str, log: list[dict[str, Any]]) -> dict[str, Any]:
     """``calq-datagen audit`` of the ``test`` split (its JSON and its plot kept beside the runs)."""
     name = Path(shards).name
-    argv = [_tool("calq-datagen"), "audit", shards, "--split", "test", "--json"]
+    argv = [_tool("calq-datagen"), "audit", "--shards", shards, "--split", "test", "--json"]
     argv += ["--plot", f"{EXP}/audit_{name}.png"]
     shown = " ".join(shlex.quote(a) for a in argv)
     print(f"$ {shown}", file=sys.stderr, flush=True)

@@ -138,7 +138,7 @@ def test_corruption_is_caught_and_a_lost_manifest_rebuilt(reference, tmp_path):
     flipped = bytearray(pristine)
     flipped[len(pristine) // 3] ^= 0xFF
     shard.write_bytes(bytes(flipped))
-    v = run(DATAGEN, "verify", out)
+    v = run(DATAGEN, "verify", "--shards", out)
     assert v.returncode == 1 and "train/shard-00000.h5" in v.stdout
     f = run(
         TRAIN, "fit", "--shards", out, "--out", tmp_path / "run", "--epochs", "1", "--no-progress"
@@ -148,12 +148,12 @@ def test_corruption_is_caught_and_a_lost_manifest_rebuilt(reference, tmp_path):
     shard.write_bytes(pristine)
     manifest = (out / "manifest.json").read_bytes()
     (out / "manifest.json").unlink()
-    v = run(DATAGEN, "verify", out)
+    v = run(DATAGEN, "verify", "--shards", out)
     assert v.returncode == 1 and "no manifest: unfinished or damaged" in v.stdout
     g = run(DATAGEN, *TINY, "--out", out)
     assert g.returncode == 0, g.stderr
     assert (out / "manifest.json").read_bytes() == manifest
-    assert run(DATAGEN, "verify", out).returncode == 0
+    assert run(DATAGEN, "verify", "--shards", out).returncode == 0
 
 
 def test_fit_on_a_locked_run_folder_fails_naming_the_holder(reference, tmp_path):

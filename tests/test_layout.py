@@ -34,8 +34,8 @@ RUN_PACKAGE = "calq_datagen.run"
 # calq_train trains on shards: the frame sources, the calibration formats and the run package are
 # the generator's (and calq_check's, which reads live frames).
 TRAIN_FORBIDDEN = [RUN_PACKAGE, "calq_datagen.sources", "calq_datagen.formats"]
-# What calq_train may import of calq_check: the pure rule modules, and the CLI for the aliases
-# ``calq-train check`` and ``calq-train monitor``.
+# What calq_train may import of calq_check: the pure rule modules, and the CLI for the shared
+# tolerance options of ``eval``.
 TRAIN_MAY_USE_OF_CHECK = ["calq_check.verdict", "calq_check.aggregate", "calq_check.cli"]
 CYCLE_FREE = ["calq_train", "calq_check"]
 LIMITED = ["calq_common", "calq_datagen", "calq_train", "calq_check", "bench", "experiments"]
@@ -336,7 +336,7 @@ CLI_START_FORBIDDEN = ["scipy.stats", "torch", "matplotlib", "sklearn", "calq_tr
 
 @pytest.fixture(scope="module")
 def cli_modules() -> set[str]:
-    return _modules_after("from calq_datagen.cli import _register\n_register()\n")
+    return _modules_after("import calq_datagen.cli\n")
 
 
 @pytest.mark.parametrize("forbidden", CLI_START_FORBIDDEN)

@@ -30,9 +30,15 @@ from calq_datagen.analysis.sweep import (
     sweep,
 )
 from calq_datagen.analysis.sweep_io import save_sweep
-from calq_datagen.cli import cli
-from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
-from calq_datagen.shards import ShardReader, shard_paths
+from calq_datagen.cli.group import cli
+from calq_datagen.cli.options import (
+    D_THR,
+    SIZE,
+    calibration_options,
+    d_thr_text,
+    open_calibration,
+)
+from calq_datagen.shards import SPLITS, ShardReader, shard_paths
 
 
 def _short(path: Path, parts: int = 3) -> str:
@@ -60,8 +66,9 @@ def _default_workers() -> int:
     "--d-thr",
     "d_thr",
     required=True,
-    type=click.FloatRange(min=0.0, min_open=True),
-    help="Threshold d_thr, metres for translations and radians for rotations (e.g. 0.05).",
+    type=D_THR,
+    help="Threshold d_thr, metres for translations and radians for rotations: one number "
+    "(e.g. 0.05) or x,y,z,alpha,beta,gamma.",
 )
 @click.option(
     "--steps",
@@ -99,21 +106,25 @@ def _default_workers() -> int:
     help="Size WxH of the rectified images SIFT runs on (default: the raw size); "
     "e_epi is in pixels of this size. A smaller size is faster.",
 )
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
 def sweep_cmd(
     calib_path: Path,
     left_path: Path,
     right_path: Path,
-    d_thr: float,
+    d_thr: float | tuple[float, ...],
     steps: int,
     range_factor: float,
     out_dir: Path,
     workers: int | None,
     fmt: str,
     cameras: tuple[str, str] | None,
-    rectified: bool,
+    rectified_calib: bool,
     image_size: tuple[int, int] | None,
     units: str,
     output_size: tuple[int, int] | None,
+    as_json: bool,
+    no_progress: bool,
 ) -> None:
     """Sweep each degree of freedom alone and record WODE, e_epi and the SIFT match count.
 
@@ -124,20 +135,37 @@ def sweep_cmd(
     """
     spec = SweepSpec(steps=steps, range_factor=range_factor, output_size=output_size)
     total = spec.evaluations  # checks the grid first
-    calib = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
+    calib = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)
     left = read_image(left_path)
     right = read_image(right_path)
     n_workers = workers or _default_workers()
-    shown = sys.stderr.isatty()  # a bar for people; nothing for logs, so errors stay one line
+    # a bar for people; nothing for logs, so errors stay one line
+    shown = sys.stderr.isatty() and not no_progress
     with progress_bar(total=total, desc="sweep", unit="step", enabled=shown) as progress:
         result = sweep(left, right, calib, d_thr, spec, workers=n_workers, progress=progress)
     title = f"left {_short(left_path)}, right {_short(right_path)}; {calib.source or calib_path}"
     paths = save_sweep(result, out_dir, title=title)
     failed = sum(1 for v in result.e_epi if math.isnan(v))
     w, h = result.output_size
+    if as_json:
+        record = {
+            "rows": len(result),
+            "steps": result.steps,
+            "d_thr": d_thr,
+            "range": range_factor,
+            "output_size": [w, h],
+            "seconds": result.seconds,
+            "cpu_seconds": result.cpu_seconds,
+            "workers": n_workers,
+            "e_epi_nan_rows": failed,
+            "files": {k: str(v) for k, v in paths.items()},
+        }
+        click.echo(json.dumps(record, sort_keys=True))
+        return
     click.echo(
         f"sweep: {len(result)} rows ({len(DOF_NAMES)} DoFs x {result.steps} steps, "
-        f"d_thr {d_thr:g}, range {range_factor:g}) at {w}x{h} px in {result.seconds:.1f} s "
+        f"d_thr {d_thr_text(d_thr)}, range {range_factor:g}) at {w}x{h} px in "
+        f"{result.seconds:.1f} s "
         f"(CPU {result.cpu_seconds:.1f} s) with {n_workers} worker(s); "
         f"e_epi NaN in {failed} row(s)"
     )
@@ -167,13 +195,27 @@ def correlate_cmd(csv_path: Path, x: str, y: str, as_json: bool) -> None:
 
 
 @cli.command(name="audit")
-@click.argument("path", type=click.Path(path_type=Path), metavar="DIR")
-@click.option("--split", default=None, help="Audit only this split (default: every split).")
+@click.option(
+    "--shards",
+    "path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Dataset folder (manifest.json), or one shard file.",
+)
+@click.option(
+    "--split",
+    type=click.Choice(SPLITS),
+    default=None,
+    help="Audit only this split (default: every split).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the audit as one JSON object.")
 @click.option(
     "--plot", type=click.Path(path_type=Path, dir_okay=False), default=None, help="Write a PNG."
 )
-def audit_cmd(path: Path, split: str | None, as_json: bool, plot: Path | None) -> None:
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def audit_cmd(
+    path: Path, split: str | None, as_json: bool, plot: Path | None, no_progress: bool
+) -> None:
     """Measure what of each label the nuisances a drifted rig never shows give away.
 
     Per nuisance (left view rotation and its tilt / pan / roll, rectified focal length,
@@ -183,7 +225,10 @@ def audit_cmd(path: Path, split: str | None, as_json: bool, plot: Path | None) -
     """
     n = sum(_count(p) for p in shard_paths(path, split)) if path.exists() else None
     with progress_bar(
-        total=n, desc="audit", unit="sample", enabled=sys.stderr.isatty() and bool(n)
+        total=n,
+        desc="audit",
+        unit="sample",
+        enabled=sys.stderr.isatty() and bool(n) and not no_progress,
     ) as progress:
         report = audit_dataset(path, split, progress=progress)
     if as_json:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from calq_datagen.cli import cli
+from calq_datagen.cli.group import cli
 from calq_datagen.cli.options import calibration_options, open_calibration
 from calq_datagen.formats import list_cameras
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -54,7 +54,7 @@ def show(
     paths: tuple[Path, ...],
     fmt: str,
     cameras: tuple[str, str] | None,
-    rectified: bool,
+    rectified_calib: bool,
     image_size: tuple[int, int] | None,
     units: str,
     as_json: bool,
@@ -64,7 +64,7 @@ def show(
     if len(paths) > 2:
         raise click.UsageError(f"expected one PATH or two (an OpenCV pair), got {len(paths)}")
     path = paths[0] if len(paths) == 1 else paths
-    calibration = open_calibration(path, fmt, cameras, rectified, image_size, units)
+    calibration = open_calibration(path, fmt, cameras, rectified_calib, image_size, units)
     if as_json:
         click.echo(calibration.to_json(indent=2))
         return

@@ -10,13 +10,14 @@ from pathlib import Path
 
 import click
 
+from calq_common.cli import json_ready
 from calq_common.progress import Progress, progress_bar
 from calq_datagen.analysis.sample_view import inspect_sample
-from calq_datagen.analysis.stats import dataset_stats, format_stats, plot_stats, verify_dataset
-from calq_datagen.cli import cli
-from calq_datagen.cli.options import SIZE
+from calq_datagen.analysis.stats import dataset_stats, format_stats, plot_stats
+from calq_datagen.cli.group import cli
+from calq_datagen.cli.options import SIZE, shards_option
 from calq_datagen.run.config import PipelineConfig, load_config
-from calq_datagen.shards import MANIFEST_NAME, SPLITS
+from calq_datagen.shards import MANIFEST_NAME, SPLITS, verify_dataset
 
 BACKENDS = ("loky", "dask")  # calq_datagen.run.backends.BACKENDS, without importing it at start-up
 
@@ -157,13 +158,13 @@ def generate_cmd(
 
 
 @cli.command(name="stats")
-@click.argument("path", type=click.Path(path_type=Path, exists=True))
+@shards_option("Dataset folder (manifest.json), or one shard file.")
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write a PNG.")
-def stats_cmd(path: Path, as_json: bool, plot: Path | None) -> None:
+def stats_cmd(shards: Path, as_json: bool, plot: Path | None) -> None:
     """Samples per split, image shape, statistics and histograms of every label of a dataset
     or shard (WODE, and misalignment_px, depth_error, e_epi, ... where stored)."""
-    stats = dataset_stats(path)
+    stats = dataset_stats(shards)
     if as_json:
         click.echo(json.dumps(stats.to_dict(), indent=2, sort_keys=True))
     else:
@@ -175,17 +176,31 @@ def stats_cmd(path: Path, as_json: bool, plot: Path | None) -> None:
 
 
 @cli.command(name="verify")
-@click.argument("path", type=click.Path(path_type=Path, exists=True))
-def verify_cmd(path: Path) -> None:
+@shards_option("Dataset folder (manifest.json), or one shard file.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
+def verify_cmd(shards: Path, as_json: bool) -> None:
     """Check the schema and checksums of every shard; exit 1 listing the bad ones (or when a
     dataset folder has no manifest: an unfinished or damaged run)."""
-    if path.is_dir() and not (path / MANIFEST_NAME).is_file():
-        click.echo(
-            f"{path}: no manifest: unfinished or damaged (re-run generate with the same "
+    if shards.is_dir() and not (shards / MANIFEST_NAME).is_file():
+        problem = (
+            f"{shards}: no manifest: unfinished or damaged (re-run generate with the same "
             "command to finish it or rebuild the manifest from its shards)"
         )
+        if as_json:
+            click.echo(json.dumps({"ok": False, "checked": 0, "bad": {}, "problem": problem}))
+        else:
+            click.echo(problem)
         sys.exit(1)
-    result = verify_dataset(path)
+    result = verify_dataset(shards)
+    if as_json:
+        record = {
+            "ok": result.ok,
+            "checked": result.checked,
+            "checksums": result.checksums,
+            "bad": {str(k): list(v) for k, v in result.bad.items()},
+        }
+        click.echo(json.dumps(record, sort_keys=True))
+        sys.exit(0 if result.ok else 1)
     if result.ok:
         what = "schema and checksums" if result.checksums else "schema (no manifest)"
         click.echo(f"ok: {result.checked} shard(s), {what}")
@@ -197,14 +212,18 @@ def verify_cmd(path: Path) -> None:
 
 
 @cli.command(name="inspect")
-@click.argument("path", type=click.Path(path_type=Path, exists=True))
+@shards_option("Dataset folder (manifest.json), or one shard file.")
 @click.option("--index", type=click.IntRange(min=0), required=True, help="Sample number K.")
 @click.option("--split", type=click.Choice(SPLITS), default=None, help="Count within a split.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="PNG to write.")
-def inspect_cmd(path: Path, index: int, split: str | None, out: Path) -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print the sample's record as JSON.")
+def inspect_cmd(shards: Path, index: int, split: str | None, out: Path, as_json: bool) -> None:
     """Write sample K as a PNG: the pair side by side with row guides, its labels and
     disturbance."""
-    info = inspect_sample(path, index, out, split=split)
+    info = inspect_sample(shards, index, out, split=split)
+    if as_json:
+        click.echo(json.dumps({**json_ready(info), "png": str(out)}, sort_keys=True))
+        return
     d = ", ".join(f"{v:+.5f}" for v in info["disturbance"])
     labels = "".join(f" {k} {v:.4g}" for k, v in info["labels"].items())
     group = ""

@@ -28,7 +28,7 @@ import numpy as np
 
 from calq_common.errors import ConfigError, ImageError
 from calq_common.images import read_image, write_image
-from calq_datagen.cli import cli
+from calq_datagen.cli.group import cli
 from calq_datagen.cli.options import DISTURBANCE, calibration_options, open_calibration
 from calq_datagen.formats import write_json
 from calq_datagen.geometry.calibration import StereoCalibration
@@ -106,7 +106,7 @@ def drift(
     calib_path,
     fmt,
     cameras,
-    rectified,
+    rectified_calib,
     image_size,
     units,
     lefts,
@@ -122,7 +122,7 @@ def drift(
         raise ConfigError("give --left L --right R pairs, as many of each")
     if out.exists() and not overwrite:
         raise ConfigError(f"{out}: exists (pass --overwrite to replace it)")
-    calib = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
+    calib = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)
     record = drift_pairs(calib, list(zip(lefts, rights, strict=True)), disturbance, out)
     if as_json:
         click.echo(json.dumps(record))

@@ -23,8 +23,8 @@ import numpy as np
 
 from calq_common.errors import ImageError
 from calq_common.images import read_image, write_image
-from calq_datagen.cli import cli
-from calq_datagen.cli.options import DISTURBANCE, SIZE, calibration_options, open_calibration
+from calq_datagen.cli.group import cli
+from calq_datagen.cli.options import D_THR, DISTURBANCE, SIZE, calibration_options, open_calibration
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import DOF_NAMES, apply_disturbance
 from calq_datagen.geometry.harm import DEFAULT_DISPARITIES_PX, HarmLabels
@@ -42,7 +42,6 @@ from calq_datagen.geometry.tolerance import (
 from calq_datagen.geometry.transforms import DEFAULT_ALPHA
 from calq_datagen.geometry.wode import dof_weights, wode_label
 
-_POSITIVE = click.FloatRange(min=0.0, min_open=True)
 F = TypeVar("F", bound=Callable[..., Any])
 
 
@@ -68,7 +67,7 @@ class DisparitiesType(click.ParamType):
 class PositiveType(click.ParamType):
     """A finite number > 0."""
 
-    name = "number"
+    name = "float"
 
     def convert(
         self, value: Any, param: click.Parameter | None, ctx: click.Context | None
@@ -137,6 +136,11 @@ def harm_record(labels: HarmLabels, geometry: str) -> dict[str, Any]:
     }
 
 
+def _threshold(d_thr: float | tuple[float, ...]) -> float | np.ndarray:
+    """A ``--d-thr`` value as :func:`wode_label` takes it: a number, or the (6,) vector."""
+    return np.asarray(d_thr, dtype=np.float64) if isinstance(d_thr, tuple) else d_thr
+
+
 def _floats(a: np.ndarray) -> list[float]:
     return [float(v) for v in a]
 
@@ -148,7 +152,13 @@ def _dof_line(name: str, values: np.ndarray, unit: str) -> str:
 
 @cli.command(name="wode")
 @calibration_options("Calibration file or folder (KITTI, EuRoC, Kalibr, OpenCV, calq JSON).")
-@click.option("--d-thr", "d_thr", type=_POSITIVE, required=True, help="Threshold d_thr (> 0).")
+@click.option(
+    "--d-thr",
+    "d_thr",
+    type=D_THR,
+    required=True,
+    help="Threshold d_thr: one number or x,y,z,alpha,beta,gamma (metres, radians; > 0).",
+)
 @click.option(
     "--disturbance",
     type=DISTURBANCE,
@@ -161,10 +171,10 @@ def wode(
     calib_path: Path,
     fmt: str,
     cameras: tuple[str, str] | None,
-    rectified: bool,
+    rectified_calib: bool,
     image_size: tuple[int, int] | None,
     units: str,
-    d_thr: float,
+    d_thr: float | tuple[float, ...],
     disturbance: np.ndarray | None,
     geometry: str,
     disparities: tuple[float, ...],
@@ -172,9 +182,9 @@ def wode(
 ) -> None:
     """WODE normalisation of a calibration, and the labels of a disturbance: WODE and the harm
     labels (vertical misalignment in px, depth error in %; --geometry, default drift)."""
-    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)
     d = disturbance if disturbance is not None else np.zeros(6)
-    label = wode_label(calibration, d, d_thr)
+    label = wode_label(calibration, d, _threshold(d_thr))
     result: dict[str, Any] = {
         "delta_thr": label.delta_thr,
         "weights_thr": _floats(label.weights_thr),
@@ -231,7 +241,9 @@ def _read_for(calibration: StereoCalibration, path: Path) -> np.ndarray:
     default=None,
     help="Disturbance x,y,z,alpha,beta,gamma (metres, radians); default none.",
 )
-@click.option("--d-thr", "d_thr", type=_POSITIVE, default=None, help="Also label with d_thr.")
+@click.option(
+    "--d-thr", "d_thr", type=D_THR, default=None, help="Also label with d_thr (one or six)."
+)
 @click.option("--output-size", type=SIZE, default=None, help="Output WxH (default raw size).")
 @click.option(
     "--alpha",
@@ -241,7 +253,12 @@ def _read_for(calibration: StereoCalibration, path: Path) -> np.ndarray:
     help="Rectification free scaling (fisheye balance).",
 )
 @click.option(
-    "--method", type=click.Choice(METHODS), default="fast", show_default=True, help="Remap path."
+    "--remap",
+    "method",
+    type=click.Choice(METHODS),
+    default="fast",
+    show_default=True,
+    help="Remap path (a pipeline's method:).",
 )
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output folder."
@@ -252,13 +269,13 @@ def rectify(
     calib_path: Path,
     fmt: str,
     cameras: tuple[str, str] | None,
-    rectified: bool,
+    rectified_calib: bool,
     image_size: tuple[int, int] | None,
     units: str,
     left_path: Path,
     right_path: Path,
     disturbance: np.ndarray | None,
-    d_thr: float | None,
+    d_thr: float | tuple[float, ...] | None,
     output_size: tuple[int, int] | None,
     alpha: float,
     method: str,
@@ -271,14 +288,14 @@ def rectify(
     made: writes DIR/left.png, DIR/right.png and DIR/rectify.json (crop, disturbance, delta;
     wode with --d-thr; the harm labels of the disturbance in --geometry, default drift, in
     full-size rectified pixels)."""
-    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)
     left, right = (_read_for(calibration, p) for p in (left_path, right_path))
     d = disturbance if disturbance is not None else np.zeros(6)
     believed = apply_disturbance(calibration, d)
     pair = rectify_pair(left, right, believed, RectificationSpec(output_size, alpha, method))
     record: dict[str, Any] = {"crop": [int(v) for v in pair.crop], "disturbance": _floats(d)}
     if d_thr is not None:
-        label = wode_label(calibration, d, d_thr)
+        label = wode_label(calibration, d, _threshold(d_thr))
         record.update(delta=label.delta, wode=label.wode, delta_thr=label.delta_thr, d_thr=d_thr)
     else:
         record["delta"] = float(np.sum(np.abs(dof_weights(calibration, d) * d)))
@@ -386,7 +403,7 @@ def threshold(
     calib_path: Path,
     fmt: str,
     cameras: tuple[str, str] | None,
-    rectified: bool,
+    rectified_calib: bool,
     image_size: tuple[int, int] | None,
     units: str,
     max_misalignment_px: float | None,
@@ -401,7 +418,7 @@ def threshold(
     if max_misalignment_px is None and max_depth_error is None:
         raise click.UsageError("expected --max-misalignment-px or --max-depth-error (or both)")
     tolerance = Tolerance(max_misalignment_px, max_depth_error)
-    calibration = open_calibration(calib_path, fmt, cameras, rectified, image_size, units)
+    calibration = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)
     result = tolerance_thresholds(calibration, tolerance, geometry, disparities, alpha)
     if as_json:
         click.echo(json.dumps(threshold_record(result), allow_nan=False))

@@ -17,10 +17,10 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
-from calq_common.errors import ConfigError
 from calq_common.progress import Progress, progress_bar
-from calq_datagen.cli import cli
 from calq_datagen.cli.dataset import rendering_progress
+from calq_datagen.cli.group import cli
+from calq_datagen.cli.options import D_THR
 from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.geometry.disturbance import d_thr_vector
 from calq_datagen.odometry.evaluate import evaluate_odometry, sequence_frames
@@ -31,19 +31,6 @@ from calq_datagen.run.frames import open_frames
 
 if TYPE_CHECKING:
     from calq_check.check import Predictor
-
-
-def _d_thr(value: str) -> tuple[float, ...]:
-    """(6,) threshold of ``--d-thr`` (one number for every DoF, or six)."""
-    try:
-        parts = [float(v) for v in str(value).split(",")]
-        vector = d_thr_vector(parts)  # the generator's own check: one or six positive numbers
-    except (ValueError, ConfigError):
-        raise click.BadParameter(
-            f"expected a positive number or 6 comma-separated positive numbers, got {value!r}",
-            param_hint="--d-thr",
-        ) from None
-    return tuple(float(v) for v in vector)
 
 
 @dataclass(frozen=True)
@@ -169,6 +156,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 @click.option(
     "--d-thr",
     "d_thr",
+    type=D_THR,
     required=True,
     help="Disturbance threshold: one number or x,y,z,alpha,beta,gamma (metres, radians).",
 )
@@ -226,7 +214,7 @@ def odometry_cmd(
     pipeline: str,
     data_root: Path | None,
     trials: int,
-    d_thr: str,
+    d_thr: float | tuple[float, ...],
     range_factor: float,
     max_frames: int | None,
     sequence: str | None,
@@ -246,7 +234,7 @@ def odometry_cmd(
     Writes OUT/trials.csv, OUT/summary.json (Spearman of ATE with WODE and e_epi, the 2 sigma
     rule's accuracy and precision) and plots. Re-running the same command resumes.
     """
-    threshold = _d_thr(d_thr)
+    threshold = tuple(float(v) for v in d_thr_vector(d_thr))
     config = load_config(pipeline, data_root=data_root)
     odometry = OdometryConfig(
         trials=trials,

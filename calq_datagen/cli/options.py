@@ -1,5 +1,6 @@
-"""Click parameter types and option groups shared by the verbs: sizes, vectors, camera pairs,
-the calibration options."""
+"""Click parameter types and option groups shared by calq-datagen's verbs: sizes, vectors,
+camera pairs, the calibration options (the last three shared with every calq CLI through
+:mod:`calq_common.cli`)."""
 
 from __future__ import annotations
 
@@ -11,29 +12,26 @@ from typing import Any, TypeVar
 import click
 import numpy as np
 
+from calq_common.cli import CAMERAS, SIZE
+from calq_common.cli import calibration_options as common_calibration_options
+from calq_common.errors import ConfigError
 from calq_datagen.formats import FORMATS, UNITS, CalibrationWarning, load_calibration
 from calq_datagen.geometry.calibration import StereoCalibration
+from calq_datagen.geometry.disturbance import d_thr_vector
+
+__all__ = [
+    "CAMERAS",
+    "DISTURBANCE",
+    "D_THR",
+    "SIZE",
+    "VectorType",
+    "calibration_options",
+    "d_thr_text",
+    "open_calibration",
+    "shards_option",
+]
 
 F = TypeVar("F", bound=Callable[..., Any])
-
-
-class SizeType(click.ParamType):
-    """``WxH`` in pixels, e.g. ``696x256``; returns ``(width, height)``."""
-
-    name = "WxH"
-
-    def convert(
-        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
-    ) -> tuple[int, int]:
-        if isinstance(value, tuple):
-            return value
-        try:
-            w, h = (int(v) for v in str(value).lower().split("x"))
-        except ValueError:
-            self.fail(f"expected WxH with two positive integers, got {value!r}", param, ctx)
-        if w <= 0 or h <= 0:
-            self.fail(f"expected WxH with two positive integers, got {value!r}", param, ctx)
-        return (w, h)
 
 
 class VectorType(click.ParamType):
@@ -57,80 +55,59 @@ class VectorType(click.ParamType):
         return np.asarray(parts, dtype=np.float64)
 
 
-class CameraPairType(click.ParamType):
-    """Two camera numbers or Kalibr names, e.g. ``02,03`` or ``cam1,cam2``; returns
-    ``("02", "03")`` (numbers zero-padded) or ``("cam1", "cam2")``."""
+class DThrType(click.ParamType):
+    """The threshold ``d_thr``: one positive number for every DoF (returned as a float) or six,
+    ``x,y,z,alpha,beta,gamma`` (a tuple), metres and radians, as a pipeline's ``d_thr:``."""
 
-    name = "A,B"
+    name = "D_THR"
 
     def convert(
         self, value: Any, param: click.Parameter | None, ctx: click.Context | None
-    ) -> tuple[str, ...]:
-        if isinstance(value, tuple):
+    ) -> float | tuple[float, ...]:
+        if isinstance(value, float | tuple):
             return value
-        parts = [p.strip() for p in str(value).split(",")]
-        ok = all(p.isdigit() or (p.startswith("cam") and p[3:].isdigit()) for p in parts)
-        if len(parts) != 2 or not ok:
+        try:
+            parts = [float(v) for v in str(value).split(",")]
+            vector = d_thr_vector(parts)  # the generator's own check
+        except (ValueError, ConfigError):
             self.fail(
-                f"expected two camera numbers like 02,03 or names like cam0,cam2, got {value!r}",
+                f"expected a positive number or 6 comma-separated positive numbers, got {value!r}",
                 param,
                 ctx,
             )
-        return tuple(p.zfill(2) if p.isdigit() else p for p in parts)
+        if len(parts) == 1:
+            return float(vector[0])
+        return tuple(float(v) for v in vector)
 
 
-SIZE = SizeType()
+def d_thr_text(d_thr: float | tuple[float, ...]) -> str:
+    """``0.05`` or ``0.002,0.003,...``: a ``--d-thr`` value as it is written."""
+    if isinstance(d_thr, tuple):
+        return ",".join(f"{v:g}" for v in d_thr)
+    return f"{d_thr:g}"
+
+
 DISTURBANCE = VectorType(6, "x,y,z,a,b,g")
-CAMERAS = CameraPairType()
+D_THR = DThrType()
 
 
-def calibration_options(calib_help: str | None = None) -> Callable[[F], F]:
-    """Decorator adding ``--format --cameras --rectified --image-size --units`` (the arguments
-    of :func:`open_calibration`), and ``--calib`` (parameter ``calib_path``) with
-    ``calib_help``."""
+def calibration_options(calib_help: str | None = None, required: bool = True) -> Callable[[F], F]:
+    """:func:`calq_common.cli.calibration_options` with calq's formats and units: ``--calib``
+    (parameter ``calib_path``; with ``calib_help``), ``--format --cameras --rectified-calib
+    --image-size --units`` (the arguments of :func:`open_calibration`)."""
+    return common_calibration_options(lambda: FORMATS, lambda: list(UNITS), calib_help, required)
 
-    def decorate(f: F) -> F:
-        f = click.option(
-            "--units",
-            type=click.Choice(list(UNITS)),
-            default="m",
-            show_default=True,
-            help="Length unit of the file's translations (OpenCV: the board's square size).",
-        )(f)
-        f = click.option(
-            "--image-size",
-            type=SIZE,
-            default=None,
-            help="Image size WxH for calibration files that do not record it (OpenCV).",
-        )(f)
-        f = click.option(
-            "--rectified", is_flag=True, help="KITTI: the calibration of rectified images."
-        )(f)
-        f = click.option(
-            "--cameras",
-            type=CAMERAS,
-            default=None,
-            help="Camera pair: KITTI numbers (default 02,03) or Kalibr names (default cam0,cam1).",
-        )(f)
-        f = click.option(
-            "--format",
-            "fmt",
-            type=click.Choice(["auto", *FORMATS]),
-            default="auto",
-            show_default=True,
-            help="Calibration format; auto detects it from the folder, file name or content.",
-        )(f)
-        if calib_help is not None:
-            f = click.option(
-                "--calib",
-                "calib_path",
-                required=True,
-                type=click.Path(path_type=Path),
-                help=calib_help,
-            )(f)
-        return f
 
-    return decorate
+def shards_option(help: str, required: bool = True) -> Callable[[F], F]:
+    """``--shards`` (parameter ``shards``): the dataset a verb reads, a folder (or one shard
+    file) that must exist; every calq CLI names a dataset so."""
+    return click.option(
+        "--shards",
+        "shards",
+        type=click.Path(path_type=Path, exists=True),
+        required=required,
+        help=help,
+    )
 
 
 def open_calibration(

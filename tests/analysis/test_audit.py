@@ -253,12 +253,12 @@ def _run(capsys, *args: str) -> tuple[int, str, str]:
 def test_cli_text_json_and_plot(tmp_path, capsys):
     _, d, brightness = _inputs(7)
     _write(tmp_path / "ds", brightness / 100.0, brightness, d)
-    code, out, _ = _run(capsys, "audit", tmp_path / "ds", "--plot", tmp_path / "a.png")
+    code, out, _ = _run(capsys, "audit", "--shards", tmp_path / "ds", "--plot", tmp_path / "a.png")
     assert code == 0
     assert "view_rotation_deg" in out and "r wode" in out
     assert "wode: leak: sigma from nuisances" in out
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    code, out, _ = _run(capsys, "audit", tmp_path / "ds", "--json", "--split", "train")
+    code, out, _ = _run(capsys, "audit", "--shards", tmp_path / "ds", "--json", "--split", "train")
     doc = json.loads(out)
     assert code == 0 and doc["n"] == N and doc["split"] == "train"
     assert set(doc["nuisances"]) == set(NUISANCES)
@@ -272,13 +272,13 @@ def test_cli_text_json_and_plot(tmp_path, capsys):
     [
         ("missing", (), "no such dataset folder"),
         ("empty", (), "no shards found"),
-        ("ds", ("--split", "bogus"), "unknown split 'bogus'"),
+        ("ds", ("--split", "bogus"), "'bogus' is not one of 'train'"),
     ],
 )
 def test_cli_errors_are_one_line(tmp_path, capsys, where, extra, message):
     (tmp_path / "empty").mkdir()
     _, d, brightness = _inputs(8, n=12)
     _write(tmp_path / "ds", np.zeros(12), brightness, d)
-    code, out, err = _run(capsys, "audit", tmp_path / where, *extra)
+    code, out, err = _run(capsys, "audit", "--shards", tmp_path / where, *extra)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and message in err

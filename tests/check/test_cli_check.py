@@ -1,5 +1,5 @@
-"""``calq-check check`` end to end on a KITTI-trained checkpoint, its one-line errors, and the
-``calq-train check`` / ``monitor`` aliases."""
+"""``calq-check check`` end to end on a KITTI-trained checkpoint, its one-line errors, and
+calq-train without check / monitor of its own."""
 
 from __future__ import annotations
 
@@ -91,24 +91,16 @@ def test_pair_of_the_wrong_size_is_one_line(capsys, tmp_path_factory, kitti_ckpt
 
 
 @pytest.mark.parametrize("verb", ["check", "monitor"])
-def test_calq_train_aliases_say_the_new_name_and_run_it(capsys, verb, kitti_ckpt, tmp_path):
+def test_judging_is_calq_check_alone(capsys, verb):
+    """calq-train has no check / monitor of its own (one grammar: one verb, one CLI); its
+    error names the verb in one line, exit code 2."""
     from calq_train.cli import main as train_main
 
-    args = {
-        "check": ["check", "--checkpoint", kitti_ckpt, "--left", LEFT, "--right", RIGHT],
-        "monitor": ["monitor", KITTI_EXTRACT.parent, "--kind", "kitti", "--checkpoint", kitti_ckpt],
-    }[verb]
     with pytest.raises(SystemExit) as info:
-        train_main([str(a) for a in [*args, "--max-wode", 0.5]])
-    out, err = capsys.readouterr()
-    assert info.value.code == 0, err
-    assert err.splitlines()[0] == f"calq-train {verb} is now calq-check {verb}"
-    code, new_out, _ = run_cli(capsys, *args, "--max-wode", 0.5)
-    assert code == 0 and new_out == out
-    with pytest.raises(SystemExit) as info:
-        train_main([verb, "--checkpoint", tmp_path / "nope.pt", "--left", LEFT])
+        train_main([verb, "--left", str(LEFT)])
     _, err = capsys.readouterr()
-    assert info.value.code == 2 and err.splitlines()[0].endswith(f"now calq-check {verb}")
+    assert info.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert err.startswith("calq-train: error:") and verb in err
 
 
 def test_console_script_exit_code(tmp_path):

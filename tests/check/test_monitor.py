@@ -96,7 +96,7 @@ def test_check_pairs_on_the_command_line(capsys, ckpt, pairs, tmp_path):
     )
     assert code == 0 and json.loads(out)["frames_used"] == N_PAIRS
     code, out, _ = run_cli(
-        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--limit", "2"
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--max-frames", "2"
     )
     assert code == 0 and len(json.loads(out)["frames"]) == 2
     bare = tmp_path / "bare.pt"  # no per-k sigmas: independence assumed, and said
@@ -311,7 +311,7 @@ def test_a_source_root_without_its_kind_gets_the_kinds_that_fit(
     sequence.render_sequence(tmp_path / "syn", frames=2, seed=0, image_size=(128, 128))
     code, _, err = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", tmp_path / "syn")
     assert_one_line_error(
-        code, err, "looks like a synthetic or kitti source: give --source synthetic (or kitti)"
+        code, err, "looks like a synthetic or kitti source: give --kind synthetic (or kitti)"
     )
     code, _, err = run_cli(
         capsys, "monitor", tmp_path / "syn", "--checkpoint", ckpt, "--kind", "euroc"
@@ -374,7 +374,7 @@ def test_the_text_names_the_method_the_calibration_and_what_would_decide(
     capsys, ckpt, pairs, tmp_path
 ):
     code, out, err = run_cli(
-        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--limit", "2", *TOLERANCE
+        capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--max-frames", "2", *TOLERANCE
     )
     assert code == 0, err
     lines = out.splitlines()
@@ -388,9 +388,9 @@ def test_the_text_names_the_method_the_calibration_and_what_would_decide(
     code, out, _ = run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, *TOLERANCE)
     assert "to decide" not in out  # decided
     doc = json.loads(
-        run_cli(capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--limit", "2")[
-            1
-        ]
+        run_cli(
+            capsys, "check", "--checkpoint", ckpt, "--pairs", pairs, "--json", "--max-frames", "2"
+        )[1]
     )
     assert doc["method"] == f"CalQNet {ckpt} (arch calqnet)"
     assert doc["calibration_from"] == "the trained rig's, stored in the checkpoint"

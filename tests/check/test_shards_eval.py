@@ -234,7 +234,7 @@ def test_tolerance_is_in_full_size_pixels(drift_shards, tmp_path) -> None:
         (["--shards", "{missing}"], "manifest not found"),
         (["--shards", "{shards}", "--split", "sequence"], "has no samples"),
         (["--shards", "{shards}", "--split", "bogus"], "--split"),
-        (["--shards", "{shards}", "--limit", "0"], "--limit"),
+        (["--shards", "{shards}", "--max-samples", "0"], "--max-samples"),
         (["--shards", "{shards}", "--band-px", "0"], "--band-px"),
     ],
 )

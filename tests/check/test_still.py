@@ -94,14 +94,14 @@ def test_a_still_stream_does_not_decide_on_repeats_and_says_so(capsys, euroc_ckp
     assert "not decided: uncertain over 40 frames, 1 independent (still scene)" in out
     assert "(a still scene counts once: more frames need the view to change)" in out
     code, out, _ = run_cli(
-        capsys, "check", "--checkpoint", euroc_ckpt, "--pairs", EUROC_STREAM, "--source",
+        capsys, "check", "--checkpoint", euroc_ckpt, "--pairs", EUROC_STREAM, "--kind",
         "euroc", *TOLERANCE,
     )  # fmt: skip
     assert "median over 40 pairs (" in out
     assert "not decided -- 40 frames, 1 independent (still scene):" in out
     code, out, _ = run_cli(
-        capsys, "check", "--checkpoint", euroc_ckpt, "--pairs", EUROC_STREAM, "--source",
-        "euroc", "--json", "--limit", "5",
+        capsys, "check", "--checkpoint", euroc_ckpt, "--pairs", EUROC_STREAM, "--kind",
+        "euroc", "--json", "--max-frames", "5",
     )  # fmt: skip
     doc = json.loads(out)
     assert doc["frames_used"] == 5 and doc["independent_frames"] == 1 and doc["still_scene"]

@@ -56,7 +56,7 @@ def test_show_kitti_raw_prints_the_summary(capsys):
 
 def test_show_kitti_rectified_and_camera_pair(capsys):
     code, out, _ = _run(
-        ["calib", "show", str(KITTI_DATE), "--rectified", "--cameras", "00,01"], capsys
+        ["calib", "show", str(KITTI_DATE), "--rectified-calib", "--cameras", "00,01"], capsys
     )
     assert code == 0
     assert "1242x375 px" in out and "rotation angle:   0.0000 deg" in out
@@ -94,7 +94,7 @@ def test_opencv_without_size_is_one_line_error(capsys):
         ["--cameras", "2"],
         ["--image-size", "12x"],
         ["--format", "matlab"],
-        ["--rectified"],  # EuRoC has no rectified mode
+        ["--rectified-calib"],  # EuRoC has no rectified mode
     ],
 )
 def test_bad_options_are_one_line_errors(args, capsys):
@@ -179,7 +179,7 @@ def test_show_lists_all_cameras_and_the_transform_of_any_pair(tmp_path, capsys):
 
 
 def test_show_rectified_says_none_and_units_convert_with_a_one_line_warning(tmp_path, capsys):
-    code, out, _ = _run(["calib", "show", str(KITTI_DATE), "--rectified"], capsys)
+    code, out, _ = _run(["calib", "show", str(KITTI_DATE), "--rectified-calib"], capsys)
     assert code == 0 and "distortion model: none (rectified)" in out
     calib = load_calibration(KITTI_CALIB)
     code, out, err = _run(["calib", "show", str(KITTI_CALIB), "--units", "mm"], capsys)

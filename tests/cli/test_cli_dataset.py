@@ -66,18 +66,18 @@ def test_end_to_end_generate_stats_verify_inspect(tmp_path, capsys):
     summary = json.loads(text)
     assert code == 0 and summary["generated_shards"] == 0 and summary["kept_shards"] == 3
     assert summary["totals"]["all"] == 18 and len(summary["config_hash"]) == 64
-    code, text, _ = run(capsys, "stats", str(out), "--plot", str(out / "stats.png"))
+    code, text, _ = run(capsys, "stats", "--shards", str(out), "--plot", str(out / "stats.png"))
     assert code == 0 and "[train] 8 samples, images 64x24x3" in text and "wode min" in text
     assert (out / "stats.png").read_bytes()[:4] == b"\x89PNG"
-    code, text, _ = run(capsys, "stats", str(out), "--json")
+    code, text, _ = run(capsys, "stats", "--shards", str(out), "--json")
     stats = json.loads(text)
     assert code == 0 and stats["total"] == 18 and stats["splits"]["seen"]["n"] == 8
-    code, text, _ = run(capsys, "stats", str(shard_paths(out, "test")[0]))
+    code, text, _ = run(capsys, "stats", "--shards", str(shard_paths(out, "test")[0]))
     assert code == 0 and "[test] 2 samples" in text
-    code, text, _ = run(capsys, "verify", str(out))
+    code, text, _ = run(capsys, "verify", "--shards", str(out))
     assert code == 0 and text.startswith("ok")
     code, text, _ = run(
-        capsys, "inspect", str(out), "--index", "3", "--out", str(tmp_path / "p.png")
+        capsys, "inspect", "--shards", str(out), "--index", "3", "--out", str(tmp_path / "p.png")
     )
     assert code == 0 and "wode" in text and (tmp_path / "p.png").is_file()
     # the stored label of sample 3 is WODE of disturbance_for(seed, 3) with the calibration
@@ -98,7 +98,7 @@ def test_flipped_byte_is_caught_by_verify(tmp_path, capsys):
     data = bytearray(shard.read_bytes())
     data[len(data) * 2 // 3] ^= 0x10
     shard.write_bytes(bytes(data))
-    code, text, _ = run(capsys, "verify", str(out))
+    code, text, _ = run(capsys, "verify", "--shards", str(out))
     assert code == 1
     assert "1 bad shard(s)" in text and "train/shard-00001.h5" in text and "checksum" in text
 
@@ -190,18 +190,18 @@ def test_existing_output_with_other_config_exit_2(tmp_path, capsys):
     code, _, err = run(capsys, *args, "--seed", "9")
     assert code == 2 and err.count("\n") == 1 and "another config" in err
     assert read_manifest(out) == before
-    assert run(capsys, "verify", str(out))[0] == 0
+    assert run(capsys, "verify", "--shards", str(out))[0] == 0
 
 
 def test_bad_stats_and_inspect_arguments_exit_2(tmp_path, capsys):
-    code, _, err = run(capsys, "stats", str(tmp_path))
+    code, _, err = run(capsys, "stats", "--shards", str(tmp_path))
     assert code == 2 and "no shards found" in err
-    code, _, err = run(capsys, "verify", str(tmp_path / "missing"))
+    code, _, err = run(capsys, "verify", "--shards", str(tmp_path / "missing"))
     assert code == 2
     junk = tmp_path / "shard-00000.h5"
     junk.write_bytes(b"junk")
     code, _, err = run(
-        capsys, "inspect", str(junk), "--index", "0", "--out", str(tmp_path / "x.png")
+        capsys, "inspect", "--shards", str(junk), "--index", "0", "--out", str(tmp_path / "x.png")
     )
     assert code == 2 and "not a readable HDF5 shard" in err
 

@@ -121,7 +121,7 @@ def test_wode_text_and_format_options(capsys):
             "wode",
             "--calib",
             str(KITTI_CALIB),
-            "--rectified",
+            "--rectified-calib",
             "--cameras",
             "02,03",
             "--d-thr",
@@ -200,7 +200,7 @@ def test_rectify_writes_the_sample_pair_and_record(tmp_path, capsys):
 
 def test_rectify_defaults_no_disturbance_no_label(tmp_path, capsys):
     out = tmp_path / "plain"
-    code, stdout, _ = _run(_rectify_args(out, "--method", "reference"), capsys)
+    code, stdout, _ = _run(_rectify_args(out, "--remap", "reference"), capsys)
     assert code == 0 and "crop:" in stdout
     record = json.loads((out / "rectify.json").read_text())
     assert record["disturbance"] == [0.0] * 6 and record["delta"] == 0.0

@@ -11,12 +11,11 @@ import pytest
 import yaml
 
 from calq_common.errors import ConfigError
-from calq_datagen.analysis.stats import verify_dataset
 from calq_datagen.cli import main
 from calq_datagen.run.config import SequenceSplitConfig, from_dict
 from calq_datagen.run.generate import RunOptions, generate
 from calq_datagen.run.plan import disturbance_for
-from calq_datagen.shards import ShardReader, read_manifest, shard_paths
+from calq_datagen.shards import ShardReader, read_manifest, shard_paths, verify_dataset
 from calq_datagen.synthetic.render import first_unseen_frame
 
 G, K = 2, 3
@@ -117,13 +116,25 @@ def test_a_rerun_keeps_every_shard_and_another_run_is_identical(dataset, tmp_pat
 def test_stats_and_inspect_accept_the_split(dataset, capsys, tmp_path):
     _, out, _ = dataset
     with pytest.raises(SystemExit) as info:
-        main(["stats", str(out), "--json"])
+        main(["stats", "--shards", str(out), "--json"])
     assert info.value.code in (0, None)
     stats = json.loads(capsys.readouterr().out)
     assert stats["splits"]["sequence"]["n"] == G * K
     png = tmp_path / "s.png"
     with pytest.raises(SystemExit) as info:
-        main(["inspect", str(out), "--split", "sequence", "--index", "4", "--out", str(png)])
+        main(
+            [
+                "inspect",
+                "--shards",
+                str(out),
+                "--split",
+                "sequence",
+                "--index",
+                "4",
+                "--out",
+                str(png),
+            ]
+        )
     assert info.value.code in (0, None) and png.is_file()
     assert "sequence 1 position 1" in capsys.readouterr().out
 

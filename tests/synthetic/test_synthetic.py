@@ -229,15 +229,19 @@ def test_synth_verb(tmp_path, capsys, shared_data):
 
     out = tmp_path / "synthetic"
     with pytest.raises(SystemExit) as exit_:
-        main(["synth", "--out", str(out), "--frames", "2", "--seed", "3", "--image-size", "232x85"])
+        main(
+            ["synth", "--out", str(out), "--frames", "2", "--seed", "3", "--render-size", "232x85"]
+        )
     assert exit_.value.code == 0
     assert "rendered 2 pairs (232x85, seed 3)" in capsys.readouterr().out
     img = read_image(out / sy.DATE / sy.DRIVE / "image_03" / "data" / "0000000001.png")
     assert img.shape == (85, 232, 3)
     with pytest.raises(SystemExit) as exit_:
-        main(["synth", "--out", str(out), "--frames", "2", "--seed", "3", "--image-size", "232x85"])
+        main(
+            ["synth", "--out", str(out), "--frames", "2", "--seed", "3", "--render-size", "232x85"]
+        )
     assert exit_.value.code == 0 and "reused" in capsys.readouterr().out
-    for bad in (["--image-size", "12xq"], ["--calib", str(KALIBR_CAMCHAIN)], ["--frames", "0"]):
+    for bad in (["--render-size", "12xq"], ["--calib", str(KALIBR_CAMCHAIN)], ["--frames", "0"]):
         with pytest.raises(SystemExit) as exit_:
             main(["synth", "--out", str(tmp_path / "x"), *bad])
         assert exit_.value.code == 2

@@ -66,7 +66,7 @@ def test_eval_export_on_generated_kitti_shards(capsys, tmp_path_factory, tmp_pat
 
     for fmt, name in (("torchscript", "m.pt"), ("onnx", "m.onnx")):
         code, out, err = run_cli(
-            capsys, "export", "--checkpoint", ckpt, "--format", fmt, "--out", tmp_path / name
+            capsys, "export", "--checkpoint", ckpt, "--to", fmt, "--out", tmp_path / name
         )
         assert code == 0, err
         assert (tmp_path / name).is_file() and "max |diff|" in out
@@ -77,7 +77,7 @@ def test_not_a_checkpoint_is_one_line(capsys, tmp_path):
     junk.write_text("hello")
     for verb in (
         ["eval", "--checkpoint", junk, "--shards", tmp_path, "--out", tmp_path / "e"],
-        ["export", "--checkpoint", junk, "--format", "onnx", "--out", tmp_path / "x.onnx"],
+        ["export", "--checkpoint", junk, "--to", "onnx", "--out", tmp_path / "x.onnx"],
     ):
         code, _, err = run_cli(capsys, *verb)
         assert_one_line_error(code, err, "junk.pt", "not a CalQNet checkpoint")

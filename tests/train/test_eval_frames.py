@@ -45,8 +45,8 @@ def test_eval_frames_table_predictions_and_stored_sigmas(capsys, seq_run, tmp_pa
     out = tmp_path / "eval"
     code, text, err = run_cli(
         capsys, "eval", "--checkpoint", ckpt, "--shards", shards, "--split", "sequence",
-        "--out", out, "--workers", 0, "--device", "cpu", "--frames", 5, "--frames", 1,
-        "--frames", 3, "--store-sigma",
+        "--out", out, "--workers", 0, "--device", "cpu", "--window", 5, "--window", 1,
+        "--window", 3, "--store-sigma",
     )  # fmt: skip
     assert code == 0, err
     metrics = json.loads((out / "metrics.json").read_text())
@@ -99,13 +99,13 @@ def test_eval_frames_errors_are_one_line(capsys, seq_run, tmp_path):
     run, shards = seq_run
     common = ["eval", "--checkpoint", run / "best.pt", "--shards", shards, "--out", tmp_path]
     common += ["--workers", 0, "--device", "cpu"]
-    code, _, err = run_cli(capsys, *common, "--frames", 3)
-    assert_one_line_error(code, err, "--frames", "'test'", "no sequence_id")
-    code, _, err = run_cli(capsys, *common, "--split", "sequence", "--frames", 6)
+    code, _, err = run_cli(capsys, *common, "--window", 3)
+    assert_one_line_error(code, err, "--window", "'test'", "no sequence_id")
+    code, _, err = run_cli(capsys, *common, "--split", "sequence", "--window", 6)
     assert_one_line_error(code, err, "no group of the split has 6 frames (the longest has 5)")
-    code, _, err = run_cli(capsys, *common, "--split", "sequence", "--frames", 0)
-    assert_one_line_error(code, err, "--frames", "positive")
+    code, _, err = run_cli(capsys, *common, "--split", "sequence", "--window", 0)
+    assert_one_line_error(code, err, "--window", "positive")
     code, _, err = run_cli(capsys, *common, "--split", "sequence", "--store-sigma")
-    assert_one_line_error(code, err, "--store-sigma", "--frames K")
+    assert_one_line_error(code, err, "--store-sigma", "--window K")
     code, _, err = run_cli(capsys, *common, "--split", "train", "--store-sigma")
     assert_one_line_error(code, err, "--store-sigma", "'train'")

@@ -221,7 +221,7 @@ def test_damaged_hdf5_metadata_is_one_line_naming_the_shard(tmp_path, capsys):
     shard = root / "train" / "shard-00000.h5"
     _metadata_flip(shard)
     with pytest.raises(SystemExit) as info:
-        datagen_main(["verify", str(root)])
+        datagen_main(["verify", "--shards", str(root)])
     out, err = capsys.readouterr()
     assert info.value.code == 1 and "Traceback" not in out + err
     assert "train/shard-00000.h5: " in out and "damaged shard" in out
