@@ -45,7 +45,7 @@ from calq_datagen.geometry.calibration import StereoCalibration
 from calq_datagen.run.backends import BACKENDS, execute
 from calq_datagen.run.config import PipelineConfig
 from calq_datagen.run.frames import open_frames, probe_channels
-from calq_datagen.run.info import dataset_info, rectification_of
+from calq_datagen.run.info import dataset_info
 from calq_datagen.run.output import (
     ShardResult,
     finish_output,
@@ -197,31 +197,22 @@ def _run_spec(
     plan: Plan,
 ) -> RunSpec:
     """The recipe every task shares: sample settings, image shape and the shards' info."""
-    rectification = rectification_of(config)
     sequence = None
     if config.sequence_split is not None:
         sequence = SequenceSplitLayout(plan.start_of(SEQUENCE_SPLIT), config.sequence_split.frames)
     info = dataset_info(config, calib, channels)
     spec = RunSpec(
         out=str(out.resolve()),
-        seed=config.seed,
-        d_thr=info.d_thr,
-        range_factor=config.range_factor,
-        rectification=rectification,
-        image_shape=info.image_shape,
-        compression=config.compression,
         info=info,
+        compression=config.compression,
         labels=LabelSpec.of(config),
         with_e_epi=config.with_e_epi,
         skip_bad=skip_bad,
         drift=DriftSettings.of(config),
-        sampling=config.sampling,
         sequence=sequence,
     )
-    high = label_high(spec, calib)
-    return dataclasses.replace(
-        spec, info=dataclasses.replace(info, sampling=config.sampling, label_high=high)
-    )
+    high = label_high(spec, calib)  # None for uniform sampling
+    return dataclasses.replace(spec, info=dataclasses.replace(info, label_high=high))
 
 
 def prepare_run(

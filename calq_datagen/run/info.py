@@ -32,7 +32,7 @@ def delta_thr_of(calib: StereoCalibration, d_thr: Sequence[float]) -> float:
 
 def dataset_info(config: PipelineConfig, calib: StereoCalibration, channels: int) -> DatasetInfo:
     """The :class:`DatasetInfo` of a run of ``config`` on the rig ``calib`` whose images have
-    ``channels`` (uniform sampling: a balanced run adds its ``label_high``,
+    ``channels`` (a balanced run adds its ``label_high``,
     :func:`~calq_datagen.run.sampling.label_high`).
 
     ``labels`` lists the label datasets (the asked ones, then the exact harm labels of the
@@ -67,4 +67,5 @@ def dataset_info(config: PipelineConfig, calib: StereoCalibration, channels: int
         label_thresholds=thresholds,
         disparities_px=tuple(config.disparities_px),
         crop=crop,  # type: ignore[arg-type]
+        sampling=config.sampling,
     )

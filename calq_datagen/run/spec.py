@@ -114,31 +114,52 @@ class RunSpec:
 
     Attributes:
         out: the dataset folder (absolute).
-        seed, d_thr, range_factor: the disturbance draw (seed, the 6 thresholds in metres and
-            radians, the box ``+-f d_thr``).
-        rectification: output size, alpha and method of every sample's rectification.
-        image_shape: ``(H, W, C)`` of the stored images.
+        info: what the shards record (their root attributes, less ``split``), and so the
+            recipe's seed, thresholds, rectification, image shape and sampling (the
+            properties below read them there: one source).
         compression: the shards' image compression.
-        info: what the shards record (their root attributes, less ``split``).
         labels: the labels beyond WODE.
         with_e_epi: also the epipolar error of every sample.
         skip_bad: skip (and list) frames whose images are bad instead of stopping.
         drift: the drift samples' depth and source.
-        sampling: ``"uniform"`` | ``"balanced"``.
         sequence: where the sequence split's samples lie, when the run has one.
     """
 
     out: str
-    seed: int
-    d_thr: tuple[float, ...]
-    range_factor: float
-    rectification: RectificationSpec
-    image_shape: tuple[int, int, int]
-    compression: str
     info: DatasetInfo
+    compression: str = "none"
     labels: LabelSpec = LabelSpec()
     with_e_epi: bool = False
     skip_bad: bool = False
     drift: DriftSettings = field(default_factory=DriftSettings)
-    sampling: str = "uniform"
     sequence: SequenceSplitLayout | None = None
+
+    @property
+    def rectification(self) -> RectificationSpec:
+        """Output size, alpha and method of every sample's rectification."""
+        return self.info.rectification
+
+    @property
+    def seed(self) -> int:
+        """The disturbance seed: sample ``k`` draws from ``default_rng([seed, k])``."""
+        return self.info.seed
+
+    @property
+    def d_thr(self) -> tuple[float, ...]:
+        """The 6 thresholds, metres and radians."""
+        return self.info.d_thr
+
+    @property
+    def range_factor(self) -> float:
+        """``f`` of the disturbance box ``+-f d_thr``."""
+        return self.info.range_factor
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """``(H, W, C)`` of the stored images."""
+        return self.info.image_shape
+
+    @property
+    def sampling(self) -> str:
+        """``"uniform"`` | ``"balanced"``."""
+        return self.info.sampling

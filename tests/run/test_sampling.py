@@ -46,19 +46,8 @@ def _config(root, **extra):
 
 def _spec(sampling: str, sequence: SequenceSplitLayout | None = None) -> RunSpec:
     spec, calib = RectificationSpec(), default_calibration().to_json()
-    info = DatasetInfo(calib, D_THR, 1.0, 1.5, 7, spec, "{}", (512, 1392, 3))
-    return RunSpec(
-        out="/nowhere",
-        seed=7,
-        d_thr=D_THR,
-        range_factor=1.5,
-        rectification=spec,
-        image_shape=(512, 1392, 3),
-        compression="none",
-        info=info,
-        sampling=sampling,
-        sequence=sequence,
-    )
+    info = DatasetInfo(calib, D_THR, 1.0, 1.5, 7, spec, "{}", (512, 1392, 3), sampling=sampling)
+    return RunSpec(out="/nowhere", info=info, sequence=sequence)
 
 
 def _flatness(values: np.ndarray, high: float, bins: int = 5) -> float:
