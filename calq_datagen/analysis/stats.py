@@ -25,7 +25,6 @@ from calq_datagen.shards import (
     ShardReader,
     shard_paths,
 )
-from calq_datagen.shards.verify import verify_dataset as verify_dataset  # until the CLI imports it
 
 PERCENTILES = (5, 25, 50, 75, 95)
 HIST_BIN = 0.1  # WODE histogram bin width
