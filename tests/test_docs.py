@@ -457,7 +457,8 @@ def test_benchmarks_is_what_the_renderer_writes():
         render(stored, stored.get("command", "make bench")), stored.get("generator")
     )
     assert text == (REPO_ROOT / "BENCHMARKS.md").read_text(), (
-        "BENCHMARKS.md differs from python -m bench.run --render"
+        "BENCHMARKS.md differs from what its renderer writes (a new docs/experiments page, or "
+        "changed results): rewrite it with python -m bench.run --render"
     )
 
 
