@@ -169,10 +169,10 @@ def paths_need_not_exist(monkeypatch):
     monkeypatch.setattr(click.Path, "convert", lenient)
 
 
-# The README's commands, and the walkthrough's (parsed too, so that it cannot go stale).
-CALQ_COMMANDS = [
-    c for c in (*readme_commands(), *commands_of(DOCS / "own-rig.md")) if c.program in PROGRAMS
-]
+# The README's commands, and those of the other user documents (parsed too, so that they cannot
+# go stale; not docs/cli.md, generated from the commands, nor the experiments' run logs).
+USER_DOCS = [README, *(p for p in sorted(DOCS.glob("*.md")) if p.name != "cli.md")]
+CALQ_COMMANDS = [c for d in USER_DOCS for c in commands_of(d) if c.program in PROGRAMS]
 
 
 @pytest.mark.parametrize("command", CALQ_COMMANDS, ids=[c.line for c in CALQ_COMMANDS])
