@@ -430,6 +430,28 @@ def test_shards_page_names_exactly_the_schema(heading, expected):
     assert not documented - want, f"docs/shards.md names {sorted(documented - want)}, unknown"
 
 
+def test_shards_page_gives_the_schema_dtypes():
+    import numpy as np
+
+    from calq_datagen.shards import schema
+
+    dtypes = {
+        **dict.fromkeys(schema.IMAGE_DATASETS, np.dtype(np.uint8)),
+        **schema.LABEL_DTYPES,
+        **schema.EXTRA_LABEL_DTYPES,
+        **dict.fromkeys(schema.RECTIFICATION_SHAPES, np.dtype(np.float64)),
+        **schema.SEQUENCE_DATASETS,
+    }
+    section = (DOCS / "shards.md").read_text().split("## Datasets\n", 1)[1].split("\n## ", 1)[0]
+    wrong = []
+    for row in (r for r in section.splitlines() if r.startswith("| `")):
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        for name in re.findall(r"`([^`]+)`", cells[0]):
+            if name in dtypes and cells[1] != dtypes[name].name:
+                wrong.append(f"{name}: {cells[1]}, schema {dtypes[name].name}")
+    assert not wrong, f"docs/shards.md dtypes: {wrong}"
+
+
 # -- rendered pages ---------------------------------------------------------------------------
 
 
