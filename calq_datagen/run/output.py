@@ -7,7 +7,6 @@ and a stale entry corrected), and the manifest written last."""
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import re
@@ -137,8 +136,9 @@ def _shard_hashes(out: Path) -> set[str]:
     hashes = set()
     for split in SPLITS:
         for f in sorted((out / split).glob("shard-?????.h5")) if (out / split).is_dir() else ():
-            with contextlib.suppress(ShardError, KeyError), ShardReader(f) as r:
-                hashes.add(hashlib.sha256(str(r.attrs["pipeline"]).encode()).hexdigest())
+            with contextlib.suppress(ShardError), ShardReader(f) as r:
+                if r.config_hash is not None:
+                    hashes.add(r.config_hash)
     return hashes
 
 
@@ -299,14 +299,11 @@ def _record_from_shard(
     is not ``job``'s (another config or split, other frames or samples) or is unreadable."""
     try:
         with ShardReader(path) as reader:
-            attrs = reader.attrs
+            shard_hash, split = reader.config_hash, reader.split
             labels = reader.labels()
     except ShardError:
         return None
-    pipeline = str(attrs.get("pipeline", ""))
-    if hashlib.sha256(pipeline.encode("utf-8")).hexdigest() != config_hash:
-        return None
-    if attrs.get("split") != job.split:
+    if shard_hash != config_hash or split != job.split:
         return None
     frames = [str(f) for f in labels["frame"]]
     indices = [int(k) for k in labels["sample_index"]]

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -166,6 +167,15 @@ class ShardReader:
     def calibration(self) -> StereoCalibration:
         """The true calibration the shard's samples were labelled with."""
         return StereoCalibration.from_json(self.attrs["calibration"], source=str(self.path))
+
+    @property
+    def config_hash(self) -> str | None:
+        """The SHA-256 of the ``pipeline`` attribute (the config hash of the dataset the shard
+        belongs to, as its manifest records it); ``None`` when the shard has none."""
+        pipeline = self.attrs.get("pipeline")
+        if pipeline is None:
+            return None
+        return hashlib.sha256(str(pipeline).encode("utf-8")).hexdigest()
 
     @property
     def pipeline(self) -> dict[str, Any]:

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,8 +197,7 @@ def _listed_problems(path: Path, entry: Mapping[str, Any], config_hash: str) -> 
         with ShardReader(path) as r:
             if len(r) != int(entry["count"]):
                 problems.append(f"{len(r)} samples, the manifest lists {entry['count']}")
-            pipeline = r.attrs.get("pipeline", "")
-            if hashlib.sha256(pipeline.encode("utf-8")).hexdigest() != config_hash:
+            if r.config_hash != config_hash:
                 problems.append("made by another config than the manifest's")
             if r.split != entry["split"]:
                 problems.append(f"split {r.split!r}, the manifest lists {entry['split']!r}")
