@@ -183,6 +183,14 @@ def test_readme_command_parses(command, paths_need_not_exist):
         pytest.fail(f"README: {command.line}\n  {exc.format_message()}")
 
 
+@pytest.mark.parametrize("command", CALQ_COMMANDS, ids=[c.line for c in CALQ_COMMANDS])
+def test_readme_command_names_files_that_ship(command):
+    """A file of the repository a command names (a recipe, a training config) exists."""
+    shipped = [a for a in command.argv if a.startswith(("pipelines/", "docs/", "tests/"))]
+    missing = [a for a in shipped if not (REPO_ROOT / a).exists()]
+    assert not missing, f"{command.line}: {missing} do not exist"
+
+
 # -- ... and each runs in a test or in CI ------------------------------------------------------
 
 
