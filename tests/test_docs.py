@@ -191,6 +191,19 @@ def test_readme_command_names_files_that_ship(command):
     assert not missing, f"{command.line}: {missing} do not exist"
 
 
+def test_the_walkthrough_pipeline_loads(tmp_path):
+    """docs/own-rig.md's example pipeline is one calq reads (every key known, every value
+    valid)."""
+    from calq_datagen.run.config import load_config
+
+    blocks = re.findall(r"```yaml\n(.*?)```", (DOCS / "own-rig.md").read_text(), re.S)
+    assert blocks, "docs/own-rig.md shows an example pipeline"
+    for k, block in enumerate(blocks):
+        (tmp_path / f"p{k}.yaml").write_text(block)
+        config = load_config(tmp_path / f"p{k}.yaml")
+        assert config.source.kind == "folder"
+
+
 # -- ... and each runs in a test or in CI ------------------------------------------------------
 
 
