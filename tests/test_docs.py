@@ -204,6 +204,14 @@ def test_the_walkthrough_pipeline_loads(tmp_path):
         assert config.source.kind == "folder"
 
 
+def test_the_walkthrough_calibration_json_loads():
+    from calq_datagen.geometry.calibration import StereoCalibration
+
+    (block,) = re.findall(r"```json\n(.*?)```", (DOCS / "own-rig.md").read_text(), re.S)
+    calib = StereoCalibration.from_json(block, source="docs/own-rig.md")
+    assert calib.image_size == (1280, 720) and calib.T_right_left[0] == pytest.approx(-0.12)
+
+
 # -- ... and each runs in a test or in CI ------------------------------------------------------
 
 
