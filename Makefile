@@ -67,7 +67,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 dataset: $(STAMP)
-	$(BIN)/calq-datagen generate pipelines/$(SEQ).yaml $(DATA_ROOT_OPT) --out $(OUT) $(WORKERS_OPT)
+	$(BIN)/calq-datagen generate $(SEQ) $(DATA_ROOT_OPT) --out $(OUT) $(WORKERS_OPT)
 	$(BIN)/calq-datagen stats --shards $(OUT) --plot $(OUT)/stats.png
 
 train: $(STAMP)

@@ -3,7 +3,7 @@
 #   ${DATA_ROOT}/MH_01_easy/mav0/          cam0/sensor.yaml, cam1/sensor.yaml of the ASL zip (the
 #                                          bag has no CameraInfo); a Kalibr camchain works too
 #   make dataset SEQ=euroc_mh01_bag DATA_ROOT=/path/to/euroc
-# Same frame ids (MH_01_easy/<stamp ns>) and samples as pipelines/euroc_mh01.yaml on the ASL folder.
+# Same frame ids (MH_01_easy/<stamp ns>) and samples as euroc_mh01 (euroc.yaml) on the ASL folder.
 name: euroc_mh01_bag
 source:
   kind: rosbag

@@ -208,7 +208,7 @@ def calq_verbs() -> list[tuple[str, click.Command]]:
 def test_the_three_clis_have_their_verbs(calq_verbs):
     paths = {path for path, _ in calq_verbs}
     assert {"calq-datagen generate", "calq-train fit", "calq-check monitor"} <= paths
-    assert {"calq-datagen calib show"} <= paths
+    assert {"calq-datagen pipelines", "calq-datagen calib show"} <= paths
     assert not {"calq-train check", "calq-train monitor"} & paths  # calq-check's alone
 
 

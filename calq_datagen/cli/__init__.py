@@ -15,6 +15,7 @@ from calq_datagen.cli import (  # noqa: F401  (each adds its verbs to cli)
     drift,
     geometry,
     odometry,
+    pipelines,
     source,
 )
 from calq_datagen.cli.group import cli

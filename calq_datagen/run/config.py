@@ -74,6 +74,7 @@ from typing import Any
 import yaml
 
 from calq_common.errors import ConfigError
+from calq_datagen.recipes import pipelines_dir, recipe_file, with_variant
 from calq_datagen.run.validate import (
     Validator,
     d_thr_value,
@@ -106,7 +107,7 @@ KIND_OPTIONS: dict[str, tuple[str, ...]] = {
     "rosbag": ("bags", "left_topic", "right_topic", "tolerance_ns", "every", "calibration"),
     "synthetic": ("frames", "seed", "image_size", "calibration"),
 }
-PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+PIPELINES_DIR = pipelines_dir()  # pipelines/ of a checkout, calq_datagen.pipelines installed
 _OPTIONAL_SOURCE_KEYS = ("bags", "left_topic", "right_topic", "every", "units")
 _OPTIONAL_KEYS: dict[str, Any] = {
     "geometry": "paper",
@@ -438,9 +439,9 @@ def find_pipeline(name_or_path: str | Path) -> Path:
         return p
     if p.suffix == "" and len(p.parts) == 1:
         for folder in (Path("pipelines"), PIPELINES_DIR):
-            candidate = folder / f"{p.name}.yaml"
-            if candidate.is_file():
-                return candidate
+            for stem in dict.fromkeys((p.name, recipe_file(p.name))):  # EuRoC: euroc.yaml
+                if (candidate := folder / f"{stem}.yaml").is_file():
+                    return candidate
     raise ConfigError(f"{p}: pipeline file not found (a YAML path or a name in pipelines/)")
 
 
@@ -471,6 +472,7 @@ def load_config(
         raise ConfigError(f"{p}: not valid YAML{line}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a YAML mapping of pipeline keys")
+    data = with_variant(str(path), data) if p.stem != Path(path).stem else data
     for key, value in (overrides or {}).items():
         if value is not None:
             data[key] = list(value) if isinstance(value, tuple) else value

@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from calq_common.errors import ConfigError
+from calq_datagen.recipes import recipe_names
 from calq_datagen.run.config import PIPELINES_DIR, PipelineConfig, find_pipeline, load_config
 
 MINIMAL = {
@@ -213,16 +214,14 @@ def test_the_shipped_default_learns_a_label_a_drift_shows():
 
 def test_shipped_pipelines_all_load(monkeypatch):
     monkeypatch.setenv("DATA_ROOT", "/data")
-    files = sorted(PIPELINES_DIR.glob("*.yaml"))
-    names = {p.stem for p in files}
+    names = set(recipe_names())  # the EuRoC sequences share euroc.yaml
     expected = {"synthetic", "kitti_0926", "euroc_mh01"}
     expected |= {"kitti_0928", "kitti_0929", "kitti_0930", "kitti_1003"}
     expected |= {f"euroc_mh0{i}" for i in range(2, 6)}
     expected |= {f"euroc_v{a}0{b}" for a in (1, 2) for b in (1, 2, 3)}
     assert expected <= names
-    for p in files:
-        if p.stem.startswith(("kitti_", "euroc_", "synthetic")):
-            load_config(p)
+    for name in names:
+        load_config(name)
     kitti = load_config("kitti_0926")
     assert kitti.source.kind == "kitti" and kitti.d_thr == 0.05
     assert kitti.source.root.startswith("/data") and kitti.source.prefer == "extract"
