@@ -46,6 +46,7 @@ from calq_datagen.odometry.settings import TrialResult
 from calq_datagen.odometry.summary import csv_text, spearman
 from calq_datagen.odometry.trial import TRIAL_GEOMETRY
 from calq_datagen.run.config import load_config
+from calq_datagen.shards.schema import HARM_LABELS
 from calq_datagen.synthetic import default_calibration
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +55,7 @@ BIN = REPO / ".venv" / "bin"
 DOF_ORDER = ("x", "y", "z", "alpha", "beta", "gamma")
 FIRST_TRIALS = 30  # the trials the method's table needs at least
 METRIC_ORDER = {"wode": 0, "predicted_wode": 1, "e_epi": 2, "misalignment_px": 3, "depth_error": 4}
-HARM_METRICS = ("wode", "e_epi", "misalignment_px", "depth_error")
+HARM_METRICS = ("wode", "e_epi", *HARM_LABELS)  # the report order
 ODOMETRY_PIPELINE = "pipelines/synthetic_odometry.yaml"  # the documented runs' sequence
 
 
@@ -218,7 +219,7 @@ def relabel(record: dict[str, Any], pipeline: str = ODOMETRY_PIPELINE) -> dict[s
     ate = np.array([r.ate_rmse for r in results])
     ok = np.array([r.tracked for r in results]) & np.isfinite(ate)
     ate_all = np.where(ok, ate, np.inf)
-    for name in ("misalignment_px", "depth_error"):
+    for name in HARM_LABELS:
         v = np.array([getattr(r, name) for r in results])
         s["spearman"][name] = spearman(v[ok], ate[ok])
         s["spearman_all_runs"][name] = spearman(v, ate_all)
