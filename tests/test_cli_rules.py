@@ -53,6 +53,7 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "--every": ("every N-th pair of a bag", "integer"),
     "--format": ("the calibration format", "choice"),
     "--frames": ("how many frames to render", "integer"),
+    "--full": ("every table, not the summary", "flag"),
     "--geometry": ("the harm labels' geometry: paper or drift", "choice"),
     "--image-size": ("the image size of a calibration file without one", "WxH"),
     "--index": ("a sample number", "integer"),

@@ -289,25 +289,39 @@ class LabelAudit:
     strongest_r: RankCorrelation | None
 
     @property
-    def leak(self) -> bool:
-        """A significant ``|r| >= LEAK_R``, or a nuisance-only sigma below
-        ``LEAK_SIGMA_RATIO`` of the spread."""
+    def correlated(self) -> bool:
+        """The strongest correlation is a leak: significant and ``|r| >= LEAK_R``."""
         c = self.strongest_r
-        if c is not None and abs(c.r) >= LEAK_R and c.p < LEAK_P:
-            return True
+        return c is not None and abs(c.r) >= LEAK_R and c.p < LEAK_P
+
+    @property
+    def predicted(self) -> bool:
+        """The nuisances predict the label: their sigma below ``LEAK_SIGMA_RATIO`` of the
+        spread."""
         f = self.fit
         return bool(np.isfinite(f.sigma) and f.sigma < LEAK_SIGMA_RATIO * f.spread)
 
     @property
+    def leak(self) -> bool:
+        """A significant ``|r| >= LEAK_R``, or a nuisance-only sigma below
+        ``LEAK_SIGMA_RATIO`` of the spread."""
+        return self.correlated or self.predicted
+
+    @property
     def verdict(self) -> str:
+        """One line, its trigger first: ``leak: |r| 0.99 with brightness (...); sigma ...``
+        when the correlation decides, ``leak: sigma from nuisances ...`` when the fit does."""
         f, c = self.fit, self.strongest_r
-        r = "" if c is None else f"; max |r| {abs(c.r):.2f} ({self.strongest})"
+        r = "" if c is None else f"|r| {abs(c.r):.2f} with {self.strongest}"
         if not np.isfinite(f.sigma):
-            return f"not enough samples to fit ({f.n}){r}"
+            return f"not enough samples to fit ({f.n})" + (f"; max {r}" if r else "")
         numbers = f"sigma from nuisances {f.sigma:.3g} vs spread {f.spread:.3g}"
-        if self.leak:
-            return f"leak: {numbers} ({f.best}{r})"
-        return f"no leak found ({numbers}{r})"
+        if self.correlated and c is not None:
+            return f"leak: {r} (>= {LEAK_R:g}, p {c.p:.2g}); {numbers} ({f.best})"
+        if self.predicted:
+            below = f"below {LEAK_SIGMA_RATIO:g} x spread, {f.best}"
+            return f"leak: {numbers} ({below})" + (f"; max {r}" if r else "")
+        return f"no leak found ({numbers}" + (f"; max {r})" if r else ")")
 
 
 @dataclass(frozen=True)

@@ -22,13 +22,15 @@ def _r(c: RankCorrelation | None) -> str:
 
 
 def format_audit(report: AuditReport) -> str:
-    """The human-readable report of ``calq-datagen audit``: one row per nuisance (range and
-    Spearman r with each label), one row per label (spread, nuisance-only sigma, the better
-    model) and a one-line verdict per label."""
+    """The human-readable report of ``calq-datagen audit``: first a one-line verdict per label
+    (its trigger first), then one row per nuisance (range and Spearman r with each label) and
+    one row per label (spread, nuisance-only sigma, the better model)."""
     data = report.data
     where = f"split {data.split}" if data.split else "all splits"
     labels = list(report.labels)
     out = [f"audit {data.path}: {data.n} samples ({where}), geometry {data.geometry}"]
+    out += [f"{k}: {a.verdict}" for k, a in report.labels.items()]
+    out.append("")
     widths = [max(8, len(k) + 3) for k in labels]
     head = f"{'nuisance':<{_NAME}} {'unit':>5} {'min':>10} {'median':>10} {'max':>10}"
     out.append(head + "".join(f"{'r ' + k:>{w}}" for k, w in zip(labels, widths, strict=True)))
@@ -50,8 +52,6 @@ def format_audit(report: AuditReport) -> str:
             f"{k:<{_NAME}} {f.n:>5} {_num(f.spread):>10} {_num(f.sigma):>10} {f.best:>10}"
             f" {_num(f.ridge_sigma):>10} {_num(f.knn_sigma):>10}"
         )
-    out.append("")
-    out += [f"{k}: {a.verdict}" for k, a in report.labels.items()]
     return "\n".join(out)
 
 

@@ -57,8 +57,10 @@ class Flatness:
         }
 
     def line(self) -> str:
-        """One text row: the range, the extreme bin counts and the flatness."""
-        ratio = "inf (an empty bin)" if not np.isfinite(self.ratio) else f"{self.ratio:.2f}"
+        """One text row: the range, the extreme bin counts and the flatness (max/min, which has
+        no value while a bin is empty: then how many bins are)."""
+        empty = sum(1 for c in self.counts if c == 0)
+        ratio = f"{self.ratio:.2f}" if not empty else f"undefined ({empty} empty bin(s))"
         return (
             f"  {self.label} on [0, {self.high:.4g}] (L_hi) in {len(self.counts)} bins: "
             f"{min(self.counts)} to {max(self.counts)} per bin, flatness max/min {ratio}"

@@ -260,8 +260,45 @@ def _format_label(name: str, values: np.ndarray, m: dict[str, Any]) -> list[str]
     return [line, text_histogram(values, nice_bin_width(values))]
 
 
+def _summary_row(name: str, m: dict[str, Any]) -> str:
+    """One label of the short report: median, 5-95 % range, max, the share above its threshold
+    (WODE: above 1.0, every DoF at d_thr)."""
+    unit = LABEL_UNITS.get(name, "")
+    unit = "" if name == "wode" or not unit else f" {unit}"
+    if m.get("min") is None:
+        return f"  {name:<21} no finite values"
+    row = (
+        f"  {name:<21} median {m['p50']:.3g}{unit}, p5-p95 {m['p5']:.3g} .. {m['p95']:.3g}, "
+        f"max {m['max']:.3g}"
+    )
+    if "share_above_1" in m:
+        row += f", above 1.0: {100 * m['share_above_1']:.1f} %"
+    elif "share_above_threshold" in m:
+        row += f", above {m['threshold']:.3g} (d_thr): {100 * m['share_above_threshold']:.1f} %"
+    return row
+
+
+def format_summary(stats: DatasetStats) -> str:
+    """The short report of ``calq-datagen stats``: per split its size, one row per label and
+    the primary label's flatness (:func:`format_stats` has the full tables)."""
+    total = sum(s.n for s in stats.splits.values())
+    out = [f"{stats.path}: {total} samples, {stats.sampling} sampling (--full: every table)"]
+    for name, s in stats.splits.items():
+        H, W, C = s.image_shape
+        out.append(f"[{name}] {s.n} samples, images {W}x{H}x{C}")
+        if not s.n:
+            continue
+        summary = s.summary()
+        out.append(_summary_row("wode", summary["wode"]))
+        out += [_summary_row(label, summary[label]) for label in s.labels]
+        if s.flatness is not None:
+            out.append(s.flatness.line())
+    return "\n".join(out)
+
+
 def format_stats(stats: DatasetStats) -> str:
-    """The human-readable report of ``calq-datagen stats``."""
+    """The full report of ``calq-datagen stats --full``: percentiles and a histogram of every
+    label per split."""
     out = [
         f"{stats.path}: {sum(s.n for s in stats.splits.values())} samples, "
         f"{stats.sampling} sampling"

@@ -13,7 +13,12 @@ import click
 from calq_common.cli import json_ready
 from calq_common.progress import Progress, progress_bar
 from calq_datagen.analysis.sample_view import inspect_sample
-from calq_datagen.analysis.stats import dataset_stats, format_stats, plot_stats
+from calq_datagen.analysis.stats import (
+    dataset_stats,
+    format_stats,
+    format_summary,
+    plot_stats,
+)
 from calq_datagen.cli.group import cli
 from calq_datagen.cli.options import SIZE, shards_option
 from calq_datagen.run.config import PipelineConfig, load_config
@@ -105,7 +110,12 @@ def generate_cmd(
     """Generate the shards of PIPELINE (a YAML file or a name in pipelines/) into --out.
 
     Re-running the same command resumes an interrupted run. The options override the
-    pipeline's values and so enter its config hash.
+    pipeline's values and so enter its config hash. `calq-datagen pipelines` lists the
+    shipped PIPELINE names.
+
+    Frames split into train and test by a draw of (split seed, frame id), the frame id being
+    <sequence>/<frame>: a folder source's sequence is its folder name (or the source's name:),
+    so renaming the folder changes the split.
     """
     if scheduler and backend != "dask":
         raise click.UsageError("--scheduler needs --backend dask")
@@ -161,14 +171,18 @@ def generate_cmd(
 @shards_option("Dataset folder (manifest.json), or one shard file.")
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write a PNG.")
-def stats_cmd(shards: Path, as_json: bool, plot: Path | None) -> None:
-    """Samples per split, image shape, statistics and histograms of every label of a dataset
-    or shard (WODE, and misalignment_px, depth_error, e_epi, ... where stored)."""
+@click.option(
+    "--full", is_flag=True, help="Every table: percentiles and a histogram per label and split."
+)
+def stats_cmd(shards: Path, as_json: bool, plot: Path | None, full: bool) -> None:
+    """Samples per split and image shape, and per label (WODE, and misalignment_px,
+    depth_error, e_epi, ... where stored) its median, range and share above its threshold, with
+    the primary label's flatness; --full adds the percentiles and histograms."""
     stats = dataset_stats(shards)
     if as_json:
         click.echo(json.dumps(stats.to_dict(), indent=2, sort_keys=True))
     else:
-        click.echo(format_stats(stats))
+        click.echo(format_stats(stats) if full else format_summary(stats))
     if plot is not None:
         written = plot_stats(stats, plot)
         if not as_json:

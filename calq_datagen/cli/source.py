@@ -135,8 +135,13 @@ def frames_cmd(
     as_json: bool,
 ) -> None:
     """List the stereo pairs a source finds under ROOT, what did not pair, and the split
-    (--ratio of the frames to train, drawn with --seed). --cameras picks the source's camera
-    pair (KITTI) and that of --calib."""
+    (--ratio of the frames to train). --cameras picks the source's camera pair (KITTI) and that
+    of --calib.
+
+    A frame's side of the split is drawn from --seed and its frame id, <sequence>/<frame>; a
+    folder source's sequence is its folder name, so the same images under another folder name
+    split differently (a pipeline's name: keeps it).
+    """
     calibration = None
     if calib_path is not None:
         calibration = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)

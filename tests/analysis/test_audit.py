@@ -133,7 +133,7 @@ def test_a_label_equal_to_the_brightness_is_a_leak(tmp_path):
     assert bright.spearman["wode"].r > 0.99
     assert wode.strongest == "brightness" and wode.leak
     assert wode.fit.sigma < 0.2 * wode.fit.spread
-    assert wode.verdict.startswith("leak: sigma from nuisances ")
+    assert wode.correlated and wode.verdict.startswith("leak: |r| 1.00 with brightness (>= 0.1")
 
 
 def test_a_label_equal_to_the_focal_length_is_a_leak(tmp_path):
@@ -256,7 +256,8 @@ def test_cli_text_json_and_plot(tmp_path, capsys):
     code, out, _ = _run(capsys, "audit", "--shards", tmp_path / "ds", "--plot", tmp_path / "a.png")
     assert code == 0
     assert "view_rotation_deg" in out and "r wode" in out
-    assert "wode: leak: sigma from nuisances" in out
+    lines = out.splitlines()
+    assert lines[1].startswith("wode: leak: |r| 1.00 with brightness")  # the verdict first
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     code, out, _ = _run(capsys, "audit", "--shards", tmp_path / "ds", "--json", "--split", "train")
     doc = json.loads(out)
@@ -282,3 +283,26 @@ def test_cli_errors_are_one_line(tmp_path, capsys, where, extra, message):
     code, out, err = _run(capsys, "audit", "--shards", tmp_path / where, *extra)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and message in err
+
+
+def test_the_verdict_names_its_trigger_first():
+    from calq_datagen.analysis.audit import LabelAudit, RankCorrelation
+    from calq_datagen.analysis.audit_models import NuisanceFit
+
+    fit = NuisanceFit(n=200, spread=1.0, ridge_sigma=0.5, knn_sigma=0.6, ridge_penalty=1, knn_k=5)
+    weak = RankCorrelation(r=0.05, p=0.4, n=200)
+    by_fit = LabelAudit("wode", fit, "crop_scale", weak)
+    assert by_fit.predicted and not by_fit.correlated
+    assert by_fit.verdict == (
+        "leak: sigma from nuisances 0.5 vs spread 1 (below 0.9 x spread, ridge); "
+        "max |r| 0.05 with crop_scale"
+    )
+    loose = NuisanceFit(
+        n=200, spread=1.0, ridge_sigma=0.99, knn_sigma=1.0, ridge_penalty=1, knn_k=5
+    )
+    strong = RankCorrelation(r=-0.4, p=1e-9, n=200)
+    by_r = LabelAudit("wode", loose, "brightness", strong)
+    assert by_r.correlated and not by_r.predicted
+    assert by_r.verdict.startswith("leak: |r| 0.40 with brightness (>= 0.1, p 1e-09); sigma")
+    none = LabelAudit("wode", loose, "brightness", weak)
+    assert none.verdict.startswith("no leak found (sigma from nuisances 0.99")

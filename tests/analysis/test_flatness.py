@@ -19,7 +19,8 @@ def test_counts_ratio_and_the_values_above_the_range():
     assert "flatness max/min 3.00; 2 above L_hi" in f.line()
     empty = label_flatness("wode", np.array([0.05]), 0.5, bins=5)
     assert empty.ratio == float("inf") and empty.to_dict()["flatness"] is None
-    assert "inf (an empty bin)" in empty.line()
+    assert "flatness max/min undefined (4 empty bin(s))" in empty.line()
+    assert "inf" not in empty.line()
 
 
 def test_l_hi_is_the_stored_attribute_else_wode_at_the_box_corner():

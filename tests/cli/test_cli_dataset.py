@@ -67,8 +67,12 @@ def test_end_to_end_generate_stats_verify_inspect(tmp_path, capsys):
     assert code == 0 and summary["generated_shards"] == 0 and summary["kept_shards"] == 3
     assert summary["totals"]["all"] == 18 and len(summary["config_hash"]) == 64
     code, text, _ = run(capsys, "stats", "--shards", str(out), "--plot", str(out / "stats.png"))
-    assert code == 0 and "[train] 8 samples, images 64x24x3" in text and "wode min" in text
+    assert code == 0 and "[train] 8 samples, images 64x24x3" in text and "wode min" not in text
+    assert "  wode                  median " in text and "(--full: every table)" in text
+    assert len(text.splitlines()) == 2 + 3 * 3  # header, per split: its line, wode, flatness; plot
     assert (out / "stats.png").read_bytes()[:4] == b"\x89PNG"
+    code, full, _ = run(capsys, "stats", "--shards", str(out), "--full")
+    assert code == 0 and "wode min" in full and "#" in full  # percentiles and histograms
     code, text, _ = run(capsys, "stats", "--shards", str(out), "--json")
     stats = json.loads(text)
     assert code == 0 and stats["total"] == 18 and stats["splits"]["seen"]["n"] == 8

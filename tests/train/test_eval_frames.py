@@ -1,4 +1,4 @@
-"""``eval --frames``: the decision over k frames of one drift on a tiny sequence split, its
+"""``eval --window``: the decision over k frames of one drift on a tiny sequence split, its
 metrics.json table, predictions.csv, the per-k sigmas stored in the checkpoint, one-line errors."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 from test_cli_train import assert_one_line_error, run_cli
-from train_support import write_shards
+from train_support import trained_run, write_shards
 
 from calq_train.checkpoint import load_checkpoint
 
@@ -49,6 +49,8 @@ def test_eval_frames_table_predictions_and_stored_sigmas(capsys, seq_run, tmp_pa
         "--window", 3, "--store-sigma",
     )  # fmt: skip
     assert code == 0, err
+    stored = f"sigma stored in {ckpt}: the sequence split's sigma and the sigma of the median"
+    assert stored in text and "k frames for k = 1, 3, 5 (wode " in text
     metrics = json.loads((out / "metrics.json").read_text())
     frames = metrics["frames"]
     assert [r["k"] for r in frames] == [1, 3, 5]
@@ -93,6 +95,26 @@ def test_eval_writes_predictions_without_sequence_columns(capsys, seq_run, tmp_p
     rows = _rows(tmp_path / "e" / "predictions.csv")
     assert list(rows[0]) == ["index", "frame_id", "true_wode", "pred_wode"] and len(rows) == 4
     assert "frames" not in json.loads((tmp_path / "e" / "metrics.json").read_text())
+
+
+def test_eval_json_is_metrics_json(capsys, seq_run, tmp_path):
+    run, shards = seq_run
+    code, text, err = run_cli(
+        capsys, "eval", "--checkpoint", run / "best.pt", "--shards", shards, "--out", tmp_path,
+        "--workers", 0, "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert code == 0, err
+    doc = json.loads(text)
+    assert doc["split"] == "test" and doc == json.loads((tmp_path / "metrics.json").read_text())
+
+
+def test_a_split_the_dataset_lacks_names_its_pipeline_key(capsys, tmp_path_factory, tmp_path):
+    run = trained_run(tmp_path_factory)  # shards without a sequence split
+    common = ["eval", "--checkpoint", run / "best.pt", "--shards", run.parent / "shards"]
+    code, _, err = run_cli(
+        capsys, *common, "--out", tmp_path, "--workers", 0, "--split", "sequence", "--window", 2
+    )
+    assert_one_line_error(code, err, "split 'sequence' has no samples", "sequence_split:")
 
 
 def test_eval_frames_errors_are_one_line(capsys, seq_run, tmp_path):
