@@ -1,7 +1,15 @@
-"""The documents are true to the code: the README's commands parse against the click command
-trees and each runs in a test or in CI, the shard format page names exactly the schema's
-datasets and attributes, the experiment pages and BENCHMARKS.md are what their renderers write
-from the stored results, and no document links outside the repository."""
+"""The documents are true to the code.
+
+- The README is at most 250 lines; every command in it (its ``sh`` blocks, and those quoted in
+  its prose) parses against the click command trees, and runs in a test or in CI: a README
+  command no test passes its verb and options to fails, named. The other user documents'
+  commands parse too; the walkthrough's pipeline and calibration.json load.
+- The README's verb table lists every verb; it names every extra of pyproject.toml.
+- docs/shards.md names exactly the datasets and root attributes of ``shards/schema.py``, with
+  their dtypes.
+- The experiment pages and BENCHMARKS.md are what their renderers write from the stored
+  results; no document links outside the repository or to notes kept elsewhere.
+"""
 
 from __future__ import annotations
 
