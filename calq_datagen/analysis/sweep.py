@@ -243,7 +243,7 @@ def _evaluate(
     )
 
 
-def _check_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration) -> None:
+def _validate_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration) -> None:
     for name, img in (("left", left), ("right", right)):
         a = np.asarray(img)
         if a.dtype != np.uint8 or a.ndim not in (2, 3):
@@ -310,7 +310,7 @@ def sweep(
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
     rectification = spec.rectification  # checks output_size, alpha and method
-    _check_pair(left, right, calib_true)
+    _validate_pair(left, right, calib_true)
     w, h = rectification.size_for(calib_true)
     disturbances, index = _disturbances(grid, d_thr_vec)
 

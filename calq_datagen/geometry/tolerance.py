@@ -50,14 +50,14 @@ _SCAN_FACTOR = 1.1  # step of the geometric scan for the first crossing
 _BISECTIONS = 60
 
 
-def check_geometry(geometry: str) -> str:
+def validate_geometry(geometry: str) -> str:
     """``geometry`` unless it is not one of :data:`GEOMETRIES` (:class:`ConfigError`)."""
     if geometry not in GEOMETRIES:
         raise ConfigError(f"geometry: expected one of {', '.join(GEOMETRIES)}, got {geometry!r}")
     return geometry
 
 
-def check_disparities(disparities_px: tuple[float, ...] | list[float]) -> tuple[float, ...]:
+def validate_disparities(disparities_px: tuple[float, ...] | list[float]) -> tuple[float, ...]:
     """The disparity set as a tuple of floats; :class:`ConfigError` unless all are > 0."""
     values = tuple(float(v) for v in disparities_px)
     if not values or not all(math.isfinite(v) and v > 0 for v in values):
@@ -73,7 +73,7 @@ def _rectified(
     """``S``, ``S``'s rectification and the rig of ``(calib, d)`` in ``geometry``."""
     disturbed = apply_disturbance(calib, d)
     rectify_with, formed_by = (
-        (disturbed, calib) if check_geometry(geometry) == "paper" else (calib, disturbed)
+        (disturbed, calib) if validate_geometry(geometry) == "paper" else (calib, disturbed)
     )
     rect = stereo_rectify(rectify_with, alpha)
     rig = RectifiedRig.of(rect, formed_by)
@@ -115,13 +115,13 @@ def labels_for(
     """
     S, rect, rig = _rectified(calib, np.asarray(d, dtype=np.float64), geometry, alpha)
     grid_crop = fast_crop(S, rect) if crop is None else crop
-    return harm_labels(rig, grid_crop, check_disparities(disparities_px))
+    return harm_labels(rig, grid_crop, validate_disparities(disparities_px))
 
 
 # -- the disturbance at a tolerance ------------------------------------------------------------
 
 
-def _check_tolerance(name: str, value: float | None) -> float | None:
+def _validate_tolerance(name: str, value: float | None) -> float | None:
     if value is not None and not (math.isfinite(value) and value > 0):
         raise ConfigError(f"{name}: expected a positive number, got {value!r}")
     return None if value is None else float(value)
@@ -140,8 +140,8 @@ class Tolerance:
     max_depth_error: float | None = None
 
     def __post_init__(self) -> None:
-        mis = _check_tolerance("max_misalignment_px", self.max_misalignment_px)
-        depth = _check_tolerance("max_depth_error", self.max_depth_error)
+        mis = _validate_tolerance("max_misalignment_px", self.max_misalignment_px)
+        depth = _validate_tolerance("max_depth_error", self.max_depth_error)
         if mis is None and depth is None:
             raise ConfigError(
                 "tolerance: expected a maximum misalignment (px) or a maximum depth error, "
@@ -283,8 +283,8 @@ def tolerance_thresholds(
         disparities_px: the label disparity set, full-size rectified pixels.
         alpha: the rectification free scaling.
     """
-    check_geometry(geometry)
-    disparities = check_disparities(disparities_px)
+    validate_geometry(geometry)
+    disparities = validate_disparities(disparities_px)
     crop = own_crop(calib, np.zeros(6), geometry, alpha)
     bounds = []
     for i in range(6):

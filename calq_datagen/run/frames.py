@@ -81,7 +81,7 @@ def probe_channels(frames: Sequence[StereoFrame], skip_bad: bool) -> int:
     raise SourceError("no readable frame in the source (every frame was skipped as bad)")
 
 
-def check_channels(frame: StereoFrame, left: Image, right: Image, channels: int) -> None:
+def verify_channels(frame: StereoFrame, left: Image, right: Image, channels: int) -> None:
     """Raise :class:`ImageError` naming the image when a frame's ``(H, W[, C])`` image has
     another channel count than the run's (``channels``, probed from the first frame), so that
     ``skip_bad`` can skip it like any other bad frame."""

@@ -25,7 +25,7 @@ from calq_datagen.geometry.epipolar import epipolar_error
 from calq_datagen.geometry.rectify import Image
 from calq_datagen.geometry.sample import FrameContext, Sample, exact_harm_labels_of, make_sample
 from calq_datagen.run.drift import make_drift_samples, render_left, uses_drift
-from calq_datagen.run.frames import check_channels
+from calq_datagen.run.frames import verify_channels
 from calq_datagen.run.output import ShardResult, write_sidecar
 from calq_datagen.run.plan import FrameSamples, ShardJob
 from calq_datagen.run.sampling import disturbance_of
@@ -158,7 +158,7 @@ def _load_drift_frame(
     rendered sequence, so its left image and depth are rendered (its right one is anyway)."""
     if split != SEQUENCE_SPLIT:
         left, right = load_frame(frame)
-        check_channels(frame, left, right, spec.image_shape[2])
+        verify_channels(frame, left, right, spec.image_shape[2])
         return left, right, _frame_context(frame, spec.labels)
     left, inv_left = render_left(frame, spec.drift)
     labels = spec.labels
@@ -206,7 +206,7 @@ def _write_group(writer: ShardWriter, group: FrameSamples, spec: RunSpec, split:
     frame, (k0, *rest) = group.frame, group.sample_indices
     try:
         left, right = load_frame(frame)
-        check_channels(frame, left, right, spec.image_shape[2])
+        verify_channels(frame, left, right, spec.image_shape[2])
         ctx = _frame_context(frame, spec.labels)  # shared by the frame's samples
         first = _make(left, right, frame, k0, spec, split, ctx)  # checks the image sizes
     except ImageError:

@@ -90,14 +90,14 @@ class ShardReader:
             raise ShardError(f"{self.path}: not a readable HDF5 shard ({exc})") from exc
         try:
             with hdf5_errors(self.path):
-                self._check_layout(f)
+                self._verify_layout(f)
         except ShardError:
             f.close()
             raise
         self._file, self._pid = f, os.getpid()
         return f
 
-    def _check_layout(self, f: h5py.File) -> None:
+    def _verify_layout(self, f: h5py.File) -> None:
         version = decode_value(f.attrs.get("schema_version"))
         if version is None:
             raise DamagedDataError(f"{self.path}: no schema_version (damaged, or not a shard)")
