@@ -63,6 +63,11 @@ def test_sweep_writes_csv_and_figures(shared_data, tmp_path, capsys):
     code, stdout, err = _run(capsys, "correlate", out / "sweep.csv", "--x", "wode", "--y", "e_epi")
     assert code == 0, err
     assert stdout.startswith("spearman rho(wode, e_epi) = ") and "n = 18" in stdout
+    extra = ("--steps", "3", "--output-size", "232x85", "--workers", "1", "--json")
+    code, stdout, err = _run(capsys, *_sweep_args(tmp_path / "j", *extra, "--no-progress"))
+    doc = json.loads(stdout)
+    assert code == 0 and doc["rows"] == 18 and doc["output_size"] == [232, 85], err
+    assert doc["files"]["csv"] == str(tmp_path / "j" / "sweep.csv")
 
 
 def test_sweep_euroc_folder_calibration(shared_data, tmp_path, capsys):

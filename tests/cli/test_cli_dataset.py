@@ -80,10 +80,22 @@ def test_end_to_end_generate_stats_verify_inspect(tmp_path, capsys):
     assert code == 0 and "[test] 2 samples" in text
     code, text, _ = run(capsys, "verify", "--shards", str(out))
     assert code == 0 and text.startswith("ok")
+    code, text, _ = run(capsys, "verify", "--shards", str(out), "--json")
+    assert code == 0 and json.loads(text) == {
+        "ok": True,
+        "checked": 3,
+        "checksums": True,
+        "bad": {},
+    }
     code, text, _ = run(
         capsys, "inspect", "--shards", str(out), "--index", "3", "--out", str(tmp_path / "p.png")
     )
     assert code == 0 and "wode" in text and (tmp_path / "p.png").is_file()
+    args = ["inspect", "--shards", str(out), "--index", "3", "--out", str(tmp_path / "q.png")]
+    code, record, _ = run(capsys, *args, "--json")
+    doc = json.loads(record)
+    assert code == 0 and doc["png"] == str(tmp_path / "q.png") and len(doc["disturbance"]) == 6
+    assert f"{doc['wode']:.4f}" in text
     # the stored label of sample 3 is WODE of disturbance_for(seed, 3) with the calibration
     cfg = load_config("kitti_0926", data_root=KITTI_ROOT)
     d = disturbance_for(cfg.seed, 3, cfg.d_thr_vector, cfg.range_factor)
@@ -105,6 +117,9 @@ def test_flipped_byte_is_caught_by_verify(tmp_path, capsys):
     code, text, _ = run(capsys, "verify", "--shards", str(out))
     assert code == 1
     assert "1 bad shard(s)" in text and "train/shard-00001.h5" in text and "checksum" in text
+    code, text, _ = run(capsys, "verify", "--shards", str(out), "--json")
+    doc = json.loads(text)
+    assert code == 1 and not doc["ok"] and list(doc["bad"]) == ["train/shard-00001.h5"]
 
 
 def test_missing_data_root_exit_2_one_line(tmp_path, capsys, monkeypatch):

@@ -44,6 +44,11 @@ def test_fit_and_resume_on_the_command_line(capsys, tmp_path):
     assert code == 0, err
     assert "resuming" in stdout and load_checkpoint(out / "last.pt")["epoch"] == 2
     assert len((out / "metrics.csv").read_text().strip().splitlines()) == 3
+    code, stdout, err = run_cli(capsys, *common, "--epochs", 3, "--resume", "--json")
+    doc = json.loads(stdout.strip().splitlines()[-1])
+    assert code == 0, err
+    assert doc["epochs"] == 3 and doc["best"] == str(out / "best.pt")
+    assert "wode" in doc["best_sigma"]
 
 
 @pytest.mark.usefixtures("shared_data")
@@ -70,6 +75,12 @@ def test_eval_export_on_generated_kitti_shards(capsys, tmp_path_factory, tmp_pat
         )
         assert code == 0, err
         assert (tmp_path / name).is_file() and "max |diff|" in out
+    code, out, err = run_cli(
+        capsys, "export", "--checkpoint", ckpt, "--to", "torchscript", "--out", tmp_path / "j.pt",
+        "--json",
+    )  # fmt: skip
+    doc = json.loads(out)
+    assert code == 0 and doc["format"] == "torchscript" and doc["max_abs_diff"] < 1e-4
 
 
 def test_not_a_checkpoint_is_one_line(capsys, tmp_path):
