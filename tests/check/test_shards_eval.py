@@ -208,6 +208,14 @@ def test_eval_writes_both_files_and_ranks_the_drift(capsys, drift_shards, tmp_pa
     assert {r["wide_band"] for r in rows} <= {"0", "1"} and "wide band" in text
 
 
+def test_eval_json_is_metrics_json(capsys, drift_shards, tmp_path) -> None:
+    argv = ["eval", "--shards", drift_shards, "--split", "drift", "--out", tmp_path / "j"]
+    code, text, err = run_cli(capsys, *argv, "--max-samples", 3, "--no-progress", "--json")
+    assert code == 0, err
+    doc = json.loads(text)
+    assert doc["samples"] == 3 and doc == json.loads((tmp_path / "j" / "metrics.json").read_text())
+
+
 def test_predictions_start_with_calq_train_evals_columns(drift_shards, tmp_path) -> None:
     evaluate_shards(drift_shards, tmp_path / "a", ShardEvalOptions(limit=3))
     theirs = tmp_path / "theirs.csv"
@@ -232,7 +240,7 @@ def test_tolerance_is_in_full_size_pixels(drift_shards, tmp_path) -> None:
     ("args", "needle"),
     [
         (["--shards", "{missing}"], "manifest not found"),
-        (["--shards", "{shards}", "--split", "sequence"], "has no samples"),
+        (["--shards", "{shards}", "--split", "sequence"], "has no samples (a pipeline's sequence"),
         (["--shards", "{shards}", "--split", "bogus"], "--split"),
         (["--shards", "{shards}", "--max-samples", "0"], "--max-samples"),
         (["--shards", "{shards}", "--band-px", "0"], "--band-px"),
