@@ -5,18 +5,20 @@ this machine's absolute speed drifts. Sections:
 
 1. generation: the naive reference loop against calq's generator end to end (HDF5 included),
    1 and 2 workers, on the real KITTI drive 0048 raw frames and the synthetic sequence, at full,
-   half and quarter output size;
+   half and quarter output size; 1b: the generator as a user runs it (``generator_speed.py``);
 2. reading: calq's Dataset/DataLoader (0, 1, 2 workers) against a raw h5py read of the same
    arrays, per compression;
 3. memory: peak RSS per worker at 1x and 4x the number of samples;
 4. training step throughput on CPU (and CUDA when present);
-5. smaller figures the issues name: crop search, synthetic rendering, the 31-step sweep;
+5. smaller figures the issues name: crop search, synthetic rendering, the 31-step sweep; 5b:
+   the drift geometry's cost and its oracle (``bench/drift.py``);
 7. the geometric estimator on the real KITTI odometry excerpts (``bench/estimator.py``).
 
 Sections 1 and 3 are in ``bench/generation.py``, 2 in ``bench/reading.py``, 4 in
-``bench/training.py``, 5 in ``bench/figures.py``; ``bench/report.py`` writes the report.
-Long documented runs (training to convergence, the ORB-SLAM3 trials) are written by
-``bench/long.py`` into ``bench/long_results.json``; the report copies them in.
+``bench/training.py``, 5 in ``bench/figures.py``; ``bench/report.py`` writes the report, with
+section 6 from ``bench/compare_results.json`` (``python -m bench.compare``) and the list of the
+experiments written up in ``docs/experiments/`` (the experiments themselves, long training runs
+and the ORB-SLAM3 trials among them, are the package ``experiments``, not run here).
 
 Usage: ``python -m bench.run [--out BENCHMARKS.md] [--quick]``.
 """
@@ -95,7 +97,7 @@ def _arguments(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--render",
         action="store_true",
-        help="measure nothing: rewrite the report from bench/last_results.json and the long runs",
+        help="measure nothing: rewrite the report from the stored results",
     )
     return ap.parse_args(argv)
 
