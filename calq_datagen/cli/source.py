@@ -18,7 +18,6 @@ from calq_datagen.cli.options import SIZE, calibration_options, open_calibration
 from calq_datagen.sources import (
     SOURCE_KINDS,
     open_source_to_read,
-    source_options,
     split_frames,
 )
 from calq_datagen.sources.base import Frame
@@ -147,7 +146,7 @@ def frames_cmd(
         calibration = open_calibration(calib_path, fmt, cameras, rectified_calib, image_size, units)
     given: dict[str, Any] = {
         "drives": list(drives) or None,
-        "cameras": cameras if "cameras" in source_options(kind) else None,
+        "cameras": cameras if kind == "kitti" else None,  # a folder source's are folder names
         "prefer": prefer,
         "sequences": list(sequences) or None,
         "tolerance_ns": tolerance_ns,
