@@ -9,7 +9,8 @@ checkout does: :func:`pipelines_dir`.
 The eleven EuRoC MAV sequences differ only in name and sequence: ``pipelines/euroc.yaml`` is
 their one recipe (MH_01_easy), and ``euroc_mh01`` .. ``euroc_v203`` (:data:`EUROC_VARIANTS`) are
 that recipe with their own name and sequence (:func:`with_variant`), exactly the files they used
-to be (the same config, so the same config hash and datasets).
+to be (the same config, so the same config hash and datasets); ``generate euroc --sequence S``
+names the same recipe by its sequence (:func:`sequence_recipe`).
 """
 
 from __future__ import annotations
@@ -63,6 +64,23 @@ def with_variant(name: str, data: dict[str, Any]) -> dict[str, Any]:
     if sequence is None or not isinstance(data.get("source"), dict):
         return data
     return {**data, "name": name, "source": {**data["source"], "sequences": [sequence]}}
+
+
+def sequence_recipe(pipeline: str, sequence: str) -> str:
+    """The recipe name of ``pipeline`` with EuRoC ``sequence`` (``generate euroc --sequence
+    V1_02_medium`` is ``generate euroc_v102``); ConfigError naming ``--sequence`` for another
+    pipeline or an unknown sequence."""
+    from calq_common.errors import ConfigError
+
+    if recipe_file(pipeline) != EUROC_RECIPE:
+        raise ConfigError(
+            f"--sequence: only the EuRoC recipe ({EUROC_RECIPE}) takes a sequence, not {pipeline!r}"
+        )
+    if sequence not in EUROC_SEQUENCES:
+        raise ConfigError(
+            f"--sequence: expected one of {', '.join(EUROC_SEQUENCES)}, got {sequence!r}"
+        )
+    return euroc_name(sequence)
 
 
 def recipe_names(folder: Path | None = None) -> list[str]:

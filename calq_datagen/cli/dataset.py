@@ -21,6 +21,7 @@ from calq_datagen.analysis.stats import (
 )
 from calq_datagen.cli.group import cli
 from calq_datagen.cli.options import SIZE, shards_option
+from calq_datagen.recipes import sequence_recipe
 from calq_datagen.run.config import PipelineConfig, load_config
 from calq_datagen.shards import MANIFEST_NAME, SPLITS, verify_dataset
 
@@ -67,6 +68,12 @@ def rendering_progress(config: PipelineConfig, enabled: bool) -> Iterator[Progre
     "--max-frames", type=click.IntRange(min=1), default=None, help="Use the first N frames."
 )
 @click.option(
+    "--sequence",
+    default=None,
+    help="EuRoC: the sequence of pipelines/euroc.yaml (MH_01_easy .. V2_03_difficult); "
+    "generate euroc --sequence V1_02_medium is generate euroc_v102.",
+)
+@click.option(
     "--samples-per-frame", type=click.IntRange(min=1), default=None, help="Train/test samples."
 )
 @click.option(
@@ -97,6 +104,7 @@ def generate_cmd(
     backend: str,
     scheduler: str | None,
     max_frames: int | None,
+    sequence: str | None,
     samples_per_frame: int | None,
     samples_per_shard: int | None,
     output_size: tuple[int, int] | None,
@@ -119,6 +127,8 @@ def generate_cmd(
     """
     if scheduler and backend != "dask":
         raise click.UsageError("--scheduler needs --backend dask")
+    if sequence is not None:
+        pipeline = sequence_recipe(pipeline, sequence)
     overrides = {
         "seed": seed,
         "max_frames": max_frames,

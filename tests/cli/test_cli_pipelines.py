@@ -17,6 +17,7 @@ from calq_datagen.recipes import (
     euroc_name,
     pipelines_dir,
     recipe_names,
+    sequence_recipe,
     with_variant,
 )
 from calq_datagen.run.config import find_pipeline, load_config
@@ -112,3 +113,23 @@ def test_generate_finds_a_shipped_pipeline_outside_the_checkout(tmp_path):
         [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True
     ).stdout.strip()
     assert found.endswith("pipelines/synthetic.yaml") and not found.startswith(str(tmp_path))
+
+
+def test_sequence_names_the_euroc_recipe_by_its_sequence(capsys, tmp_path, shared_data):
+    from conftest import EUROC_ROOT
+
+    assert sequence_recipe("euroc", "V1_02_medium") == "euroc_v102"
+    assert sequence_recipe("euroc_mh01", "V2_03_difficult") == "euroc_v203"
+    tiny = ["--max-frames", "2", "--samples-per-frame", "1", "--output-size", "64x40"]
+    args = ["generate", "euroc", "--sequence", "V1_01_easy", "--data-root", str(EUROC_ROOT)]
+    code, out, err = run(capsys, *args, "--out", str(tmp_path / "d"), *tiny, "--json")
+    assert code == 0, err
+    overrides = {"max_frames": 2, "samples_per_frame": 1, "output_size": [64, 40]}
+    same = load_config("euroc_v101", data_root=EUROC_ROOT, overrides=overrides)
+    assert json.loads(out)["config_hash"] == same.config_hash()
+    for pipeline, sequence, message in (
+        ("kitti_0926", "V1_01_easy", "only the EuRoC recipe (euroc) takes a sequence"),
+        ("euroc", "V9_09", "--sequence: expected one of MH_01_easy,"),
+    ):
+        code, _, err = run(capsys, "generate", pipeline, "--sequence", sequence, "--out", "x")
+        assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, err
