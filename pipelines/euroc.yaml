@@ -3,6 +3,7 @@
 # file with their own name and sequence (MH_01_easy .. V2_03_difficult; calq_datagen.recipes):
 #   make dataset SEQ=euroc_mh01 DATA_ROOT=/path/to/euroc
 #   calq-datagen generate euroc_v101 --data-root /path/to/euroc --out data/shards/euroc_v101
+#   calq-datagen generate euroc --sequence V1_02_medium ...   (the same as generate euroc_v102)
 # `calq-datagen pipelines` lists them. A per-DoF d_thr from what stereo can tolerate (drift
 # geometry; 1 px rows, 2 % depth), e.g. for V1_01_easy (cam0/cam1):
 #   calq-datagen threshold --calib ${DATA_ROOT}/V1_01_easy --format euroc \
