@@ -290,7 +290,7 @@ def datasets_line(entries: Sequence[dict[str, Any]]) -> str:
     )
 
 
-def check_resume_data(ckpt: dict[str, Any], meta: dict[str, Any], last_path: Path) -> None:
+def validate_resume_data(ckpt: dict[str, Any], meta: dict[str, Any], last_path: Path) -> None:
     """CheckpointError unless a resumed fit has the stored run's datasets (by manifest, in
     order) and weights."""
     stored, given = datasets_of(ckpt), meta["datasets"]

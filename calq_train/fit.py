@@ -50,11 +50,11 @@ from calq_train.data import Normalisation, compute_normalisation
 from calq_train.datasets import (
     Probe,
     TrainingData,
-    check_resume_data,
     datasets_line,
     open_training_data,
     probe_datasets,
     resolve_sources,
+    validate_resume_data,
 )
 from calq_train.distributed import (
     Runtime,
@@ -252,7 +252,7 @@ def _restore(run: _Run, data: TrainingData) -> dict[str, Any]:
     if not last_path.is_file():
         raise CheckpointError(f"{last_path}: nothing to resume (no last.pt in {run.out})")
     ckpt = load_checkpoint(last_path)
-    check_resume_data(ckpt, data.meta, last_path)
+    validate_resume_data(ckpt, data.meta, last_path)
     stored = config_from_dict(ckpt["config"], str(last_path))
     diff = config_diff(stored, run.config)
     if diff:

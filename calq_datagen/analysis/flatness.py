@@ -10,15 +10,14 @@ corners whose label exceeds it) are counted apart.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from calq_common.errors import CalibrationError
-from calq_datagen.geometry.calibration import StereoCalibration
+from calq_common.errors import ShardError
 from calq_datagen.geometry.wode import wode_label
+from calq_datagen.shards.info import DatasetInfo
 
 FLAT_BINS = 10
 
@@ -77,17 +76,16 @@ def label_flatness(label: str, values: np.ndarray, high: float, bins: int = FLAT
     return Flatness(label, float(high), tuple(int(c) for c in counts), int(np.sum(v > high)))
 
 
-def label_high_of(attrs: Mapping[str, Any], primary: str) -> float | None:
-    """``L_hi`` of a shard (module docstring); ``None`` when neither stored nor computable
-    (another primary label, or no readable calibration: the statistics do without it)."""
-    if attrs.get("label_high") is not None:
-        return float(attrs["label_high"])
-    needed = ("calibration", "d_thr", "range_factor")
-    if primary != "wode" or any(k not in attrs for k in needed) or len(attrs["d_thr"]) != 6:
+def label_high_of(info: DatasetInfo) -> float | None:
+    """``L_hi`` of a dataset (module docstring); ``None`` when neither stored nor computable
+    (another primary label, or no usable calibration: the statistics do without it)."""
+    if info.label_high is not None:
+        return float(info.label_high)
+    if info.primary != "wode" or len(info.d_thr) != 6:
         return None
     try:
-        calib = StereoCalibration.from_json(attrs["calibration"])
-    except CalibrationError:
+        calib = info.calibration
+    except ShardError:
         return None
-    d_thr = np.asarray(attrs["d_thr"], dtype=np.float64)
-    return float(wode_label(calib, float(attrs["range_factor"]) * d_thr, d_thr).wode)
+    d_thr = np.asarray(info.d_thr, dtype=np.float64)
+    return float(wode_label(calib, info.range_factor * d_thr, d_thr).wode)

@@ -196,7 +196,7 @@ def dataset_stats(path: str | Path) -> DatasetStats:
             info = r.info
             if primary is None:  # one recipe per dataset: the first shard's
                 name = info.primary
-                primary, sampling = (name, label_high_of(r.attrs, name)), info.sampling
+                primary, sampling = (name, label_high_of(info)), info.sampling
             split = r.split or sp.parent.name
             labels = r.labels()
             keep = ["disturbance", *label_names(labels, info.labels)]

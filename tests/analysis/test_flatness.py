@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from calq_datagen.analysis.flatness import label_flatness, label_high_of
+from calq_datagen.geometry.rectify import RectificationSpec
 from calq_datagen.geometry.wode import wode_label
+from calq_datagen.shards.info import DatasetInfo
 from calq_datagen.synthetic.render import default_calibration
 
 
@@ -25,9 +29,18 @@ def test_counts_ratio_and_the_values_above_the_range():
 
 def test_l_hi_is_the_stored_attribute_else_wode_at_the_box_corner():
     calib = default_calibration()
-    attrs = {"calibration": calib.to_json(), "d_thr": [0.05] * 6, "range_factor": 1.5}
+    info = DatasetInfo(
+        calibration_json=calib.to_json(),
+        d_thr=(0.05,) * 6,
+        delta_thr=1.0,
+        range_factor=1.5,
+        seed=0,
+        rectification=RectificationSpec(),
+        pipeline="{}",
+        image_shape=(128, 348, 3),
+    )
     expected = wode_label(calib, np.full(6, 0.075), np.full(6, 0.05)).wode
-    assert label_high_of(attrs, "wode") == pytest.approx(expected)
-    assert label_high_of({**attrs, "label_high": 2.5}, "wode") == 2.5
-    assert label_high_of(attrs, "depth_error") is None
-    assert label_high_of({**attrs, "calibration": "{}"}, "wode") is None
+    assert label_high_of(info) == pytest.approx(expected)
+    assert label_high_of(replace(info, label_high=2.5)) == 2.5
+    assert label_high_of(replace(info, labels=("depth_error",))) is None
+    assert label_high_of(replace(info, calibration_json="{}")) is None
