@@ -6,7 +6,8 @@ of the folders' train splits, drawn by weight (:class:`calq_train.config.Dataset
 :class:`calq_train.loader.Mix`), and measures test loss and sigma on the union of their test
 splits. One network reads them all, so before anything is opened or trained every dataset is
 compared with the first (:func:`probe_datasets`): the same output size and channels (the
-network's input), the same geometry (paper or drift: what a sample shows), the same labels
+network's input; with ``grayscale`` every dataset is read grey, so colour and grey datasets
+train together), the same geometry (paper or drift: what a sample shows), the same labels
 held, and, when ``wode`` is trained, the same ``d_thr`` (WODE is relative to it). A mismatch
 is one line naming both folders and the attribute. The physical labels (``misalignment_px``
 in px, ``depth_error``) mean the same under any ``d_thr``: the first dataset's label
@@ -93,37 +94,39 @@ def _size_text(shape: Sequence[int]) -> str:
     return f"{int(shape[1])}x{int(shape[0])}"
 
 
-def _traits(p: Probe, labels: Sequence[str]) -> dict[str, str]:
-    """What every dataset must share, as text to compare and to print."""
+def _traits(p: Probe, labels: Sequence[str], grayscale: bool) -> dict[str, str]:
+    """What every dataset must share, as text to compare and to print (not the channels when
+    the network reads every dataset grey)."""
     shape = p.info.image_shape
-    traits = {
-        "output size": _size_text(shape),
-        "channels": str(int(shape[2])),
-        "geometry": p.info.geometry,
-        "labels": ", ".join(sorted(p.info.labels)),
-    }
+    traits = {"output size": _size_text(shape)}
+    if not grayscale:
+        traits["channels"] = str(int(shape[2]))
+    traits |= {"geometry": p.info.geometry, "labels": ", ".join(sorted(p.info.labels))}
     if "wode" in labels:  # WODE is delta / delta_thr: relative to the dataset's d_thr
         traits["d_thr (wode is relative to it)"] = str(list(p.info.d_thr))
     return traits
 
 
-def probe_datasets(sources: Sequence[DatasetSource], labels: Sequence[str]) -> list[Probe]:
+def probe_datasets(
+    sources: Sequence[DatasetSource], labels: Sequence[str], grayscale: bool = False
+) -> list[Probe]:
     """Every dataset's :class:`Probe`, each checked against the first: ShardError (one line
     naming both folders and the attribute) when they differ in what one network needs
-    shared; ConfigError when two folders hold the same data (one manifest)."""
+    shared (channels only when it does not read them all grey, ``grayscale``); ConfigError
+    when two folders hold the same data (one manifest)."""
     probes = []
     for s in sources:
         index = split_index(s.shards, "train")
         probes.append(Probe(s, index, read_info(index)))
     first = probes[0]
-    want = _traits(first, labels)
+    want = _traits(first, labels, grayscale)
     for p in probes[1:]:
         if p.index.manifest_sha256 == first.index.manifest_sha256:
             raise ConfigError(
                 f"datasets {first.root} and {p.root} are the same data (one manifest); "
                 "give one of them a weight instead"
             )
-        for key, value in _traits(p, labels).items():
+        for key, value in _traits(p, labels, grayscale).items():
             if value != want[key]:
                 raise ShardError(
                     f"datasets {first.root} and {p.root} differ in {key}: {want[key]} against "

@@ -144,7 +144,7 @@ def fit(
         if safety.verify:
             for source in sources:
                 verify_splits(source.shards, ("train", "test"))
-        probes = probe_datasets(sources, config.labels)
+        probes = probe_datasets(sources, config.labels, config.grayscale)
         return _fit(run, probes, resume, safety.overwrite)
 
 

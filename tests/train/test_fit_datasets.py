@@ -287,6 +287,19 @@ def test_mismatch_is_refused_before_training(capsys, folders, tmp_path, kind):
     assert stdout == "" and not out.exists()
 
 
+def test_grey_and_colour_datasets_train_together_when_the_network_reads_grey(
+    capsys, folders, tmp_path
+):
+    colour, _ = _mismatched("channels", tmp_path / "colour")
+    config = tmp_path / "grey.yaml"
+    config.write_text(yaml.safe_dump({"grayscale": True}))
+    out = tmp_path / "run"
+    argv = ["fit", "--shards", folders["a"], "--shards", colour, "--config", config]
+    code, _, err = run_cli(capsys, *argv, "--out", out, *FAST)
+    assert code == 0, err
+    assert load_checkpoint(out / "last.pt")["model_spec"]["in_channels"] == 1
+
+
 def test_d_thr_may_differ_for_the_physical_labels(capsys, folders, tmp_path):
     a = write_shards(tmp_path / "a", {"train": 4, "test": 2}, harm_labels=True, seed=4)
     b = set_attr(
