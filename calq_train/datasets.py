@@ -8,9 +8,10 @@ splits. One network reads them all, so before anything is opened or trained ever
 compared with the first (:func:`probe_datasets`): the same output size and channels (the
 network's input; with ``grayscale`` every dataset is read grey, so colour and grey datasets
 train together), the same geometry (paper or drift: what a sample shows), the same labels
-held, and, when ``wode`` is trained, the same ``d_thr`` (WODE is relative to it). A mismatch
-is one line naming both folders and the attribute. The physical labels (``misalignment_px``
-in px, ``depth_error``) mean the same under any ``d_thr``: the first dataset's label
+of those the network trains held (a rendered dataset's extra exact labels do not count), and,
+when ``wode`` is trained, the same ``d_thr`` (WODE is relative to it). A mismatch is one line
+naming both folders and the attribute. The physical labels (``misalignment_px`` in px,
+``depth_error``) mean the same under any ``d_thr``: the first dataset's label
 thresholds normalise the targets of all.
 
 The checkpoint's ``data`` stays the first dataset's entry (the rig ``check`` prepares live
@@ -101,7 +102,8 @@ def _traits(p: Probe, labels: Sequence[str], grayscale: bool) -> dict[str, str]:
     traits = {"output size": _size_text(shape)}
     if not grayscale:
         traits["channels"] = str(int(shape[2]))
-    traits |= {"geometry": p.info.geometry, "labels": ", ".join(sorted(p.info.labels))}
+    held = [name for name in sorted(labels) if name in p.info.labels]  # the ones it trains
+    traits |= {"geometry": p.info.geometry, "labels": ", ".join(held) or "none of them"}
     if "wode" in labels:  # WODE is delta / delta_thr: relative to the dataset's d_thr
         traits["d_thr (wode is relative to it)"] = str(list(p.info.d_thr))
     return traits

@@ -279,12 +279,34 @@ def _mismatched(kind: str, root: Path) -> tuple[Path, str]:
 def test_mismatch_is_refused_before_training(capsys, folders, tmp_path, kind):
     other, needle = _mismatched(kind, tmp_path / "other")
     out = tmp_path / "run"
+    config = tmp_path / "train.yaml"  # the labels compared are those trained
+    trained = ["wode", "misalignment_px"] if kind == "labels" else ["wode"]
+    config.write_text(yaml.safe_dump({"labels": trained}))
     code, stdout, err = run_cli(
-        capsys, "fit", "--shards", folders["a"], "--shards", other, "--out", out, *FAST
+        capsys,
+        "fit",
+        "--shards",
+        folders["a"],
+        "--shards",
+        other,
+        "--config",
+        config,
+        "--out",
+        out,
+        *FAST,
     )
     line = assert_one_line_error(code, err, str(folders["a"]), str(other), kind, needle)
     assert line.startswith("calq-train: error: datasets ")
     assert stdout == "" and not out.exists()
+
+
+def test_labels_not_trained_may_differ(capsys, folders, tmp_path):
+    extra = write_shards(tmp_path / "extra", {"train": 4, "test": 2}, harm_labels=True)
+    out = tmp_path / "run"
+    code, _, err = run_cli(
+        capsys, "fit", "--shards", folders["a"], "--shards", extra, "--out", out, *FAST
+    )
+    assert code == 0, err  # both hold wode, the label trained; the harm labels are extra
 
 
 def test_grey_and_colour_datasets_train_together_when_the_network_reads_grey(
