@@ -307,7 +307,7 @@ def test_reader_pickles_without_its_handle(tmp_path):
     clone.close()
 
 
-def test_check_shard_finds_schema_problems(tmp_path):
+def test_verify_shard_finds_schema_problems(tmp_path):
     path = tmp_path / shard_name(0)
     _write(path, 2)
     with h5py.File(path, "a") as f:

@@ -101,7 +101,7 @@ def test_a_record_that_disagrees_with_the_layout_is_refused(
     assert not (tmp_path / "x.h5").exists()
 
 
-def test_check_shard_reports_a_lone_or_mistyped_sequence_dataset(tmp_path: Path) -> None:
+def test_verify_shard_reports_a_lone_or_mistyped_sequence_dataset(tmp_path: Path) -> None:
     path = tmp_path / "s.h5"
     _write(path, ShardLayout((H, W, 3), sequence=True), [_record(k, 0, k) for k in range(2)])
     with h5py.File(path, "a") as f:
