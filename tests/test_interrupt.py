@@ -76,7 +76,14 @@ def test_ctrl_c_in_generate_resumes(shared_data, tmp_path):
     assert again.returncode == 0, again.stderr
     assert "kept" in again.stdout
     check = subprocess.run(
-        [sys.executable, "-c", "from calq_datagen.cli import main; main()", "verify", "--shards", str(out)],
+        [
+            sys.executable,
+            "-c",
+            "from calq_datagen.cli import main; main()",
+            "verify",
+            "--shards",
+            str(out),
+        ],
         env=ENV,
         capture_output=True,
         text=True,
