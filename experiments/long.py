@@ -30,6 +30,7 @@ import datetime as dt
 import io
 import json
 import math
+import re
 import shlex
 import subprocess
 import sys
@@ -265,12 +266,18 @@ def _median_slam(record: dict[str, Any]) -> float:
     return values[len(values) // 2] if values else float("nan")
 
 
+def shown_command(command: str) -> str:
+    """``command`` as the pages print it: the tools relative to the checkout they ran in
+    (``.venv/bin/...``, whatever folder that was), other paths relative to this one."""
+    return re.sub(r"(?<!\S)\S*/(\.venv/bin/)", r"\1", command).replace(f"{REPO}/", "")
+
+
 def _commands(record: dict[str, Any], timed: bool = True) -> list[str]:
     """The commands of a run, with their wall times; untimed: each distinct command once, in
     order (a resumed odometry run repeats its command, and its time is in ``trials_wall_s``)."""
     lines = ["```"]
     for c in record["commands"]:
-        shown = c["command"].replace(f"{REPO}/", "")
+        shown = shown_command(c["command"])
         if timed:
             lines.append(f"{shown}    # {c['seconds']:.0f} s")
         elif shown not in lines:

@@ -24,7 +24,7 @@ import yaml
 from experiments.archs import _predictions
 from experiments.comparisons import TOLERANCE_D_THR, _f, _write_yaml
 from experiments.estimator_vs_networks import _frames, _machine, row_numbers
-from experiments.long import REPO, _now, _run, _tool
+from experiments.long import REPO, _now, _run, _tool, shown_command
 
 EXP = "runs/exp_real"
 RESULTS = REPO / "experiments" / "real_frames_results.json"
@@ -268,7 +268,9 @@ def markdown(record: dict[str, Any]) -> list[str]:
         lines += ["", f"Not run ({len(record['not_run'])}): " + "; ".join(record["not_run"]) + "."]
     m = record["machine"]
     lines += ["", f"Machine: {m['cpu']}, {m['cores']} cores, load {m['load_avg']}.", "", "```"]
-    lines += [f"{c['command']}    # {c['seconds']:.0f} s" for c in record["commands"]]
+    lines += [
+        f"{shown_command(c['command'])}    # {c['seconds']:.0f} s" for c in record["commands"]
+    ]
     return [*lines, "```"]
 
 

@@ -539,3 +539,15 @@ def test_documents_point_inside_the_repository(doc):
         path = (doc.parent / target.split("#", 1)[0]).resolve()
         assert path.exists(), f"{doc.name}: link {target} does not exist"
         assert REPO_ROOT in path.parents or path == REPO_ROOT, f"{doc.name}: {target} leaves"
+
+
+def test_stored_commands_print_relative_to_any_checkout():
+    """The experiments' stored commands name the checkout they ran in; the pages print them
+    the same from any clone (CI's is elsewhere)."""
+    from experiments.long import REPO, shown_command
+
+    ran = "/somewhere/else/.venv/bin/calq-train fit --config /somewhere/else/runs/x.yaml"
+    assert shown_command(ran) == ".venv/bin/calq-train fit --config /somewhere/else/runs/x.yaml"
+    assert shown_command(f"{REPO}/.venv/bin/calq-check eval --out {REPO}/runs/e") == (
+        ".venv/bin/calq-check eval --out runs/e"
+    )
