@@ -37,7 +37,7 @@ ARCHS = ("calqnet", "correlation-centred", "left-only")
 TRAIN_SETS: dict[str, tuple[str, ...]] = {"S": ("syn",), "K": ("k1",), "S+K": ("syn", "k1")}
 TESTS = (("syn", "drift"), ("k2", "test"), ("eu", "test"))
 BANDS = {"tolerance": 8.0, "paper": 50.0}  # rows prior, px of the 348x128 shards
-DEADLINE = dt.datetime(2026, 12, 22, 15, 5, tzinfo=dt.UTC)  # the time box
+DEADLINE = dt.datetime(2026, 12, 22, 15, 42, tzinfo=dt.UTC)  # the second run's time box
 SHARED = REPO.parent / "shared" / "data"
 # name: (pipeline, data root or None, the paper's d_thr); the tolerance d_thr is the
 # pipeline's own (synthetic: its comment's, TOLERANCE_D_THR)
