@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from experiments.archs import _predictions
+from experiments.archs import _epochs_done, _predictions
 from experiments.comparisons import TOLERANCE_D_THR, _f, _write_yaml
 from experiments.estimator_vs_networks import _frames, _machine, row_numbers
 from experiments.long import REPO, _now, _run, _tool, shown_command
@@ -31,6 +31,7 @@ RESULTS = REPO / "experiments" / "real_frames_results.json"
 DOC = REPO / "docs" / "experiments" / "real_frames.md"
 RESULT_HEADING = "## Result"
 SIZE = [348, 128]
+EPOCHS = 6  # with 256 samples per epoch: the 1536 of the protocol
 LABEL = "misalignment_px"
 SCALES = ("tolerance", "paper")
 ARCHS = ("calqnet", "correlation-centred", "left-only")
@@ -76,16 +77,13 @@ def _shards(name: str, scale: str, log: list[dict[str, Any]]) -> str:
 
 def _config(union: bool) -> str:
     data = yaml.safe_load((REPO / "pipelines" / "train_small.yaml").read_text())
-    data.update(labels=[LABEL], input_size=SIZE, epochs=6, workers=0, grayscale=True)
+    data.update(labels=[LABEL], input_size=SIZE, epochs=EPOCHS, workers=0, grayscale=True)
     data["max_train_samples"] = 128 if union else 256
     return _write_yaml(REPO / EXP / f"train_{'union' if union else 'single'}.yaml", data)
 
 
 def _fitted(run_dir: str) -> bool:
-    metrics = REPO / run_dir / "metrics.csv"
-    return (REPO / run_dir / "best.pt").is_file() and (
-        metrics.is_file() and len(metrics.read_text().splitlines()) - 1 >= 6
-    )
+    return (REPO / run_dir / "best.pt").is_file() and _epochs_done(run_dir) >= EPOCHS
 
 
 def _fit(scale: str, arch: str, train: str, log: list[dict[str, Any]]) -> str:
